@@ -1,0 +1,1 @@
+"""The ``vorslam`` command: thin wrappers over library functions, one module per command."""

@@ -1,0 +1,72 @@
+"""Entry point of the ``vorslam`` command: builds the parser from the command modules."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+import vorslam.cli
+
+from vorslam._version import __version__
+from vorslam.errors import VorSLAMError
+
+# Every module of this package that defines ``register(subparsers)`` adds one sub-command
+# and sets ``func`` (called with the parsed arguments, returns the exit code). Modules
+# import their heavy dependencies inside ``func``, so ``vorslam --help`` stays fast.
+# Commands are listed in this order in ``--help``; others follow alphabetically.
+COMMAND_ORDER = (
+    "demo", "info", "simulate", "corners", "plot_scan", "run", "eval", "plot", "bench",
+    "perturb", "batch", "config_cmd",
+)
+
+
+def _command_modules() -> list[str]:
+    found = sorted(
+        info.name for info in pkgutil.iter_modules(vorslam.cli.__path__)
+        if not info.name.startswith("_") and info.name not in ("main", "common")
+    )
+    rank = {name: k for k, name in enumerate(COMMAND_ORDER)}
+    return sorted(found, key=lambda name: (rank.get(name, len(rank)), name))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``vorslam`` command with every sub-command registered."""
+    parser = argparse.ArgumentParser(
+        prog="vorslam",
+        description="2D laser SLAM with a Voronoi-partitioned map of corner features and "
+        "dense local maps (Guo et al. 2011).",
+    )
+    parser.add_argument("--version", action="version", version=f"vorslam {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in _command_modules():
+        module = importlib.import_module(f"vorslam.cli.{name}")
+        register = getattr(module, "register", None)
+        if register is not None:
+            register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``vorslam`` command; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except VorSLAMError as error:
+        print(f"vorslam {args.command}: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"vorslam {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
