@@ -1,0 +1,1 @@
+"""Evaluation: trajectory error, Kümmerle relations metric, association accuracy, consistency."""

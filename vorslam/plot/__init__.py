@@ -1,0 +1,1 @@
+"""Every figure VorSLAM draws (the only package that imports matplotlib)."""

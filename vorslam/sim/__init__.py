@@ -1,0 +1,1 @@
+"""Simulation: world files, ray-cast laser, odometry noise, ground truth."""
