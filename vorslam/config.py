@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from vorslam.errors import ConfigError
+from vorslam.association.config import AssociationConfig
 from vorslam.ekf import EKFConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 
@@ -29,6 +30,7 @@ class Config:
     """The whole VorSLAM configuration: one attribute per module section."""
 
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
+    association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)
 
     def __post_init__(self) -> None:
         for name, _ in CONFIG_SECTIONS:

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
-from scipy.stats import chi2
 
 from vorslam.geometry import (
     compose,
@@ -36,7 +35,7 @@ ROBOT = slice(0, 3)
 
 @dataclass(frozen=True)
 class EKFConfig:
-    """EKF: motion noise, association gates and state storage."""
+    """EKF: process-noise models and state storage."""
 
     motion_model: str = param(
         "auto", unit="", choices=("auto", "constant", "proportional"),
@@ -58,26 +57,11 @@ class EKFConfig:
                             doc="proportional model: translation std added every step")
     floor_theta: float = param(float(np.deg2rad(0.2)), unit="rad", min=0.0,
                                doc="proportional model: heading std added every step")
-    gate_probability: float = param(0.99, unit="", min=0.5, max=0.999999,
-                                    doc="association gate: chi-square(3) probability of the "
-                                        "Mahalanobis gate D^2 (paper: 0.99)")
-    new_feature_probability: float = param(
-        0.999, unit="", min=0.5, max=0.999999,
-        doc="distinctness test of a new corner: chi-square(2) probability of the position "
-            "gate around existing features (paper eqs. 13-14)")
     initial_capacity: int = param(64, unit="features", min=1,
                                   doc="features the state has room for before it grows (x2)")
 
     # The paper: constant Q = diag(0.01², 0.01², (4°)²) for every log.
     PAPER = {"motion_model": "constant"}
-
-    def gate(self) -> float:
-        """The Mahalanobis gate ``chi²(3, gate_probability)``."""
-        return float(chi2.ppf(self.gate_probability, 3))
-
-    def distinct_gate(self) -> float:
-        """The position gate ``chi²(2, new_feature_probability)`` of the distinctness test."""
-        return float(chi2.ppf(self.new_feature_probability, 2))
 
 
 def constant_motion_noise(config: EKFConfig) -> np.ndarray:
