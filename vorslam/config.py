@@ -19,6 +19,7 @@ from typing import Any
 
 from vorslam.errors import ConfigError
 from vorslam.association.config import AssociationConfig
+from vorslam.voronoi import LocalMapConfig
 from vorslam.ekf import EKFConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 
@@ -31,6 +32,7 @@ class Config:
 
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
     association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)
+    local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
 
     def __post_init__(self) -> None:
         for name, _ in CONFIG_SECTIONS:
