@@ -1,5 +1,28 @@
-"""Log readers and writers, result files (the only core-adjacent package that touches files)."""
+"""Log readers and writers, result files (the only core-adjacent package that touches files).
 
-from vorslam.io.options import LogOptions
+``open_log(path, options)`` detects a log's format and streams its scans; ``log_info``
+summarises a log (``vorslam info``); ``read_tum`` / ``write_tum`` / ``read_pose_file``
+read and write trajectories.
+"""
 
-__all__ = ["LogOptions"]
+from vorslam.io.options import LogOptions  # noqa: I001 - LogOptions first: the readers use it
+from vorslam.io.logs import LogMeta, LogReader, LogStats, detect_format, log_info, open_log
+from vorslam.io.carmen import CarmenReader
+from vorslam.io.mines import MinesReader
+from vorslam.io.tum import Trajectory, read_pose_file, read_tum, write_tum
+
+__all__ = [
+    "CarmenReader",
+    "LogMeta",
+    "LogOptions",
+    "LogReader",
+    "LogStats",
+    "MinesReader",
+    "Trajectory",
+    "detect_format",
+    "log_info",
+    "open_log",
+    "read_pose_file",
+    "read_tum",
+    "write_tum",
+]
