@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from vorslam.errors import ConfigError
+from segmentation import SegmentationConfig
 from vorslam.association.config import AssociationConfig
 from vorslam.voronoi import LocalMapConfig
 from vorslam.ekf import EKFConfig
@@ -30,6 +31,7 @@ PRESETS = ("default", "paper")
 class Config:
     """The whole VorSLAM configuration: one attribute per module section."""
 
+    segmentation: SegmentationConfig = dataclasses.field(default_factory=SegmentationConfig)
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
     association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
