@@ -51,6 +51,7 @@ class Simulation:
         range_noise: whether range noise was added.
         quantised: whether ranges were rounded to the sensor's 1 mm.
         max_turn: largest heading change per step, rad.
+        period: time between scans, s.
     """
 
     world: World
@@ -65,6 +66,7 @@ class Simulation:
     range_noise: bool = True
     quantised: bool = True
     max_turn: float = MAX_TURN
+    period: float = SCAN_PERIOD
 
     def __len__(self) -> int:
         return len(self.scans)
@@ -86,12 +88,11 @@ class Simulation:
             "world_name": self.world.name,
             "seed": self.seed,
             "steps": len(self),
-            "scan_period_s": SCAN_PERIOD if len(self) < 2 else
-            float(self.timestamps[1] - self.timestamps[0]),
+            "scan_period_s": self.period,
             "speed_m_per_step": self.world.speed,
             "laps": self.world.laps,
             "path_closed": self.world.closed,
-            "max_turn_deg": math.degrees(self.max_turn),
+            "max_turn_deg": round(math.degrees(self.max_turn), 9),
             "distance_driven_m": self.distance_driven,
             "odometry_noise": self.noise.as_dict(),
             "laser_pose": [float(v) for v in self.laser_pose],
@@ -166,7 +167,7 @@ def simulate(
     return Simulation(
         world=world, poses_true=poses_true, poses_odometry=poses_odometry, scans=scans,
         timestamps=timestamps, noise=noise, laser=laser, laser_pose=laser_pose, seed=seed,
-        range_noise=range_noise, quantised=quantise, max_turn=max_turn,
+        range_noise=range_noise, quantised=quantise, max_turn=max_turn, period=period,
     )
 
 
@@ -198,7 +199,7 @@ def write_simulation(simulation: Simulation, out_dir: str | Path) -> dict[str, P
         "corners": out_dir / CORNERS_NAME,
         "parameters": out_dir / PARAMETERS_NAME,
     }
-    period = SCAN_PERIOD if len(simulation) < 2 else float(np.diff(simulation.timestamps)[0])
+    period = simulation.period
     odometry = simulation.poses_odometry
     increments = relative(odometry[:-1], odometry[1:]).reshape(-1, 3)
     with CarmenWriter(paths["log"]) as log:

@@ -30,6 +30,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon, shape
 from shapely.geometry.base import BaseGeometry
+from shapely.geometry.polygon import orient
 from shapely.validation import explain_validity
 
 from vorslam.errors import WorldFormatError
@@ -265,7 +266,7 @@ def polygon_rings(region: BaseGeometry) -> list[np.ndarray]:
     polygons = list(region.geoms) if isinstance(region, MultiPolygon) else [region]
     rings = []
     for polygon in polygons:
-        oriented = shapely.geometry.polygon.orient(polygon, sign=1.0)
+        oriented = orient(polygon, sign=1.0)
         for ring in (oriented.exterior, *oriented.interiors):
             rings.append(np.asarray(ring.coords, dtype=float)[:-1, :2])
     return rings

@@ -85,7 +85,7 @@ def arched_corridor() -> dict:
             south = box(x0, -half_width - 0.1, x1, -half_width + pilaster_depth)
             features.append(_feature(_round(south), "wall", name=f"pilaster S{k}"))
     lane = 0.35
-    path = LineString([(1.0, -lane), (62.8, -lane), (62.8, lane), (35.0, lane)])
+    path = LineString([(0.6, -lane), (62.8, -lane), (62.8, lane), (35.0, lane)])
     features.append(_feature(path, "path", speed=0.18, laps=1))
     return collection(
         "arched_corridor",
