@@ -82,6 +82,12 @@ def test_written_log_reads_back_exactly(square_room, tmp_path):
         np.testing.assert_allclose(read.angles, written.angles, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(read.odometry, written.odometry)
         np.testing.assert_allclose(read.laser_pose, written.laser_pose, rtol=0, atol=1e-12)
+    from vorslam.io.tum import read_tum
+
+    truth = read_tum(paths["groundtruth"])
+    assert truth.stamps == tuple(scan.stamp for scan in run.scans)
+    np.testing.assert_array_equal(truth.timestamps, run.timestamps)
+    np.testing.assert_allclose(truth.poses, run.poses_true, rtol=0, atol=1e-12)
 
 
 def test_the_sample_log_is_what_the_simulator_writes(tmp_path, monkeypatch, worlds_dir):

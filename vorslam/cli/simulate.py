@@ -22,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "simulate", help="simulate a laser log with ground truth in a world file",
         description="Drive the path of WORLD with a simulated Hokuyo URG-04LX (240 deg, 683 "
-                    "beams, 0.02-4 m, sigma 10 mm / 1 %%) and noisy wheel odometry, and write "
+                    "beams, 0.02-4 m, sigma 10 mm / 1 %) and noisy wheel odometry, and write "
                     "DIR/log.clf (CARMEN ROBOTLASER1 + ODOM), DIR/groundtruth.tum (true pose "
                     "per scan), DIR/corners.csv (true corners) and DIR/simulation.json "
                     "(the parameters used). Scans are 0.2 s apart from t = 0.")

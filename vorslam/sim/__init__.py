@@ -1,1 +1,20 @@
-"""Simulation: world files, ray-cast laser, odometry noise, ground truth."""
+"""Simulation: world files, ray-cast laser, odometry noise, ground truth.
+
+The public API (DESIGN section 5; ``vorslam simulate`` is a thin wrapper over it)::
+
+    world = load_world("data/worlds/arched_corridor.geojson")
+    run = simulate(world, np.random.default_rng(1))      # in memory: poses, odometry, scans
+    write_simulation(run, "out")                          # log.clf, groundtruth.tum, corners.csv
+"""
+
+from vorslam.sim.corners import TrueCorners, true_corners
+from vorslam.sim.laser import LaserModel, cast_rays, scan_ranges
+from vorslam.sim.motion import NOISE_PROFILES, OdometryNoise, odometry_noise, true_poses
+from vorslam.sim.simulate import SCAN_PERIOD, Simulation, simulate, write_simulation
+from vorslam.sim.world import World, load_world, world_from_geojson
+
+__all__ = [
+    "NOISE_PROFILES", "SCAN_PERIOD", "LaserModel", "OdometryNoise", "Simulation", "TrueCorners",
+    "World", "cast_rays", "load_world", "odometry_noise", "scan_ranges", "simulate",
+    "true_corners", "true_poses", "world_from_geojson", "write_simulation",
+]

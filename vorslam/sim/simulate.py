@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from vorslam._version import __version__
-from vorslam.geometry import compose, relative, yaw_to_quaternion
+from vorslam.geometry import compose, relative
 from vorslam.scan import Scan
 from vorslam.sim.corners import TrueCorners
 from vorslam.sim.laser import LaserModel, scan_ranges
@@ -190,6 +190,7 @@ def write_simulation(simulation: Simulation, out_dir: str | Path) -> dict[str, P
     ``id,x,y,phi,kind,angle``.
     """
     from vorslam.io.carmen_writer import CarmenWriter
+    from vorslam.io.tum import write_tum
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -216,12 +217,8 @@ def write_simulation(simulation: Simulation, out_dir: str | Path) -> dict[str, P
                 rv = increments[k - 1, 2] / period
             log.odom(scan.odometry, scan.timestamp, tv=tv, rv=rv)
 
-    quaternions = yaw_to_quaternion(simulation.poses_true[:, 2])
-    with open(paths["groundtruth"], "w", encoding="ascii") as tum:
-        for scan, pose, q in zip(simulation.scans, simulation.poses_true, quaternions,
-                                 strict=True):
-            values = (pose[0], pose[1], 0.0, *q)
-            tum.write(scan.stamp + " " + " ".join(_num(v) for v in values) + "\n")
+    write_tum(paths["groundtruth"], [scan.stamp for scan in simulation.scans],
+              simulation.poses_true)
 
     corners = simulation.corners
     with open(paths["corners"], "w", encoding="ascii") as csv:
