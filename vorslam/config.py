@@ -17,12 +17,13 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from vorslam.errors import ConfigError
 from segmentation import SegmentationConfig
 from vorslam.association.config import AssociationConfig
-from vorslam.voronoi import LocalMapConfig
 from vorslam.ekf import EKFConfig
+from vorslam.errors import ConfigError
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
+from vorslam.pipeline import PipelineConfig
+from vorslam.voronoi import LocalMapConfig
 
 PRESETS = ("default", "paper")
 
@@ -31,6 +32,7 @@ PRESETS = ("default", "paper")
 class Config:
     """The whole VorSLAM configuration: one attribute per module section."""
 
+    pipeline: PipelineConfig = dataclasses.field(default_factory=PipelineConfig)
     segmentation: SegmentationConfig = dataclasses.field(default_factory=SegmentationConfig)
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
     association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)

@@ -1,0 +1,90 @@
+"""``vorslam run LOG -o DIR``: SLAM over a whole log, writing the DESIGN section 5 files."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "run", help="run SLAM over a log and write trajectory, map and summary files",
+        description="Run SLAM over LOG (CARMEN .clf/.log/.gfs.log[.gz], URG-04LX .dat, "
+                    "ROS bag) and write trajectory.tum, pose_covariance.csv, features.csv, "
+                    "associations.csv, local_maps.npz, cells.geojson, map.pgm/map.yaml, "
+                    "config.toml and summary.json into DIR. Ctrl-C or SIGTERM stops the run "
+                    "and still writes what was finished.")
+    parser.add_argument("log", metavar="LOG", help="the laser log")
+    parser.add_argument("-o", "--output", required=True, metavar="DIR",
+                        help="folder for the result files (created if missing)")
+    parser.add_argument("--method", choices=("vorslam", "nn", "jcbb"),
+                        help="association method (default: the configuration's, vorslam)")
+    refine = parser.add_mutually_exclusive_group()
+    refine.add_argument("--refine", dest="refine", action="store_true", default=None,
+                        help="turn the ICP refinement of corner observations on")
+    refine.add_argument("--no-refine", dest="refine", action="store_false",
+                        help="turn the ICP refinement of corner observations off")
+    parser.add_argument("--stop-after", type=int, metavar="N",
+                        help="stop after the first N scans of the log")
+    parser.add_argument("--quiet", action="store_true", help="no progress display")
+    add_config_options(parser)
+    add_log_options(parser)
+    parser.set_defaults(func=run)
+
+
+class ProgressLine:
+    """A one-line progress display on stderr (scans/s, features), refreshed twice a second."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and sys.stderr.isatty()
+        self._last = 0.0
+
+    def __call__(self, progress) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self._last < 0.5:
+            return
+        self._last = now
+        rate = progress.scans / progress.elapsed_s if progress.elapsed_s > 0 else 0.0
+        sys.stderr.write(f"\r  {progress.scans} scans  {rate:6.1f} scans/s  "
+                         f"{progress.features} features  {progress.loops} loops   ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    from vorslam.config import with_overrides
+    from vorslam.runner import run_log
+
+    config = config_from_args(args)
+    overrides = {}
+    if args.method:
+        overrides["pipeline.method"] = args.method
+    if args.refine is not None:
+        overrides["refine.enabled"] = args.refine
+    if overrides:
+        config = with_overrides(config, overrides)
+    if args.stop_after is not None and args.stop_after < 0:
+        print("vorslam run: error: --stop-after must be >= 0", file=sys.stderr)
+        return 2
+    progress = ProgressLine(not args.quiet)
+    try:
+        result = run_log(args.log, args.output, config, log_options(args),
+                         stop_after=args.stop_after, progress=progress)
+    finally:
+        progress.close()
+    summary = result.summary
+    rtf = summary.get("real_time_factor")
+    state = "interrupted after" if summary["interrupted"] else "processed"
+    print(f"{state} {summary['scans']} scans, {summary['features']} features, "
+          f"{summary['wall_time_s']:.1f} s"
+          + (f" (real-time factor {rtf:.1f})" if rtf else ""))
+    print(f"results in {result.out_dir}/")
+    return 130 if summary["interrupted"] else 0

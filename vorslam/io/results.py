@@ -1,0 +1,179 @@
+"""The result files of a run (DESIGN section 5): written as they are produced, so an
+interrupted run keeps everything it finished, and read back for evaluation and plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vorslam.geometry import yaw_to_quaternion
+
+ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
+                       "decision")
+# Columns after the eleven of the contract (DESIGN section 5 allows further columns).
+ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "refined",
+                     "reason")
+POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")
+FEATURE_COLUMNS = ("id", "x", "y", "phi", "kind", "angle", "sx", "sy", "sphi")
+
+
+def number(value: float) -> str:
+    """A float as the shortest text that reads back exactly; NaN as an empty field."""
+    value = float(value)
+    if math.isnan(value):
+        return ""
+    text = repr(value)
+    return text[:-2] if text.endswith(".0") else text
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write a whole text file atomically (a temporary file renamed over the target)."""
+    path = Path(path)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as out:
+            out.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: str | Path, data: Any) -> None:
+    """Write JSON atomically (NaN and infinities as null)."""
+    atomic_write_text(path, json.dumps(_json_safe(data), indent=2, sort_keys=False) + "\n")
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+class StepFiles:
+    """The per-scan files of a run, appended step by step and flushed regularly.
+
+    ``trajectory.tum`` (``timestamp x y z qx qy qz qw``, timestamp verbatim from the log),
+    ``pose_covariance.csv`` and ``associations.csv``.
+    """
+
+    def __init__(self, out_dir: str | Path, append: bool = False, flush_every: int = 50) -> None:
+        self.dir = Path(out_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        mode = "a" if append else "w"
+        self._trajectory = open(self.dir / "trajectory.tum", mode, encoding="utf-8")  # noqa: SIM115
+        self._covariance = open(self.dir / "pose_covariance.csv", mode, encoding="utf-8",  # noqa: SIM115
+                                newline="")
+        self._associations = open(self.dir / "associations.csv", mode, encoding="utf-8",  # noqa: SIM115
+                                  newline="")
+        self._cov_csv = csv.writer(self._covariance, lineterminator="\n")
+        self._assoc_csv = csv.writer(self._associations, lineterminator="\n")
+        if not append:
+            self._cov_csv.writerow(POSE_COVARIANCE_COLUMNS)
+            self._assoc_csv.writerow(ASSOCIATION_COLUMNS + ASSOCIATION_EXTRA)
+        self._flush_every = max(int(flush_every), 1)
+        self._since_flush = 0
+
+    def write(self, record: Any) -> None:
+        """Append one :class:`vorslam.pipeline.StepRecord`."""
+        x, y, th = (float(v) for v in record.pose)
+        qx, qy, qz, qw = yaw_to_quaternion(th)
+        self._trajectory.write(
+            f"{record.stamp} {number(x)} {number(y)} 0 {number(qx)} {number(qy)} "
+            f"{number(qz)} {number(qw)}\n")
+        c = record.pose_covariance
+        self._cov_csv.writerow([record.stamp] + [number(v) for v in
+                                                 (c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2],
+                                                  c[2, 2])])
+        for row in record.associations:
+            extra = row.extra
+            self._assoc_csv.writerow([
+                record.index, record.stamp, row.obs, number(row.z[0]), number(row.z[1]),
+                number(row.z[2]), row.nn, row.chosen, number(row.vs), number(row.vb),
+                row.decision, row.kind, number(row.angle), number(row.d2), row.check,
+                number(extra.get("icp_outlier", float("nan"))),
+                number(extra.get("icp_shift", float("nan"))),
+                "" if "refined" not in extra else int(bool(extra["refined"])),
+                row.reason,
+            ])
+        self._since_flush += 1
+        if self._since_flush >= self._flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        """Push what was written to the operating system."""
+        for handle in (self._trajectory, self._covariance, self._associations):
+            handle.flush()
+        self._since_flush = 0
+
+    def close(self) -> None:
+        """Flush and close the files."""
+        for handle in (self._trajectory, self._covariance, self._associations):
+            handle.close()
+
+
+def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:
+    """``features.csv``: ``id,x,y,phi,kind,angle,sx,sy,sphi`` (world frame, marginal stds)."""
+    lines = [",".join(FEATURE_COLUMNS)]
+    for k, fid in enumerate(table["ids"]):
+        x, y, phi = table["features"][k]
+        sx, sy, sphi = table["std"][k]
+        lines.append(",".join([str(int(fid)), number(x), number(y), number(phi),
+                               str(table["kind"][k]), number(table["angle"][k]),
+                               number(sx), number(sy), number(sphi)]))
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+# ---------------------------------------------------------------------- readers
+def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
+    """A CSV file with a header as ``{column: (N,) array of str}``."""
+    with open(path, encoding="utf-8", newline="") as handle:
+        reader = csv.reader(handle)
+        header = next(reader, [])
+        rows = list(reader)
+    columns = {name: np.array([r[k] if k < len(r) else "" for r in rows], dtype=object)
+               for k, name in enumerate(header)}
+    return columns
+
+
+def floats(column: Iterable[str]) -> np.ndarray:
+    """Parse a CSV column as floats, empty fields as NaN."""
+    return np.array([float(v) if v not in ("", None) else np.nan for v in column], dtype=float)
+
+
+def ints(column: Iterable[str]) -> np.ndarray:
+    """Parse a CSV column as ints."""
+    return np.array([int(v) for v in column], dtype=int)
+
+
+def read_pose_covariance(path: str | Path) -> tuple[list[str], np.ndarray]:
+    """``pose_covariance.csv`` as stamps and ``(N, 3, 3)`` covariances."""
+    cols = read_csv_columns(path)
+    n = len(cols.get("timestamp", []))
+    cov = np.zeros((n, 3, 3))
+    names = {(0, 0): "cxx", (0, 1): "cxy", (0, 2): "cxth", (1, 1): "cyy", (1, 2): "cyth",
+             (2, 2): "cthth"}
+    for (i, j), name in names.items():
+        values = floats(cols[name])
+        cov[:, i, j] = values
+        cov[:, j, i] = values
+    return [str(s) for s in cols.get("timestamp", [])], cov

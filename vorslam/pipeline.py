@@ -1,0 +1,370 @@
+"""One SLAM step, in the order of DESIGN section 3 — and nothing else.
+
+:class:`SLAM` holds the filter, the feature descriptors and (from the local-maps stage
+on) the dense local maps; :meth:`SLAM.step` takes one :class:`vorslam.scan.Scan` and
+returns what happened as a :class:`StepRecord`. Files, progress bars and plots live
+above this module (``vorslam.runner``, ``vorslam.cli``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import segmentation
+from vorslam.association import (
+    Gating,
+    Observations,
+    individual_compatibility,
+    is_distinct,
+    jcbb,
+    nearest_neighbour,
+)
+from vorslam.ekf import EKF, motion_noise
+from vorslam.geometry import compose, relative
+from vorslam.params import param
+from vorslam.scan import Scan
+
+METHODS = ("vorslam", "nn", "jcbb", "oracle")
+
+# Per-observation decisions (DESIGN section 5, associations.csv).
+MATCHED = "matched"
+NEW = "new"
+REJECTED = "rejected"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """The SLAM step: method, prediction source, which scans are processed."""
+
+    method: str = param(
+        "vorslam", unit="", choices=METHODS,
+        doc="association method: 'vorslam' (NN + shape checks + local maps), 'nn' (gated "
+            "nearest neighbour), 'jcbb' (joint compatibility); 'oracle' uses simulator "
+            "truth (tests only)")
+    predict_source: str = param(
+        "auto", unit="", choices=("auto", "odometry", "scanmatch"),
+        doc="prediction: wheel 'odometry' (the paper's), laser odometry 'scanmatch', or "
+            "'auto' = odometry for simulated logs, scanmatch for real logs and logs "
+            "without odometry")
+    min_translation: float = param(
+        0.0, unit="m", min=0.0,
+        doc="a scan is skipped (robot standing still) when the robot moved less than this "
+            "and turned less than min_rotation since the last processed scan")
+    min_rotation: float = param(
+        0.0, unit="rad", min=0.0, doc="see min_translation")
+
+    PAPER = {"method": "vorslam", "predict_source": "odometry",
+             "min_translation": 0.0, "min_rotation": 0.0}
+
+
+@dataclass
+class FeatureInfo:
+    """What the map knows of a feature besides its EKF estimate."""
+
+    kind: str
+    angle: float
+    created: int
+    last_seen: int
+    observations: int = 1
+    label: int = -1  # oracle association only: the true corner it was made from
+
+
+@dataclass
+class AssociationRow:
+    """The final decision on one observed corner (one row of ``associations.csv``)."""
+
+    obs: int
+    z: np.ndarray  # (3,) robot frame
+    kind: str
+    angle: float
+    nn: int = -1
+    chosen: int = -1
+    decision: str = REJECTED
+    d2: float = float("nan")
+    vs: float = float("nan")
+    vb: float = float("nan")
+    check: str = ""
+    reason: str = ""
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class StepRecord:
+    """What one step did (robot pose after the step, world frame)."""
+
+    index: int
+    timestamp: float
+    stamp: str
+    pose: np.ndarray
+    pose_covariance: np.ndarray
+    skipped: bool
+    associations: list[AssociationRow] = field(default_factory=list)
+    features: int = 0
+
+
+class StageTimer:
+    """Wall-clock durations per named stage (s), for the summary's median and p95."""
+
+    def __init__(self) -> None:
+        self.durations: dict[str, list[float]] = defaultdict(list)
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.durations[stage].append(time.perf_counter() - start)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Per stage: calls, median and p95 in ms, total in s."""
+        out = {}
+        for stage, values in self.durations.items():
+            arr = np.asarray(values)
+            out[stage] = {"calls": int(arr.size), "median_ms": float(np.median(arr) * 1e3),
+                          "p95_ms": float(np.percentile(arr, 95) * 1e3),
+                          "total_s": float(arr.sum())}
+        return out
+
+
+Oracle = Callable[[int, np.ndarray], np.ndarray]
+"""Simulator truth for tests: ``oracle(scan_index, corners_robot (m, 2)) -> labels (m,)``,
+the true corner id of every observed corner or -1."""
+
+
+class SLAM:
+    """The VorSLAM filter: feed it scans with :meth:`step`.
+
+    Args:
+        config: the whole configuration (:class:`vorslam.config.Config`).
+        simulated: the log comes from our simulator (selects the ``auto`` defaults of
+            DESIGN section 3: wheel odometry and the paper's constant process noise).
+        oracle: association truth, used when ``config.pipeline.method == "oracle"``.
+    """
+
+    def __init__(self, config, *, simulated: bool = False, oracle: Oracle | None = None) -> None:
+        self.config = config
+        self.simulated = simulated
+        self.method = config.pipeline.method
+        if self.method == "oracle" and oracle is None:
+            raise ValueError("method 'oracle' needs an oracle (simulator truth)")
+        self.oracle = oracle
+        self.ekf: EKF | None = None
+        self.features: dict[int, FeatureInfo] = {}
+        self.timer = StageTimer()
+        self.counters: dict[str, int] = defaultdict(int)
+        self._last_odometry: np.ndarray | None = None
+        self._pending = np.zeros(3)  # odometry increment accumulated over skipped scans
+        self._label_to_feature: dict[int, int] = {}
+        self.steps_done = 0
+        self.last_index = -1
+
+    # ------------------------------------------------------------------ the step
+    def step(self, scan: Scan) -> StepRecord:
+        """Process one scan (DESIGN section 3, steps 1-10) and say what happened."""
+        if self.ekf is None:
+            return self._first_step(scan)
+        with self.timer("predict"):
+            moved = self._predict(scan)
+        if not moved:
+            self.counters["skipped_standstill"] += 1
+            return self._record(scan, skipped=True)
+        with self.timer("segmentation"):
+            observations = self._extract_corners(scan)
+        rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
+                               float(observations.angle[j])) for j in range(len(observations))]
+        labels = self._labels(scan, observations)
+        with self.timer("association"):
+            assigned, unmatched = self._associate(observations, rows, labels)
+        with self.timer("update"):
+            self._update(scan.index, observations, rows, assigned)
+        with self.timer("augment"):
+            self._add_features(scan.index, observations, rows, unmatched, labels)
+        return self._record(scan, skipped=False, rows=rows)
+
+    def _first_step(self, scan: Scan) -> StepRecord:
+        pose = np.zeros(3) if scan.odometry is None else np.asarray(scan.odometry, dtype=float)
+        self.ekf = EKF(pose, np.zeros((3, 3)), capacity=self.config.ekf.initial_capacity)
+        self._last_odometry = None if scan.odometry is None else pose.copy()
+        with self.timer("segmentation"):
+            observations = self._extract_corners(scan)
+        rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
+                               float(observations.angle[j])) for j in range(len(observations))]
+        labels = self._labels(scan, observations)
+        with self.timer("augment"):
+            self._add_features(scan.index, observations, rows, np.arange(len(observations)),
+                               labels)
+        return self._record(scan, skipped=False, rows=rows)
+
+    # ------------------------------------------------------------------ 1. predict
+    def _predict(self, scan: Scan) -> bool:
+        """Predict with the odometry increment; False when the robot stood still."""
+        if scan.odometry is None or self._last_odometry is None:
+            # TODO(laser odometry): logs without odometry predict from scan matching.
+            increment = np.zeros(3)
+        else:
+            increment = relative(self._last_odometry, scan.odometry)
+            self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
+        self._pending = compose(self._pending, increment)
+        cfg = self.config.pipeline
+        if (np.hypot(self._pending[0], self._pending[1]) < cfg.min_translation
+                and abs(self._pending[2]) < cfg.min_rotation):
+            return False
+        noise = motion_noise(self.config.ekf, self._pending, self.simulated)
+        self.ekf.predict(self._pending, noise)
+        self._pending = np.zeros(3)
+        return True
+
+    # ------------------------------------------------------------------ 2. corners
+    def _extract_corners(self, scan: Scan) -> Observations:
+        extraction = segmentation.extract(scan, self.config.segmentation)
+        corners = extraction.corners
+        if len(corners) == 0:
+            return Observations.empty()
+        return Observations(corners.features, corners.cov, corners.kind.astype("<U7"),
+                            corners.angle)
+
+    # ------------------------------------------------------------------ 4. propose
+    def _descriptor_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        ids = self.ekf.ids
+        kinds = np.array([self.features[i].kind for i in ids], dtype="<U7")
+        angles = np.array([self.features[i].angle for i in ids], dtype=float)
+        return kinds, angles
+
+    def _labels(self, scan: Scan, observations: Observations) -> np.ndarray | None:
+        if self.method != "oracle" or len(observations) == 0:
+            return None
+        return np.asarray(self.oracle(scan.index, observations.z[:, :2]), dtype=int)
+
+    def _associate(
+        self, observations: Observations, rows: list[AssociationRow],
+        labels: np.ndarray | None,
+    ) -> tuple[dict[int, int], np.ndarray]:
+        """Fill ``nn`` of every row; return matched ``{obs: feature id}`` and the
+        observations that have no candidate (they may become features)."""
+        m = len(observations)
+        if m == 0:
+            return {}, np.zeros(0, dtype=int)
+        kinds, angles = self._descriptor_arrays()
+        cfg = self.config.association
+        gating: Gating = individual_compatibility(self.ekf, observations, kinds, angles, cfg)
+        ids = self.ekf.ids
+        nearest = gating.nearest()
+        nearest_d2 = gating.nearest_d2()
+        for j, row in enumerate(rows):
+            row.nn = int(ids[nearest[j]]) if nearest[j] >= 0 else -1
+            row.d2 = float(nearest_d2[j])
+        if self.method == "oracle":
+            return self._associate_oracle(rows, labels)
+        if self.method == "jcbb":
+            result = jcbb(self.ekf, observations, gating, cfg)
+            if result.truncated:
+                self.counters["jcbb_truncated"] += 1
+            assigned_slots = result.assigned
+            for j in range(m):
+                if assigned_slots[j] < 0 and len(gating.candidates[j]):
+                    rows[j].reason = "not_jointly_compatible"
+        else:
+            assigned_slots, conflict = nearest_neighbour(gating)
+            for j in np.flatnonzero(conflict):
+                rows[j].reason = "lost_conflict"
+        matched = {j: int(ids[s]) for j, s in enumerate(assigned_slots) if s >= 0}
+        unmatched = np.array([j for j in range(m) if len(gating.candidates[j]) == 0], dtype=int)
+        return matched, unmatched
+
+    def _associate_oracle(
+        self, rows: list[AssociationRow], labels: np.ndarray
+    ) -> tuple[dict[int, int], np.ndarray]:
+        matched: dict[int, int] = {}
+        unmatched = []
+        used: set[int] = set()
+        for j, label in enumerate(labels):
+            if label < 0:
+                rows[j].reason = "no_true_corner"
+                continue
+            feature = self._label_to_feature.get(int(label))
+            if feature is None:
+                unmatched.append(j)
+            elif feature not in used:
+                matched[j] = feature
+                used.add(feature)
+        return matched, np.array(unmatched, dtype=int)
+
+    # ------------------------------------------------------------------ 7. update
+    def _update(self, step: int, observations: Observations, rows: list[AssociationRow],
+                matched: dict[int, int]) -> None:
+        if not matched:
+            return
+        obs_index = np.array(sorted(matched), dtype=int)
+        feature_ids = np.array([matched[j] for j in obs_index], dtype=int)
+        self.ekf.update(feature_ids, observations.z[obs_index], observations.cov[obs_index])
+        for j, fid in zip(obs_index, feature_ids, strict=True):
+            rows[j].chosen = int(fid)
+            rows[j].decision = MATCHED
+            info = self.features[int(fid)]
+            info.last_seen = step
+            info.observations += 1
+            # The opening angle is a descriptor, not state: a running mean keeps it honest.
+            info.angle += (observations.angle[j] - info.angle) / info.observations
+        self.counters["matched"] += len(obs_index)
+
+    # ------------------------------------------------------------------ 8. augment
+    def _add_features(self, step: int, observations: Observations, rows: list[AssociationRow],
+                      candidates: np.ndarray, labels: np.ndarray | None = None) -> None:
+        for j in candidates:
+            j = int(j)
+            if self.method != "oracle":
+                distinct, _ = is_distinct(self.ekf, observations.z[j], observations.cov[j],
+                                          self.config.association)
+                if not distinct:
+                    rows[j].reason = "not_distinct"
+                    rows[j].nn = -1
+                    self.counters["not_distinct"] += 1
+                    continue
+            elif labels is None or labels[j] < 0:
+                continue
+            fid = self.ekf.augment(observations.z[j], observations.cov[j])
+            label = int(labels[j]) if labels is not None else -1
+            self.features[fid] = FeatureInfo(str(observations.kind[j]),
+                                             float(observations.angle[j]), step, step,
+                                             label=label)
+            if label >= 0:
+                self._label_to_feature[label] = fid
+            rows[j].chosen = fid
+            rows[j].decision = NEW
+            self.counters["new"] += 1
+
+    # ------------------------------------------------------------------ records
+    def _record(self, scan: Scan, skipped: bool, rows: list[AssociationRow] | None = None
+                ) -> StepRecord:
+        self.steps_done += 1
+        self.last_index = scan.index
+        for row in rows or []:
+            if row.decision == REJECTED:
+                self.counters["rejected"] += 1
+        return StepRecord(
+            index=scan.index, timestamp=scan.timestamp, stamp=scan.stamp,
+            pose=self.ekf.robot, pose_covariance=self.ekf.robot_covariance,
+            skipped=skipped, associations=rows or [], features=self.ekf.num_features,
+        )
+
+    # ------------------------------------------------------------------ results
+    def feature_table(self) -> dict[str, np.ndarray]:
+        """The map: ids ``(n,)``, features ``(n, 3)`` world frame, marginal stds ``(n, 3)``,
+        kinds ``(n,)`` and angles ``(n,)``."""
+        if self.ekf is None:
+            return {"ids": np.zeros(0, dtype=int), "features": np.zeros((0, 3)),
+                    "std": np.zeros((0, 3)), "kind": np.zeros(0, dtype="<U7"),
+                    "angle": np.zeros(0)}
+        covs = self.ekf.feature_covariances()
+        std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
+        kinds, angles = self._descriptor_arrays()
+        return {"ids": self.ekf.ids, "features": self.ekf.features().copy(), "std": std,
+                "kind": kinds, "angle": angles}
+

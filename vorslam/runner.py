@@ -1,0 +1,159 @@
+"""Run SLAM over a whole log and write the result files (DESIGN section 5, ``vorslam run``).
+
+A long run never loses finished work: the per-scan files are appended as scans are
+processed, and the map files and ``summary.json`` are written when the run ends — also
+when it is interrupted (Ctrl-C or SIGTERM), in which case the summary says so.
+"""
+
+from __future__ import annotations
+
+import platform
+import resource
+import signal
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vorslam._version import __version__
+from vorslam.config import Config, config_to_dict, dump_config
+from vorslam.io.logs import open_log
+from vorslam.io.options import LogOptions
+from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.pipeline import SLAM, Oracle, StepRecord
+
+
+class Interrupted(Exception):
+    """Raised inside the run loop when SIGTERM arrives, so the run ends like Ctrl-C."""
+
+
+@dataclass
+class Progress:
+    """What a progress display is told after every scan."""
+
+    scans: int
+    features: int
+    elapsed_s: float
+    loops: int = 0
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Where the results went and the run's summary."""
+
+    out_dir: Path
+    summary: dict[str, Any]
+    slam: SLAM
+
+
+def _versions() -> dict[str, str]:
+    import numpy
+    import scipy
+    import shapely
+
+    out = {"vorslam": __version__, "python": platform.python_version(),
+           "numpy": numpy.__version__, "scipy": scipy.__version__,
+           "shapely": shapely.__version__}
+    try:
+        from importlib.metadata import version
+
+        out["kiss-icp"] = version("kiss-icp")
+    except Exception:  # noqa: BLE001 - a missing version is not worth failing a run
+        out["kiss-icp"] = "unknown"
+    return out
+
+
+def _peak_memory_mb() -> float:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Linux reports kilobytes, macOS bytes.
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+
+
+def run_log(
+    log_path: str | Path,
+    out_dir: str | Path,
+    config: Config,
+    options: LogOptions | None = None,
+    *,
+    stop_after: int | None = None,
+    oracle: Oracle | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    handle_sigterm: bool = True,
+) -> RunResult:
+    """Run SLAM over a log and write every result file into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    reader = open_log(log_path, options or LogOptions())
+    slam = SLAM(config, simulated=reader.meta.simulated, oracle=oracle)
+    atomic_write_text(out / "config.toml", dump_config(config))
+    files = StepFiles(out)
+    interrupted = False
+    first_stamp: float | None = None
+    last_stamp: float | None = None
+    previous_handler = None
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        raise Interrupted()
+
+    if handle_sigterm:
+        try:
+            previous_handler = signal.signal(signal.SIGTERM, on_sigterm)
+        except ValueError:  # not in the main thread: nothing to install
+            handle_sigterm = False
+    try:
+        for scan in reader:
+            if stop_after is not None and scan.index >= stop_after:
+                break
+            record: StepRecord = slam.step(scan)
+            files.write(record)
+            first_stamp = scan.timestamp if first_stamp is None else first_stamp
+            last_stamp = scan.timestamp
+            if progress is not None:
+                progress(Progress(slam.steps_done, record.features,
+                                  time.perf_counter() - started))
+    except (KeyboardInterrupt, Interrupted):
+        interrupted = True
+    finally:
+        if handle_sigterm and previous_handler is not None:
+            signal.signal(signal.SIGTERM, previous_handler)
+        files.close()
+        summary = _finish(out, slam, reader, started, interrupted, first_stamp, last_stamp,
+                          config)
+    return RunResult(out, summary, slam)
+
+
+def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: bool,
+            first_stamp: float | None, last_stamp: float | None, config: Config) -> dict:
+    """Write the end-of-run files and the summary; returns the summary."""
+    write_features_csv(out / "features.csv", slam.feature_table())
+    np.savez_compressed(out / "local_maps.npz", **{
+        f"f{int(fid)}": np.zeros((0, 2)) for fid in slam.feature_table()["ids"]})
+    wall = time.perf_counter() - started
+    duration = (last_stamp - first_stamp) if first_stamp is not None else 0.0
+    summary = {
+        "log": str(reader.path) if hasattr(reader, "path") else "",
+        "method": config.pipeline.method,
+        "interrupted": interrupted,
+        "scans": slam.steps_done,
+        "last_step": slam.last_index,
+        "features": slam.ekf.num_features if slam.ekf is not None else 0,
+        "counts": dict(slam.counters),
+        "log_stats": reader.stats.as_dict(),
+        "timings": slam.timer.summary(),
+        "wall_time_s": wall,
+        "log_duration_s": duration,
+        "real_time_factor": duration / wall if wall > 0 else None,
+        "peak_memory_mb": _peak_memory_mb(),
+        "icp": {"attempted": 0, "succeeded": 0, "failures": {}},
+        "odometry": {"attempted": 0, "succeeded": 0, "failures": {}},
+        "loops": {"attempted": 0, "succeeded": 0, "failures": {}},
+        "config": config_to_dict(config),
+        "versions": _versions(),
+    }
+    atomic_write_json(out / "summary.json", summary)
+    return summary
