@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from collections.abc import Sequence
 
 import vorslam.cli
-
 from vorslam._version import __version__
 from vorslam.errors import VorSLAMError
 
@@ -49,8 +49,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_threaded_blas() -> None:
+    """Ask BLAS for one thread unless the user chose otherwise (must run before numpy loads).
+
+    The matrices of a 2D SLAM step are small: a multi-threaded BLAS was measured 5-10x
+    slower on them (thread start-up and contention), worse on a shared machine. One run
+    uses one core; batch runs parallelise across runs.
+    """
+    for variable in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(variable, "1")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``vorslam`` command; returns the process exit code."""
+    single_threaded_blas()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
