@@ -149,7 +149,7 @@ class MinesReader(LogReader):
                 pose = np.array([pose[0] + step[0], pose[1] + step[1],
                                  wrap_angle(pose[2] + step[2])])
             previous_ticks = ticks
-            ranges = ranges_mm * 1e-3
+            ranges = ranges_mm / 1000.0  # correctly rounded: the same float as "1.152"
             valid = (ranges > 0.0) & (ranges >= MIN_RANGE) & (ranges < max_range)
             log_timestamp = micros * 1e-6
             stats.scan_timestamp(log_timestamp)
