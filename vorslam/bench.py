@@ -1,0 +1,98 @@
+"""Benchmarks of the SLAM step on a log (``vorslam bench``): per-stage timings and the
+real-time factor of the whole pipeline, or one stage timed alone."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vorslam.config import Config
+from vorslam.io.logs import open_log
+from vorslam.io.options import LogOptions
+from vorslam.pipeline import SLAM
+
+STANDALONE_STAGES = ("read", "segmentation")
+
+
+def _stats(durations_s: list[float] | np.ndarray) -> dict[str, float]:
+    arr = np.asarray(durations_s, dtype=float)
+    if arr.size == 0:
+        return {"calls": 0, "median_ms": float("nan"), "p95_ms": float("nan"), "total_s": 0.0}
+    return {"calls": int(arr.size), "median_ms": float(np.median(arr) * 1e3),
+            "p95_ms": float(np.percentile(arr, 95) * 1e3), "total_s": float(arr.sum())}
+
+
+def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | None = None,
+                   stop_after: int | None = None) -> dict[str, Any]:
+    """Run the whole pipeline over a log in memory; per-stage timings and real-time factor.
+
+    ``read`` is the time to parse each scan; the real-time factor is the log's duration
+    over the wall time of reading and processing (no result files are written).
+    """
+    started = time.perf_counter()
+    reader = open_log(log_path, options or LogOptions())
+    slam = SLAM(config, simulated=reader.meta.simulated)
+    read_times: list[float] = []
+    step_times: list[float] = []
+    first = last = None
+    iterator = iter(reader)
+    while True:
+        t0 = time.perf_counter()
+        scan = next(iterator, None)
+        t1 = time.perf_counter()
+        if scan is None or (stop_after is not None and scan.index >= stop_after):
+            break
+        read_times.append(t1 - t0)
+        slam.step(scan)
+        step_times.append(time.perf_counter() - t1)
+        first = scan.timestamp if first is None else first
+        last = scan.timestamp
+    wall = time.perf_counter() - started
+    duration = (last - first) if first is not None else 0.0
+    stages = {"read": _stats(read_times), **slam.timer.summary(), "step": _stats(step_times)}
+    return {"scans": len(step_times), "features": slam.ekf.num_features if slam.ekf else 0,
+            "wall_s": wall, "log_duration_s": duration,
+            "real_time_factor": duration / wall if wall > 0 else float("nan"),
+            "stages": stages, "counts": dict(slam.counters)}
+
+
+def bench_stage(log_path: str | Path, stage: str, config: Config,
+                options: LogOptions | None = None, stop_after: int | None = None,
+                repeat: int = 3) -> dict[str, Any]:
+    """Time one stage alone on every scan of a log (median over ``repeat`` passes per scan)."""
+    if stage not in STANDALONE_STAGES:
+        raise ValueError(f"unknown stage {stage!r}; stages: {', '.join(STANDALONE_STAGES)}")
+    reader = open_log(log_path, options or LogOptions())
+    scans = []
+    read_times = []
+    iterator = iter(reader)
+    while True:
+        t0 = time.perf_counter()
+        scan = next(iterator, None)
+        read_times.append(time.perf_counter() - t0)
+        if scan is None or (stop_after is not None and scan.index >= stop_after):
+            read_times.pop()
+            break
+        scans.append(scan)
+    if stage == "read":
+        return {"stage": stage, "scans": len(scans), **_stats(read_times)}
+    work: Callable[[Any], Any]
+    import segmentation
+
+    def work(scan: Any) -> Any:
+        return segmentation.extract(scan, config.segmentation)
+
+    per_scan = np.empty((len(scans), repeat))
+    for r in range(repeat):
+        for k, scan in enumerate(scans):
+            t0 = time.perf_counter()
+            work(scan)
+            per_scan[k, r] = time.perf_counter() - t0
+    beams = [s.num_beams for s in scans]
+    return {"stage": stage, "scans": len(scans),
+            "beams": int(np.median(beams)) if beams else 0,
+            **_stats(np.median(per_scan, axis=1))}
