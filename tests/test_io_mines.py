@@ -254,3 +254,13 @@ def test_corrupted_real_log(shared_data: Path, tmp_path: Path) -> None:
     assert sum(1 for _ in reader) == 754
     assert reader.stats.bad_lines == 2
     assert [r.split(":")[1] for r in reader.stats.bad_line_reasons] == ["100", "500"]
+
+
+def test_damaged_first_line_is_reported_not_unrecognised(tmp_path: Path) -> None:
+    lines = [mines_line(100_000 * k, 10 * k, 12 * k) for k in range(4)]
+    lines[0] = _truncated(lines[0])
+    path = write_lines(tmp_path / "first.dat", lines)
+    with pytest.raises(LogFormatError, match=rf"{path}:1: a mines scan line has 707 fields"):
+        list(open_log(path))
+    reader = open_log(path, LogOptions(lenient=True))
+    assert sum(1 for _ in reader) == 3 and reader.stats.bad_lines == 1

@@ -322,6 +322,7 @@ _ROS_BAG_LATER = (
     "(ROBOTLASER1 lines, see 'vorslam simulate' for the layout) or use the shared CARMEN logs"
 )
 _DETECT_LINES = 1000
+_MINES_DETECT_LINES = 5
 
 
 def detect_format(path: str | Path) -> str:
@@ -349,18 +350,20 @@ def detect_format(path: str | Path) -> str:
     from vorslam.io.mines import looks_like_mines_line
 
     first_content: tuple[int, str] | None = None
+    content_lines = 0
     for number, text in iter_lines(path):
         tokens = text.split()
         if not tokens:
             continue
+        content_lines += 1
         if first_content is None:
             first_content = (number, tokens[0])
-            if looks_like_mines_line(tokens):
-                return "mines"
-        if tokens[0].startswith("#"):
-            continue
         if is_carmen_keyword(tokens[0]):
             return "carmen"
+        # a mines log by one of its first lines, so a damaged first line is reported by
+        # the reader with its line number instead of making the file unrecognisable
+        if content_lines <= _MINES_DETECT_LINES and looks_like_mines_line(tokens):
+            return "mines"
         if number >= _DETECT_LINES:
             break
     if first_content is None:
