@@ -88,8 +88,10 @@ def test_info_overrides(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.data
-def test_info_ros_bag_is_a_clear_error(shared_data: Path, capsys) -> None:
-    bag = shared_data / "ccny-scan-tools-bags/laser_scan_matcher_demo.bag"
+@pytest.mark.parametrize("name", ["laser_scan_matcher_demo.bag",  # bag v2.0
+                                  "laser_scan_sparsifier_demo.bag"])  # ROSRECORD V1.2
+def test_info_ros_bag_is_a_clear_error(shared_data: Path, capsys, name: str) -> None:
+    bag = shared_data / "ccny-scan-tools-bags" / name
     assert main(["info", str(bag)]) == 1
     assert "ROS bags are read by a later release" in capsys.readouterr().err
 

@@ -42,6 +42,8 @@ file of random garbage cannot grow the counts without bound."""
 
 GZIP_MAGIC = b"\x1f\x8b"
 ROSBAG1_MAGIC = b"#ROSBAG"
+ROSRECORD_MAGIC = b"#ROSRECORD"
+"""Magic of the old ROS 1 bag format (``#ROSRECORD V1.2``)."""
 SIMULATOR_HEADER = "# vorslam simulate"
 """First line of every log written by ``vorslam simulate``."""
 
@@ -340,10 +342,10 @@ def detect_format(path: str | Path) -> str:
         raise LogFormatError(str(path), 0, f"a ROS 2 bag: {_ROS_BAG_LATER}")
     try:
         with open(path, "rb") as raw:
-            head = raw.read(len(ROSBAG1_MAGIC))
+            head = raw.read(len(ROSRECORD_MAGIC))
     except OSError as error:
         raise LogFormatError(str(path), 0, f"cannot read the file: {error}") from None
-    if head.startswith(ROSBAG1_MAGIC):
+    if head.startswith(ROSBAG1_MAGIC) or head.startswith(ROSRECORD_MAGIC):
         raise LogFormatError(str(path), 0, f"a ROS 1 bag: {_ROS_BAG_LATER}")
 
     from vorslam.io.carmen import is_carmen_keyword
