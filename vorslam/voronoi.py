@@ -19,6 +19,7 @@ as one point of weight ``c``, so the total count is conserved by every re-partit
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -104,8 +105,12 @@ def _as_points(points: np.ndarray, name: str) -> np.ndarray:
 
 
 def _nearest_brute(points: np.ndarray, sites: np.ndarray) -> np.ndarray:
-    d2 = ((points[:, None, :] - sites[None, :, :]) ** 2).sum(axis=2)
-    return np.argmin(d2, axis=1)
+    # argmin_j |p - s_j|² = argmin_j (|s_j|² - 2 p·s_j): one matrix product; coordinates
+    # relative to the first site keep the cancellation error at the scale of the map
+    origin = sites[0]
+    sites = sites - origin
+    score = (sites * sites).sum(axis=1) - 2.0 * ((points - origin) @ sites.T)
+    return np.argmin(score, axis=1)
 
 
 def partition_scan(points_robot: np.ndarray, corners_robot: np.ndarray) -> np.ndarray:
@@ -154,34 +159,73 @@ def nearest_feature(points_world: np.ndarray, features_xy: np.ndarray) -> np.nda
 
 
 class _FeatureIndex:
-    """The features of one map state: poses ``(n, 3)``, ids, and a KD-tree over the vertices."""
+    """The features of one map state: poses ``(n, 3)``, ids, and (built when first needed)
+    a KD-tree over the vertices and an id -> row table."""
 
     def __init__(self, features_world: np.ndarray, ids: np.ndarray) -> None:
         self.features = features_world
+        self.xy = np.ascontiguousarray(features_world[:, :2])
         self.ids = ids
-        self.row_of = {int(fid): row for row, fid in enumerate(ids.tolist())}
-        if len(self.row_of) != len(ids):
+        if len(np.unique(ids)) != len(ids):
             raise ValueError("ids: feature ids must be unique")
-        self.tree = cKDTree(features_world[:, :2]) if len(ids) > _BRUTE_FORCE_SITES else None
+        self._row_of: dict[int, int] | None = None
+        self._tree: cKDTree | None = None
+
+    @property
+    def row_of(self) -> dict[int, int]:
+        if self._row_of is None:
+            self._row_of = {fid: row for row, fid in enumerate(self.ids.tolist())}
+        return self._row_of
 
     def row(self, fid: int) -> int:
-        try:
-            return self.row_of[int(fid)]
-        except KeyError:
-            raise ValueError(f"feature {fid} is not among the ids given") from None
+        if self._row_of is not None:
+            row = self._row_of.get(int(fid))
+        else:
+            hits = np.flatnonzero(self.ids == int(fid))
+            row = int(hits[0]) if len(hits) else None
+        if row is None:
+            raise ValueError(f"feature {fid} is not among the ids given")
+        return row
 
     def nearest_rows(self, points_world: np.ndarray) -> np.ndarray:
         if len(points_world) == 0:
             return np.empty(0, dtype=np.int64)
-        if self.tree is None:
-            return _nearest_brute(points_world, self.features[:, :2])
-        return self.tree.query(points_world)[1]
+        if len(self.ids) <= _BRUTE_FORCE_SITES:
+            return _nearest_brute(points_world, self.xy)
+        if self._tree is None:
+            self._tree = cKDTree(self.xy)
+        return self._tree.query(points_world)[1]
+
+    def in_cell(self, row: int, points_feature: np.ndarray, reach: float) -> np.ndarray:
+        """``(N,)`` bool: which points, given in feature ``row``'s frame and all within
+        ``reach`` (m) of its vertex, lie in that feature's cell (ties count as inside).
+
+        Only vertices nearer than ``2 * reach`` can claim such a point (triangle
+        inequality). For a rival vertex ``r`` (in the same frame) the point ``p`` is on the
+        own side of the bisector iff ``2 p·r <= |r|²``: one small matrix product, no
+        transform of the points and no query of the whole map.
+        """
+        x0, y0, phi = self.features[row].tolist()
+        dx = self.xy[:, 0] - x0
+        dy = self.xy[:, 1] - y0
+        d2 = dx * dx + dy * dy
+        d2[row] = np.inf
+        near = np.flatnonzero(d2 < 4.0 * reach * reach)
+        if len(near) == 0:
+            return np.ones(len(points_feature), dtype=bool)
+        c, s = math.cos(phi), math.sin(phi)
+        dx, dy = dx[near], dy[near]
+        rivals_feature = np.empty((2, len(near)))       # columns R^T r
+        rivals_feature[0] = c * dx + s * dy
+        rivals_feature[1] = c * dy - s * dx
+        score = points_feature @ rivals_feature
+        score *= 2.0
+        score -= d2[near]
+        return score.max(axis=1) <= 0.0
 
     def rows_within(self, xy: np.ndarray, radius: float) -> np.ndarray:
-        if self.tree is None:
-            d2 = ((self.features[:, :2] - xy) ** 2).sum(axis=1)
-            return np.flatnonzero(d2 <= radius * radius)
-        return np.asarray(self.tree.query_ball_point(xy, radius), dtype=np.int64)
+        d2 = ((self.xy - xy) ** 2).sum(axis=1)
+        return np.flatnonzero(d2 <= radius * radius)
 
 
 def _features_and_ids(features_world: np.ndarray,
@@ -239,33 +283,50 @@ class _VoxelGrid:
             return 0, 0
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        first = np.empty(len(keys), dtype=bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
         unique_keys = keys[starts]
         unique_sums = np.add.reduceat(sums[order], starts, axis=0)
         unique_counts = np.add.reduceat(counts[order], starts)
 
+        size = len(self.keys)
         pos = np.searchsorted(self.keys, unique_keys)
-        found = pos < len(self.keys)
-        found[found] = self.keys[pos[found]] == unique_keys[found]
-        hit = pos[found]
-        # keys are unique, so plain fancy-index addition is safe (no np.add.at needed)
-        self.sums[hit] += unique_sums[found]
-        self.counts[hit] += unique_counts[found]
-
-        new = np.flatnonzero(~found)
+        if size:
+            found = self.keys[np.minimum(pos, size - 1)] == unique_keys
+            hit = pos[found]
+            # keys are unique, so plain fancy-index addition is safe (no np.add.at needed)
+            self.sums[hit] += unique_sums[found]
+            self.counts[hit] += unique_counts[found]
+            new = np.flatnonzero(~found)
+        else:
+            new = np.arange(len(unique_keys))
         dropped = 0
-        if cap is not None and len(self.keys) + len(new) > cap:
-            room = max(cap - len(self.keys), 0)
+        if cap is not None and size + len(new) > cap:
+            room = max(cap - size, 0)
             ranked = new[np.argsort(-unique_counts[new], kind="stable")]
             kept = np.sort(ranked[:room])
             dropped = int(unique_counts[new].sum() - unique_counts[kept].sum())
             new = kept
-        if len(new):
-            # new keys are sorted, so their insertion positions are non-decreasing and the
-            # result stays sorted
-            self.keys = np.insert(self.keys, pos[new], unique_keys[new])
-            self.sums = np.insert(self.sums, pos[new], unique_sums[new], axis=0)
-            self.counts = np.insert(self.counts, pos[new], unique_counts[new])
+        if len(new) == 0:
+            return 0, dropped
+        if size == 0:
+            self.keys, self.sums, self.counts = (unique_keys[new], unique_sums[new],
+                                                 unique_counts[new])
+            return len(new), dropped
+        # merge two sorted key lists: the k-th new key lands at its insertion point + k
+        total = size + len(new)
+        slots = pos[new] + np.arange(len(new))
+        old = np.ones(total, dtype=bool)
+        old[slots] = False
+        keys_out = np.empty(total, dtype=np.int64)
+        sums_out = np.empty((total, 2))
+        counts_out = np.empty(total, dtype=np.int64)
+        keys_out[slots], keys_out[old] = unique_keys[new], self.keys
+        sums_out[slots], sums_out[old] = unique_sums[new], self.sums
+        counts_out[slots], counts_out[old] = unique_counts[new], self.counts
+        self.keys, self.sums, self.counts = keys_out, sums_out, counts_out
         return len(new), dropped
 
     @property
@@ -345,14 +406,19 @@ class LocalMaps:
         row = index.row(fid)
         points = _as_points(points_feature, "points_feature")
         grid = self._grid(fid)
-        limit = self.config.max_point_distance
-        if limit > 0 and len(points):
-            near = (points * points).sum(axis=1) <= limit * limit
-            self._stats["dropped_far"] += int(len(points) - near.sum())
-            points = points[near]
         if len(points) == 0:
             return 0
-        inside = index.nearest_rows(transform_points(index.features[row], points)) == row
+        distance2 = (points * points).sum(axis=1)
+        limit = self.config.max_point_distance
+        if limit > 0:
+            near = distance2 <= limit * limit
+            if not near.all():
+                self._stats["dropped_far"] += int(len(points) - near.sum())
+                points, distance2 = points[near], distance2[near]
+                if len(points) == 0:
+                    return 0
+        reach = float(np.sqrt(distance2.max()))
+        inside = index.in_cell(row, points, reach)
         self._stats["dropped_outside_cell"] += int(len(points) - inside.sum())
         points = points[inside]
         if len(points) == 0:
@@ -374,8 +440,8 @@ class LocalMaps:
         merged = 0
         order = np.argsort(target_rows, kind="stable")
         target_rows, means_world, counts = target_rows[order], means_world[order], counts[order]
-        starts = np.flatnonzero(np.r_[True, target_rows[1:] != target_rows[:-1]])
-        ends = np.r_[starts[1:], len(target_rows)]
+        starts = np.flatnonzero(np.concatenate(([True], target_rows[1:] != target_rows[:-1])))
+        ends = np.append(starts[1:], len(target_rows))
         for start, end in zip(starts.tolist(), ends.tolist(), strict=True):
             row = int(target_rows[start])
             local = inverse_transform_points(index.features[row], means_world[start:end])
@@ -430,7 +496,7 @@ class LocalMaps:
         if not moving.any():
             return 0, 0, 0
         counts_all = np.concatenate([self._grids[fid].counts for fid in owners])
-        bounds = np.r_[0, np.cumsum(sizes)]
+        bounds = np.concatenate(([0], np.cumsum(sizes)))
         for k, fid in enumerate(owners):
             stay = ~moving[bounds[k]:bounds[k + 1]]
             if not stay.all():
@@ -440,19 +506,26 @@ class LocalMaps:
         return int(moving.sum()), int(moved_counts.sum()), merged
 
     def transfer_to_new(self, new_fid: int, features_world: np.ndarray, ids: Iterable[int],
-                        radius: float) -> int:
+                        radius: float | None = None) -> int:
         """Re-partition after feature ``new_fid`` was added (DESIGN step 9).
 
         The voxels of the maps of the features within ``radius`` (m) of the new vertex
         that now lie in ``VP_new`` move to ``new_fid``'s map, re-expressed in its frame; a
-        voxel mean of count ``c`` moves as a point of weight ``c``. ``radius`` must reach
-        the new feature's Voronoi neighbours (twice the largest distance from the new
-        vertex to the points its cell will hold suffices). Returns the voxels moved.
+        voxel mean of count ``c`` moves as a point of weight ``c``. A feature ``j`` can only
+        give a point ``p`` if ``|f_j - f_new| < 2 |p - f_j|``, so twice the largest distance
+        of a stored point from its feature suffices: the default ``None`` uses
+        ``2 * max_point_distance`` (everything when that is 0). Returns the voxels moved.
         """
+        if radius is None:
+            limit = self.config.max_point_distance
+            radius = 2.0 * limit if limit > 0 else np.inf
         index = self._index(features_world, ids)
         new_row = index.row(new_fid)
         self.add_feature(new_fid)
-        rows = index.rows_within(index.features[new_row, :2], float(radius))
+        if np.isfinite(radius):
+            rows = index.rows_within(index.features[new_row, :2], float(radius))
+        else:
+            rows = np.arange(len(index.ids))
         neighbours = [int(index.ids[r]) for r in rows.tolist() if r != new_row]
         moved, _, _ = self._move_out(index, neighbours, only_to_row=new_row)
         return moved
