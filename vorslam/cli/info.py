@@ -19,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "odometry, malformed lines and timestamp problems.")
     parser.add_argument("log", metavar="LOG", help="the log file (.clf, .log, .gz, .dat)")
     parser.add_argument("--json", action="store_true",
-                        help="print the summary as JSON (keys of DESIGN section 5 and extras)")
+                        help="print the summary as JSON (scans, beams, beam_counts, fov_deg, "
+                             "duration_s, odometry, bad_lines and more)")
     add_log_options(parser)
     parser.set_defaults(func=run)
 

@@ -177,8 +177,9 @@ class LogMeta:
 class LogReader:
     """Base of every log reader: an iterable of :class:`~vorslam.scan.Scan`.
 
-    Each iteration reads the file from its start (a fresh :attr:`stats`); scans are
-    produced one at a time from a generator, so memory does not grow with the log.
+    Each iteration reads the file from its start (a fresh :attr:`stats`; iterate one pass
+    at a time); scans are produced one at a time from a generator, so memory does not
+    grow with the log.
     ``Scan.index`` is the 0-based index of the scan among the scans of the log.
     """
 
