@@ -138,8 +138,10 @@ def test_wheel_parameters_scale_the_motion(tmp_path: Path) -> None:
     # twice the wheel and twice the axle: same heading, twice the distance
     np.testing.assert_allclose(doubled[-1].odometry, [2 * base[0], 2 * base[1], base[2]],
                                atol=1e-12)
-    finer = list(open_log(path, LogOptions(ticks_per_degree=2 * 2000 / 180)))[-1].odometry
-    assert abs(finer[2] - base[2] / 2) < 1e-12
+    finer_options = LogOptions(ticks_per_degree=2 * LogOptions().ticks_per_degree)
+    finer = list(open_log(path, finer_options))[-1].odometry
+    # twice the ticks per degree: half the turn (headings compared modulo 2π)
+    assert abs(wrap_angle(2 * finer[2] - base[2])) < 1e-12
 
 
 def test_bad_wheel_parameters(tmp_path: Path) -> None:

@@ -87,12 +87,14 @@ class EKFConfig:
 
 
 def constant_motion_noise(config: EKFConfig) -> np.ndarray:
-    """The paper's per-step process noise ``diag(q_xy², q_xy², q_theta²)`` (3, 3), increment frame."""
+    """The paper's per-step process noise ``diag(q_xy², q_xy², q_theta²)`` (3, 3).
+
+    In the frame of the odometry increment."""
     return np.diag([config.q_xy**2, config.q_xy**2, config.q_theta**2])
 
 
 def proportional_motion_noise(config: EKFConfig, increment: np.ndarray) -> np.ndarray:
-    """Process noise (3, 3) in the increment frame, with stds growing with the motion ``increment``."""
+    """Process noise (3, 3) in the increment frame, stds growing with the motion ``increment``."""
     distance = float(np.hypot(increment[0], increment[1]))
     turn = abs(float(wrap_angle(increment[2])))
     sigma_xy = config.floor_xy + config.alpha_trans * distance + config.alpha_trans_per_rot * turn
@@ -239,7 +241,9 @@ class EKF:
         self._x[2] = wrap_angle(self._x[2])
 
     # ------------------------------------------------------------------ observe
-    def predict_observations(self, slots: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def predict_observations(
+        self, slots: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Predicted observations and their covariances without sensor noise (paper eq. 12).
 
         Returns ``z_hat (k, 3)`` = ``⊖x_r ⊕ f_i`` in the robot frame and ``H P Hᵀ`` ``(k, 3, 3)``
@@ -262,7 +266,9 @@ class EKF:
              + h_f @ p_ff @ h_f.transpose(0, 2, 1))
         return z_hat, 0.5 * (s + s.transpose(0, 2, 1))
 
-    def _observation_jacobian_parts(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _observation_jacobian_parts(
+        self, slots: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         robot = self._x[ROBOT]
         starts = 3 + 3 * slots
         feats = self._x[starts[:, None] + np.arange(3)]
@@ -323,7 +329,7 @@ class EKF:
         return UpdateResult(innovation, float(whitened @ whitened))
 
     def update_robot(self, measured_pose: np.ndarray, noise: np.ndarray) -> float:
-        """Update with a direct measurement ``(3,)`` of the robot pose (world frame); returns NIS."""
+        """Update with a measurement ``(3,)`` of the robot pose (world frame); returns the NIS."""
         innovation = np.asarray(measured_pose, dtype=float) - self._x[ROBOT]
         innovation[2] = wrap_angle(innovation[2])
         d = self.dim

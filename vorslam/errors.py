@@ -49,6 +49,7 @@ class MissingDependencyError(VorSLAMError, ImportError):
         self.extra = extra
         super().__init__(
             f"{feature} needs the optional package '{package}': "
-            f"install it with  pip install \"vorslam[{extra}]\"  (or  pip install -e \".[{extra}]\"  "
+            f"install it with  pip install \"vorslam[{extra}]\"  "
+            f"(or  pip install -e \".[{extra}]\"  "
             "in a clone)"
         )

@@ -79,7 +79,7 @@ def inverse_jacobian(a: np.ndarray) -> np.ndarray:
 
 
 def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``⊖a ⊕ b``: pose ``b`` expressed in frame ``a`` (paper eq. 12 with ``a = x_r``, ``b = f_i``)."""
+    """``⊖a ⊕ b``: pose ``b`` expressed in frame ``a`` (paper eq. 12: ``a = x_r``, ``b = f_i``)."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
@@ -92,7 +92,7 @@ def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def relative_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians ``(Ja, Jb)`` of ``⊖a ⊕ b`` with respect to ``a`` and ``b``, each ``(..., 3, 3)``."""
+    """Jacobians ``(Ja, Jb)`` of ``⊖a ⊕ b`` w.r.t. ``a`` and ``b``, each ``(..., 3, 3)``."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     shape = np.broadcast_shapes(a.shape, b.shape)[:-1]
@@ -146,7 +146,9 @@ def inverse_transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray
     return out
 
 
-def transform_points_jacobians(pose: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def transform_points_jacobians(
+    pose: np.ndarray, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of ``pose ⊕ p``: ``(N, 2, 3)`` w.r.t. the pose and ``(2, 2)`` w.r.t. each point."""
     pose = np.asarray(pose, dtype=float)
     points = np.asarray(points, dtype=float).reshape(-1, 2)

@@ -26,9 +26,10 @@ from vorslam.association import (
     nearest_neighbour,
 )
 from vorslam.ekf import EKF, motion_noise
-from vorslam.geometry import compose, relative
+from vorslam.geometry import compose, inverse_transform_points, relative
 from vorslam.params import param
 from vorslam.scan import Scan
+from vorslam.voronoi import LocalMaps, partition_scan
 
 METHODS = ("vorslam", "nn", "jcbb", "oracle")
 
@@ -69,10 +70,23 @@ class FeatureInfo:
 
     kind: str
     angle: float
+    angle_var: float
     created: int
     last_seen: int
     observations: int = 1
     label: int = -1  # oracle association only: the true corner it was made from
+
+    # The fused angle's std never drops below this: the walls seen from different places
+    # are not independent measurements of one angle (partial views, different wall parts).
+    ANGLE_STD_FLOOR = float(np.deg2rad(2.0))
+
+    def fuse_angle(self, angle: float, angle_var: float) -> None:
+        """Fold one observed opening angle into the descriptor (inverse-variance mean)."""
+        floor = self.ANGLE_STD_FLOOR**2
+        var_obs = max(angle_var, floor)
+        gain = self.angle_var / (self.angle_var + var_obs)
+        self.angle += gain * (angle - self.angle)
+        self.angle_var = max((1.0 - gain) * self.angle_var, floor)
 
 
 @dataclass
@@ -157,6 +171,7 @@ class SLAM:
         self.oracle = oracle
         self.ekf: EKF | None = None
         self.features: dict[int, FeatureInfo] = {}
+        self.local_maps = LocalMaps(config.local_maps)
         self.timer = StageTimer()
         self.counters: dict[str, int] = defaultdict(int)
         self._last_odometry: np.ndarray | None = None
@@ -176,7 +191,9 @@ class SLAM:
             self.counters["skipped_standstill"] += 1
             return self._record(scan, skipped=True)
         with self.timer("segmentation"):
-            observations = self._extract_corners(scan)
+            points_robot, observations = self._extract_corners(scan)
+        with self.timer("partition"):
+            parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
                                float(observations.angle[j])) for j in range(len(observations))]
         labels = self._labels(scan, observations)
@@ -186,6 +203,8 @@ class SLAM:
             self._update(scan.index, observations, rows, assigned)
         with self.timer("augment"):
             self._add_features(scan.index, observations, rows, unmatched, labels)
+        with self.timer("local_maps"):
+            self._grow_local_maps(rows, parts)
         return self._record(scan, skipped=False, rows=rows)
 
     def _first_step(self, scan: Scan) -> StepRecord:
@@ -193,13 +212,17 @@ class SLAM:
         self.ekf = EKF(pose, np.zeros((3, 3)), capacity=self.config.ekf.initial_capacity)
         self._last_odometry = None if scan.odometry is None else pose.copy()
         with self.timer("segmentation"):
-            observations = self._extract_corners(scan)
+            points_robot, observations = self._extract_corners(scan)
+        with self.timer("partition"):
+            parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
                                float(observations.angle[j])) for j in range(len(observations))]
         labels = self._labels(scan, observations)
         with self.timer("augment"):
             self._add_features(scan.index, observations, rows, np.arange(len(observations)),
                                labels)
+        with self.timer("local_maps"):
+            self._grow_local_maps(rows, parts)
         return self._record(scan, skipped=False, rows=rows)
 
     # ------------------------------------------------------------------ 1. predict
@@ -222,20 +245,62 @@ class SLAM:
         return True
 
     # ------------------------------------------------------------------ 2. corners
-    def _extract_corners(self, scan: Scan) -> Observations:
+    def _extract_corners(self, scan: Scan) -> tuple[np.ndarray, Observations]:
+        """The scan's points ``(N, 2)`` and its corners, robot frame (package segmentation)."""
         extraction = segmentation.extract(scan, self.config.segmentation)
         corners = extraction.corners
         if len(corners) == 0:
-            return Observations.empty()
-        return Observations(corners.features, corners.cov, corners.kind.astype("<U7"),
-                            corners.angle)
+            return extraction.points, Observations.empty()
+        # The opening angle is the difference of the two walls' directions: its variance is
+        # the sum of theirs (disjoint points, independent fits).
+        alpha_var = extraction.segments.cov[:, 1, 1]
+        angle_var = alpha_var[corners.segments[:, 0]] + alpha_var[corners.segments[:, 1]]
+        return extraction.points, Observations(corners.features, corners.cov,
+                                               corners.kind.astype("<U7"), corners.angle,
+                                               angle_var)
+
+    # ------------------------------------------------------------------ 3. partition
+    def _partition(self, points_robot: np.ndarray, observations: Observations
+                   ) -> list[np.ndarray]:
+        """The scan split by the Voronoi diagram of the observed corners: part ``o'_j``
+        ``(N_j, 2)`` of every observation, in the observed corner's frame ``F_f'j``."""
+        labels = partition_scan(points_robot, observations.z[:, :2])
+        return [inverse_transform_points(observations.z[j], points_robot[labels == j])
+                for j in range(len(observations))]
+
+    # ------------------------------------------------------------------ 9. local maps
+    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
+        """Grow the local maps from this step's matched and new corners (DESIGN step 9).
+
+        New features first take over the points of their neighbours that now lie in their
+        cells; then every matched or new feature keeps the points of its part ``o'_j``
+        inside its global cell. Parts of rejected corners are not stored.
+        """
+        ids = self.ekf.ids
+        features_world = self.ekf.features()
+        for row in rows:
+            if row.decision == NEW:
+                self.local_maps.transfer_to_new(row.chosen, features_world, ids)
+        for row in rows:
+            if row.decision in (MATCHED, NEW):
+                self.local_maps.integrate(row.chosen, parts[row.obs], features_world, ids)
+        if self.steps_done > 0 and self.steps_done % self.config.local_maps.repartition_every == 0:
+            self.local_maps.repartition(features_world, ids)
+
+    def finish(self) -> None:
+        """End-of-run work: re-partition every local map with the final feature estimates
+        (DESIGN step 9: when results are written)."""
+        if self.ekf is not None and self.ekf.num_features:
+            self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
 
     # ------------------------------------------------------------------ 4. propose
-    def _descriptor_arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        ids = self.ekf.ids
-        kinds = np.array([self.features[i].kind for i in ids], dtype="<U7")
-        angles = np.array([self.features[i].angle for i in ids], dtype=float)
-        return kinds, angles
+    def _descriptor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Kinds, opening angles and their variances of the features, in slot order."""
+        infos = [self.features[i] for i in self.ekf.ids]
+        kinds = np.array([f.kind for f in infos], dtype="<U7")
+        angles = np.array([f.angle for f in infos], dtype=float)
+        angle_var = np.array([f.angle_var for f in infos], dtype=float)
+        return kinds, angles, angle_var
 
     def _labels(self, scan: Scan, observations: Observations) -> np.ndarray | None:
         if self.method != "oracle" or len(observations) == 0:
@@ -251,9 +316,10 @@ class SLAM:
         m = len(observations)
         if m == 0:
             return {}, np.zeros(0, dtype=int)
-        kinds, angles = self._descriptor_arrays()
+        kinds, angles, angle_var = self._descriptor_arrays()
         cfg = self.config.association
-        gating: Gating = individual_compatibility(self.ekf, observations, kinds, angles, cfg)
+        gating: Gating = individual_compatibility(self.ekf, observations, kinds, angles, cfg,
+                                                  feature_angle_var=angle_var)
         ids = self.ekf.ids
         nearest = gating.nearest()
         nearest_d2 = gating.nearest_d2()
@@ -310,8 +376,7 @@ class SLAM:
             info = self.features[int(fid)]
             info.last_seen = step
             info.observations += 1
-            # The opening angle is a descriptor, not state: a running mean keeps it honest.
-            info.angle += (observations.angle[j] - info.angle) / info.observations
+            info.fuse_angle(float(observations.angle[j]), float(observations.angle_var[j]))
         self.counters["matched"] += len(obs_index)
 
     # ------------------------------------------------------------------ 8. augment
@@ -331,9 +396,10 @@ class SLAM:
                 continue
             fid = self.ekf.augment(observations.z[j], observations.cov[j])
             label = int(labels[j]) if labels is not None else -1
+            angle_var = max(float(observations.angle_var[j]), FeatureInfo.ANGLE_STD_FLOOR**2)
             self.features[fid] = FeatureInfo(str(observations.kind[j]),
-                                             float(observations.angle[j]), step, step,
-                                             label=label)
+                                             float(observations.angle[j]), angle_var, step,
+                                             step, label=label)
             if label >= 0:
                 self._label_to_feature[label] = fid
             rows[j].chosen = fid
@@ -364,7 +430,7 @@ class SLAM:
                     "angle": np.zeros(0)}
         covs = self.ekf.feature_covariances()
         std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
-        kinds, angles = self._descriptor_arrays()
+        kinds, angles, _ = self._descriptor_arrays()
         return {"ids": self.ekf.ids, "features": self.ekf.features().copy(), "std": std,
                 "kind": kinds, "angle": angles}
 

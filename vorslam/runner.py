@@ -130,9 +130,12 @@ def run_log(
 def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config) -> dict:
     """Write the end-of-run files and the summary; returns the summary."""
-    write_features_csv(out / "features.csv", slam.feature_table())
+    slam.finish()
+    table = slam.feature_table()
+    write_features_csv(out / "features.csv", table)
     np.savez_compressed(out / "local_maps.npz", **{
-        f"f{int(fid)}": np.zeros((0, 2)) for fid in slam.feature_table()["ids"]})
+        f"f{int(fid)}": slam.local_maps.points(int(fid)) if int(fid) in slam.local_maps
+        else np.zeros((0, 2)) for fid in table["ids"]})
     wall = time.perf_counter() - started
     duration = (last_stamp - first_stamp) if first_stamp is not None else 0.0
     summary = {
@@ -143,6 +146,10 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
         "last_step": slam.last_index,
         "features": slam.ekf.num_features if slam.ekf is not None else 0,
         "counts": dict(slam.counters),
+        "local_maps": {"voxels": slam.local_maps.total_points(),
+                       "count": slam.local_maps.total_count(),
+                       "memory_mb": slam.local_maps.memory_bytes() / 2**20,
+                       **slam.local_maps.stats},
         "log_stats": reader.stats.as_dict(),
         "timings": slam.timer.summary(),
         "wall_time_s": wall,

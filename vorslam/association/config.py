@@ -23,9 +23,14 @@ class AssociationConfig:
         doc="distinctness test of a new corner: chi-square(2) probability of the position "
             "gate around existing features (paper eqs. 13-14)")
     angle_tolerance: float = param(
-        float(np.deg2rad(25.0)), unit="rad", min=0.0, max=float(np.pi),
-        doc="descriptor compatibility: largest difference of opening angle between an "
-            "observed corner and a map feature")
+        float(np.deg2rad(10.0)), unit="rad", min=0.0, max=float(np.pi),
+        doc="descriptor compatibility: an observed corner and a map feature may differ in "
+            "opening angle by this much whatever their uncertainty (model error floor)")
+    angle_sigmas: float = param(
+        3.0, unit="sigma", min=0.0,
+        doc="descriptor compatibility: ... or by this many stds of the difference, the std "
+            "coming from the two walls' line fits (a corner on a short wall has an uncertain "
+            "angle: at 3 m a 0.3 m pilaster face gives about 5 deg)")
     candidate_range: float = param(
         2.0, unit="m", min=0.0,
         doc="map features farther than the observed corner's range plus this margin from the "

@@ -21,12 +21,19 @@ class Observations:
         cov: ``(m, 3, 3)`` their covariances.
         kind: ``(m,)`` ``"concave"`` or ``"convex"``.
         angle: ``(m,)`` opening of free space at the vertex, rad in (0, 2π).
+        angle_var: ``(m,)`` variance of ``angle`` (rad²), from the two walls' line fits;
+            zeros when unknown.
     """
 
     z: np.ndarray
     cov: np.ndarray
     kind: np.ndarray
     angle: np.ndarray
+    angle_var: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.angle_var is None:
+            object.__setattr__(self, "angle_var", np.zeros(len(self.angle)))
 
     def __len__(self) -> int:
         return len(self.z)
@@ -34,11 +41,13 @@ class Observations:
     @classmethod
     def empty(cls) -> Observations:
         """No observation."""
-        return cls(np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, dtype="<U7"), np.zeros(0))
+        return cls(np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, dtype="<U7"), np.zeros(0),
+                   np.zeros(0))
 
     def subset(self, index: np.ndarray) -> Observations:
         """The observations at ``index``."""
-        return Observations(self.z[index], self.cov[index], self.kind[index], self.angle[index])
+        return Observations(self.z[index], self.cov[index], self.kind[index], self.angle[index],
+                            self.angle_var[index])
 
 
 @dataclass
@@ -69,11 +78,14 @@ def individual_compatibility(
     config: AssociationConfig,
     gate: float | None = None,
     eligible: np.ndarray | None = None,
+    feature_angle_var: np.ndarray | None = None,
 ) -> Gating:
     """Gated candidates of every observation among the map features (paper eq. 12 model).
 
     A feature is a candidate for an observation when its ``kind`` is the same, its opening
-    ``angle`` differs by at most ``angle_tolerance``, and the squared Mahalanobis distance
+    ``angle`` differs by at most ``max(angle_tolerance, angle_sigmas · σ)`` (σ² the sum of
+    both angle variances; ``feature_angle_var`` in slot order), and the squared Mahalanobis
+    distance
     of the innovation ``z − (⊖x_r ⊕ f_i)`` with ``S = H P Hᵀ + R`` is below ``gate``
     (default ``chi²(3, gate_probability)``). ``feature_kind``/``feature_angle`` are in slot
     order; ``eligible`` (boolean, slot order) restricts the features considered.
@@ -104,8 +116,10 @@ def individual_compatibility(
     s = s_base[None, :, :, :] + observations.cov[:, None, :, :]  # (m, k, 3, 3)
     d2 = np.einsum("mki,mki->mk", innovation, np.linalg.solve(s, innovation[..., None])[..., 0])
     same_kind = observations.kind[:, None] == feature_kind[slots][None, :]
-    angle_ok = np.abs(observations.angle[:, None] - feature_angle[slots][None, :]) \
-        <= config.angle_tolerance
+    angle_var = observations.angle_var[:, None] + (
+        0.0 if feature_angle_var is None else feature_angle_var[slots][None, :])
+    tolerance = np.maximum(config.angle_tolerance, config.angle_sigmas * np.sqrt(angle_var))
+    angle_ok = np.abs(observations.angle[:, None] - feature_angle[slots][None, :]) <= tolerance
     ok = same_kind & angle_ok & (d2 < gate)
     for j in range(m):
         inside = np.flatnonzero(ok[j])

@@ -55,7 +55,8 @@ class JointCompatibility:
         _, hr_b, hf_b = self._feature(b[1])
         sa, sb = 3 + 3 * a[1], 3 + 3 * b[1]
         block = (hr_a @ P[0:3, 0:3] @ hr_b.T + hr_a @ P[0:3, sb : sb + 3] @ hf_b.T
-                 + hf_a @ P[sa : sa + 3, 0:3] @ hr_b.T + hf_a @ P[sa : sa + 3, sb : sb + 3] @ hf_b.T)
+                 + hf_a @ P[sa : sa + 3, 0:3] @ hr_b.T
+                 + hf_a @ P[sa : sa + 3, sb : sb + 3] @ hf_b.T)
         if a[0] == b[0]:
             block = block + self._obs.cov[a[0]]
         self._block[key] = block

@@ -7,7 +7,7 @@ import argparse
 from vorslam.io.options import LogOptions
 
 
-def _pose_triplet(text: str) -> tuple[float, float, float]:
+def pose_triplet(text: str) -> tuple[float, float, float]:
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
@@ -35,7 +35,7 @@ def add_log_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--time-from-index", type=_positive, metavar="PERIOD",
                        help="stamp scan k with k*PERIOD seconds (for logs whose timestamps "
                             "are all zero or constant)")
-    group.add_argument("--laser-pose", type=_pose_triplet, metavar="X,Y,THETA",
+    group.add_argument("--laser-pose", type=pose_triplet, metavar="X,Y,THETA",
                        help="laser pose on the robot (m, m, rad), overriding the log's")
     group.add_argument("--max-range", type=_positive, metavar="R",
                        help="sensor maximum range (m), overriding the log's; readings at or "
@@ -44,11 +44,29 @@ def add_log_options(parser: argparse.ArgumentParser) -> None:
                        help="ROS bags: the sensor_msgs/LaserScan topic (default: the only one)")
     group.add_argument("--odom-topic", metavar="TOPIC",
                        help="ROS bags: the nav_msgs/Odometry topic (default: no odometry)")
+    defaults = LogOptions()
+    group.add_argument("--wheel-radius", type=_positive, metavar="M",
+                       help=f"URG-04LX mines logs: wheel radius (default {defaults.wheel_radius})")
+    group.add_argument("--half-axle", type=_positive, metavar="M",
+                       help=f"URG-04LX mines logs: half the wheel distance (default "
+                            f"{defaults.half_axle})")
+    group.add_argument("--ticks-per-degree", type=_positive, metavar="T",
+                       help="URG-04LX mines logs: encoder ticks per wheel degree (default "
+                            f"{defaults.ticks_per_degree:.4g})")
 
 
 def log_options(args: argparse.Namespace) -> LogOptions:
     """The :class:`LogOptions` given on the command line."""
+    defaults = LogOptions()
+
+    def given(name: str, default: float) -> float:
+        value = getattr(args, name, None)
+        return default if value is None else value
+
     return LogOptions(
+        wheel_radius=given("wheel_radius", defaults.wheel_radius),
+        half_axle=given("half_axle", defaults.half_axle),
+        ticks_per_degree=given("ticks_per_degree", defaults.ticks_per_degree),
         lenient=bool(getattr(args, "lenient", False)),
         time_from_index=getattr(args, "time_from_index", None),
         laser_pose=getattr(args, "laser_pose", None),

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from vorslam.cli.common import _pose_triplet
+from vorslam.cli.common import pose_triplet
 
 
 def _positive_int(text: str) -> int:
@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="odometry noise per step: 'default' (10 mm, 10 mm, 1 deg), "
                              "'paper' (10 mm, 10 mm, 4 deg), 'none', or SX,SY,STH_DEG "
                              "(m, m, deg)")
-    parser.add_argument("--laser-pose", type=_pose_triplet, default=(0.0, 0.0, 0.0),
+    parser.add_argument("--laser-pose", type=pose_triplet, default=(0.0, 0.0, 0.0),
                         metavar="X,Y,THETA",
                         help="laser pose on the robot (m, m, rad; default 0,0,0)")
     parser.add_argument("--no-range-noise", action="store_true",

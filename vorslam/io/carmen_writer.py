@@ -61,7 +61,7 @@ class CarmenWriter:
         self._file.write(f"PARAM {name} {value_text} {ts} {HOSTNAME} {ts}\n")
 
     def odom(self, pose: np.ndarray, timestamp: float, tv: float = 0.0, rv: float = 0.0) -> None:
-        """Write ``ODOM x y theta tv rv accel ipc_ts host logger_ts`` (pose in the odometry frame)."""
+        """Write ``ODOM x y theta tv rv accel ipc_ts host logger_ts`` (odometry-frame pose)."""
         ts = _num(timestamp)
         x, y, th = (_num(v) for v in pose)
         self._file.write(f"ODOM {x} {y} {th} {_num(tv)} {_num(rv)} 0 {ts} {HOSTNAME} {ts}\n")

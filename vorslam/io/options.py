@@ -22,7 +22,11 @@ class LogOptions:
         odom_topic: ROS bags: the ``nav_msgs/Odometry`` topic (default: none).
         wheel_radius: URG-04LX "mines" logs: wheel radius, m.
         half_axle: URG-04LX "mines" logs: half the distance between the wheels, m.
-        ticks_per_degree: URG-04LX "mines" logs: encoder ticks per wheel degree.
+        ticks_per_degree: URG-04LX "mines" logs: encoder ticks per wheel degree. The data's
+            README gives degrees = ticks × 180 / 2000 together with BreezySLAM's wheel
+            formulas, which double both the distance (R (φl + φr) instead of its half) and
+            the turn; with the physical formulas that is 2000 / 360 ticks per degree, and
+            scan matching on the log agrees (it measured 1.9× the motion of 2000 / 180).
     """
 
     lenient: bool = False
@@ -33,7 +37,7 @@ class LogOptions:
     odom_topic: str | None = None
     wheel_radius: float = 0.077
     half_axle: float = 0.165
-    ticks_per_degree: float = 2000.0 / 180.0
+    ticks_per_degree: float = 2000.0 / 360.0
 
     def laser_pose_array(self) -> np.ndarray | None:
         """The laser-pose override as a ``(3,)`` array, or None."""
