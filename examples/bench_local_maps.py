@@ -90,7 +90,7 @@ def main() -> None:
     known: list[int] = []
     step_ms, step_cpu_ms, repartition_ms, repartition_step = [], [], [], []
     corners_seen, sizes, scan_sizes = [], [], []
-    parts: dict[str, list[float]] = {"partition": [], "transfer": []}
+    parts: dict[str, list[float]] = {"partition": [], "integrate": [], "transfer": []}
     length = args.pillars * PITCH + PITCH / 2
     steps = int((length - 1.0) / STEP)
     for k in range(steps):
@@ -113,17 +113,21 @@ def main() -> None:
         wall0, cpu0 = time.perf_counter(), time.process_time()
         labels = partition_scan(points_robot, observed[:, :2])
         wall1 = time.perf_counter()
+        integrate_s = 0.0
         for j, fid in enumerate(visible.tolist()):
             part_feature = inverse_transform_points(observed[j], points_robot[labels == j])
             if fid in new:
                 maps.add_feature(fid)
+            t0 = time.perf_counter()
             maps.integrate(fid, part_feature, features_world, ids)
+            integrate_s += time.perf_counter() - t0
             if fid in new:
                 t0 = time.perf_counter()
                 maps.transfer_to_new(fid, features_world, ids)
                 parts["transfer"].append(1e3 * (time.perf_counter() - t0))
         wall2 = time.perf_counter()
         parts["partition"].append(1e3 * (wall1 - wall0))
+        parts["integrate"].append(1e3 * integrate_s / max(len(visible), 1))
         if (k + 1) % config.repartition_every == 0:
             maps.repartition(features_world, ids)
             repartition_ms.append(1e3 * (time.perf_counter() - wall2))
@@ -149,7 +153,8 @@ def main() -> None:
           f"{np.median(cpu_array[plain]):.3f} ms")
     print(f"  at 80-120 features:   wall median {np.median(step_ms_array[window]):.3f} ms, "
           f"cpu median {np.median(cpu_array[window]):.3f} ms ({window.sum()} steps)")
-    print(f"  partition_scan alone: median {np.median(parts['partition']):.3f} ms; "
+    print(f"  partition_scan alone: median {np.median(parts['partition']):.3f} ms; one "
+          f"integrate: median {np.median(parts['integrate']):.3f} ms; "
           f"transfer_to_new ({len(parts['transfer'])} calls): median "
           f"{np.median(parts['transfer']):.3f} ms")
     print(f"repartition ({len(repartition_ms)} calls): median {np.median(repartition_ms):.2f} ms, "

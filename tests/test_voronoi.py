@@ -289,7 +289,8 @@ def test_repartition_rejects_maps_of_unknown_features() -> None:
         maps.repartition(features[:2], np.arange(2))
 
 
-def test_transfer_to_new_equals_a_full_repartition() -> None:
+@pytest.mark.parametrize("radius", [30.0, None], ids=["wide", "default"])
+def test_transfer_to_new_equals_a_full_repartition(radius: float | None) -> None:
     rng = np.random.default_rng(7)
     n = 40
     features = random_features(rng, n)
@@ -301,7 +302,8 @@ def test_transfer_to_new_equals_a_full_repartition() -> None:
     ids_new = np.r_[ids, 99]
     count, voxels = maps.total_count(), maps.total_points()
     merged_before = maps.stats["merged_voxels"]
-    moved = maps.transfer_to_new(99, features_new, ids_new, radius=30.0)
+    assert maps.reach() <= 3.0 * np.sqrt(2.0) + 1e-9     # points offered within a 3 m box
+    moved = maps.transfer_to_new(99, features_new, ids_new, radius=radius)
     assert moved > 0 and maps.counts(99).sum() > 0
     assert maps.total_count() == count
     assert voxels - maps.total_points() == maps.stats["merged_voxels"] - merged_before
@@ -430,6 +432,7 @@ def test_state_dict_round_trip() -> None:
     maps.add_feature(77)
     restored = LocalMaps.from_state_dict(maps.state_dict(), maps.config)
     assert restored.ids() == maps.ids() and restored.stats == maps.stats
+    assert restored.reach() == maps.reach() > 0
     for fid in maps.ids():
         np.testing.assert_array_equal(restored.points(fid), maps.points(fid))
         np.testing.assert_array_equal(restored.counts(fid), maps.counts(fid))

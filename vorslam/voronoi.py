@@ -163,6 +163,8 @@ class _FeatureIndex:
     a KD-tree over the vertices and an id -> row table."""
 
     def __init__(self, features_world: np.ndarray, ids: np.ndarray) -> None:
+        if not np.isfinite(features_world).all():
+            raise ValueError("features_world: contains non-finite values")
         self.features = features_world
         self.xy = np.ascontiguousarray(features_world[:, :2])
         self.ids = ids
@@ -181,7 +183,7 @@ class _FeatureIndex:
         if self._row_of is not None:
             row = self._row_of.get(int(fid))
         else:
-            hits = np.flatnonzero(self.ids == int(fid))
+            hits = (self.ids == int(fid)).nonzero()[0]
             row = int(hits[0]) if len(hits) else None
         if row is None:
             raise ValueError(f"feature {fid} is not among the ids given")
@@ -210,7 +212,7 @@ class _FeatureIndex:
         dy = self.xy[:, 1] - y0
         d2 = dx * dx + dy * dy
         d2[row] = np.inf
-        near = np.flatnonzero(d2 < 4.0 * reach * reach)
+        near = (d2 < 4.0 * reach * reach).nonzero()[0]
         if len(near) == 0:
             return np.ones(len(points_feature), dtype=bool)
         c, s = math.cos(phi), math.sin(phi)
@@ -225,18 +227,22 @@ class _FeatureIndex:
 
     def rows_within(self, xy: np.ndarray, radius: float) -> np.ndarray:
         d2 = ((self.xy - xy) ** 2).sum(axis=1)
-        return np.flatnonzero(d2 <= radius * radius)
+        return (d2 <= radius * radius).nonzero()[0]
 
 
 def _features_and_ids(features_world: np.ndarray,
                       ids: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
-    features = np.asarray(features_world, dtype=float).reshape(-1, 3)
-    id_array = np.asarray(list(ids) if not isinstance(ids, np.ndarray) else ids, dtype=np.int64)
-    id_array = id_array.reshape(-1)
+    features = features_world
+    if not (isinstance(features, np.ndarray) and features.dtype == np.float64
+            and features.ndim == 2 and features.shape[1] == 3):
+        features = np.asarray(features_world, dtype=float).reshape(-1, 3)
+    id_array = ids
+    if not (isinstance(id_array, np.ndarray) and id_array.dtype == np.int64
+            and id_array.ndim == 1):
+        id_array = np.asarray(list(ids) if not isinstance(ids, np.ndarray) else ids,
+                              dtype=np.int64).reshape(-1)
     if len(features) != len(id_array):
         raise ValueError(f"features_world has {len(features)} rows but ids has {len(id_array)}")
-    if not np.isfinite(features).all():
-        raise ValueError("features_world: contains non-finite values")
     return features, id_array
 
 
@@ -286,7 +292,7 @@ class _VoxelGrid:
         first = np.empty(len(keys), dtype=bool)
         first[0] = True
         np.not_equal(keys[1:], keys[:-1], out=first[1:])
-        starts = np.flatnonzero(first)
+        starts = first.nonzero()[0]
         unique_keys = keys[starts]
         unique_sums = np.add.reduceat(sums[order], starts, axis=0)
         unique_counts = np.add.reduceat(counts[order], starts)
@@ -299,7 +305,7 @@ class _VoxelGrid:
             # keys are unique, so plain fancy-index addition is safe (no np.add.at needed)
             self.sums[hit] += unique_sums[found]
             self.counts[hit] += unique_counts[found]
-            new = np.flatnonzero(~found)
+            new = (~found).nonzero()[0]
         else:
             new = np.arange(len(unique_keys))
         dropped = 0
@@ -352,6 +358,8 @@ class LocalMaps:
         self._grids: dict[int, _VoxelGrid] = {}
         self._stats = dict.fromkeys(STATS_KEYS, 0)
         self._cache: _FeatureIndex | None = None
+        # an upper bound of the distance of any stored voxel mean from its feature's vertex
+        self._reach = 0.0
 
     # -- feature index ------------------------------------------------------------------
 
@@ -359,8 +367,7 @@ class LocalMaps:
         features, id_array = _features_and_ids(features_world, ids)
         cached = self._cache
         if (cached is not None and cached.features.shape == features.shape
-                and np.array_equal(cached.ids, id_array)
-                and np.array_equal(cached.features, features)):
+                and (cached.ids == id_array).all() and (cached.features == features).all()):
             return cached
         self._cache = _FeatureIndex(features.copy(), id_array.copy())
         return self._cache
@@ -426,6 +433,7 @@ class LocalMaps:
         _, capped = grid.accumulate(voxel_keys(points, self.config.voxel_size), points,
                                     np.ones(len(points), dtype=np.int64),
                                     self.config.max_voxels_per_cell)
+        self._reach = max(self._reach, reach)
         added = len(points) - capped
         self._stats["dropped_capped"] += capped
         self._stats["integrated"] += added
@@ -445,6 +453,7 @@ class LocalMaps:
         for start, end in zip(starts.tolist(), ends.tolist(), strict=True):
             row = int(target_rows[start])
             local = inverse_transform_points(index.features[row], means_world[start:end])
+            self._reach = max(self._reach, float(np.sqrt((local * local).sum(axis=1).max())))
             weight = counts[start:end]
             opened, _ = self._grid(int(index.ids[row])).accumulate(
                 voxel_keys(local, self.config.voxel_size), local * weight[:, None], weight,
@@ -462,46 +471,47 @@ class LocalMaps:
         With ``only_to_row`` only voxels now in that feature's cell move (a new feature:
         elsewhere nothing changed). Returns ``(moved voxels, moved count, merged voxels)``.
         """
-        owners = []
-        chunks = []
+        # per map, a cheap test in its own frame finds the voxels that may leave; only
+        # those are brought to the world frame and looked up in the whole map
+        leaving = []
         for fid in fids:
             grid = self._grids.get(fid)
             if grid is None or len(grid) == 0:
                 continue
-            owners.append(fid)
-            chunks.append(grid.means())
-        if not owners:
+            row = index.row(fid)
+            means = grid.means()
+            if only_to_row is not None:
+                x0, y0, phi = index.features[row].tolist()
+                dx, dy = index.xy[only_to_row, 0] - x0, index.xy[only_to_row, 1] - y0
+                c, s = math.cos(phi), math.sin(phi)
+                rx, ry = c * dx + s * dy, c * dy - s * dx      # the new vertex in this frame
+                out = 2.0 * (means[:, 0] * rx + means[:, 1] * ry) > rx * rx + ry * ry
+            else:
+                reach = float(np.sqrt((means * means).sum(axis=1).max()))
+                out = ~index.in_cell(row, means, reach)
+            if out.any():
+                leaving.append((fid, row, out.nonzero()[0], means))
+        if not leaving:
             return 0, 0, 0
-        sizes = np.array([len(c) for c in chunks])
-        owner_rows = np.array([index.row(fid) for fid in owners])
-        poses = np.repeat(index.features[owner_rows], sizes, axis=0)
-        local = np.concatenate(chunks)
-        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        world = np.empty_like(local)
-        world[:, 0] = poses[:, 0] + c * local[:, 0] - s * local[:, 1]
-        world[:, 1] = poses[:, 1] + s * local[:, 0] + c * local[:, 1]
-        point_owner_rows = np.repeat(owner_rows, sizes)
-        if only_to_row is not None:
-            # cheap pre-test: a point moves only if it is nearer to the new vertex than to
-            # its own; the full query then confirms (stale points may belong to a third)
-            new_xy = index.features[only_to_row, :2]
-            candidate = (((world - new_xy) ** 2).sum(axis=1)
-                         < ((world - poses[:, :2]) ** 2).sum(axis=1))
-            labels = np.full(len(world), -1, dtype=np.int64)
-            labels[candidate] = index.nearest_rows(world[candidate])
-            moving = labels == only_to_row
-        else:
-            labels = index.nearest_rows(world)
-            moving = labels != point_owner_rows
+        world = np.concatenate([transform_points(index.features[row], means[slots])
+                                for _, row, slots, means in leaving])
+        own_rows = np.concatenate([np.full(len(slots), row) for _, row, slots, _ in leaving])
+        counts = np.concatenate([self._grids[fid].counts[slots] for fid, _, slots, _ in leaving])
+        labels = index.nearest_rows(world)
+        # a voxel nearer to a third feature than to the new one is stale, not the new
+        # feature's business: it stays until the next full repartition
+        moving = labels == only_to_row if only_to_row is not None else labels != own_rows
         if not moving.any():
             return 0, 0, 0
-        counts_all = np.concatenate([self._grids[fid].counts for fid in owners])
-        bounds = np.concatenate(([0], np.cumsum(sizes)))
-        for k, fid in enumerate(owners):
-            stay = ~moving[bounds[k]:bounds[k + 1]]
-            if not stay.all():
+        start = 0
+        for fid, _, slots, _ in leaving:
+            gone = slots[moving[start:start + len(slots)]]
+            start += len(slots)
+            if len(gone):
+                stay = np.ones(len(self._grids[fid]), dtype=bool)
+                stay[gone] = False
                 self._grids[fid].keep(stay)
-        moved_counts = counts_all[moving]
+        moved_counts = counts[moving]
         merged = self._deliver(index, labels[moving], world[moving], moved_counts)
         return int(moving.sum()), int(moved_counts.sum()), merged
 
@@ -513,19 +523,15 @@ class LocalMaps:
         that now lie in ``VP_new`` move to ``new_fid``'s map, re-expressed in its frame; a
         voxel mean of count ``c`` moves as a point of weight ``c``. A feature ``j`` can only
         give a point ``p`` if ``|f_j - f_new| < 2 |p - f_j|``, so twice the largest distance
-        of a stored point from its feature suffices: the default ``None`` uses
-        ``2 * max_point_distance`` (everything when that is 0). Returns the voxels moved.
+        of a stored point from its feature (:meth:`reach`) suffices; that is the default.
+        Returns the voxels moved.
         """
         if radius is None:
-            limit = self.config.max_point_distance
-            radius = 2.0 * limit if limit > 0 else np.inf
+            radius = 2.0 * self._reach * (1.0 + 1e-9)
         index = self._index(features_world, ids)
         new_row = index.row(new_fid)
         self.add_feature(new_fid)
-        if np.isfinite(radius):
-            rows = index.rows_within(index.features[new_row, :2], float(radius))
-        else:
-            rows = np.arange(len(index.ids))
+        rows = index.rows_within(index.features[new_row, :2], float(radius))
         neighbours = [int(index.ids[r]) for r in rows.tolist() if r != new_row]
         moved, _, _ = self._move_out(index, neighbours, only_to_row=new_row)
         return moved
@@ -613,6 +619,11 @@ class LocalMaps:
             return np.empty((0, 2)), np.empty(0, dtype=np.int64)
         return np.concatenate(chunks), np.concatenate(owners)
 
+    def reach(self) -> float:
+        """An upper bound (m) of the distance of any stored voxel mean from its feature's
+        vertex (it never shrinks; 0 for empty maps)."""
+        return self._reach
+
     def ids(self) -> list[int]:
         """Ids of the features that have a local map, ascending."""
         return sorted(self._grids)
@@ -642,7 +653,8 @@ class LocalMaps:
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The maps as plain arrays (for ``np.savez``): ``ids (n,)``, ``offsets (n+1,)``,
-        ``keys (V,)``, ``sums (V, 2)``, ``counts (V,)``, ``stats (len(STATS_KEYS),)``."""
+        ``keys (V,)``, ``sums (V, 2)``, ``counts (V,)``, ``stats (len(STATS_KEYS),)``,
+        ``reach ()``."""
         ids = self.ids()
         grids = [self._grids[fid] for fid in ids]
         sizes = [len(g) for g in grids]
@@ -653,6 +665,7 @@ class LocalMaps:
             "sums": np.concatenate([g.sums for g in grids] or [np.empty((0, 2))]),
             "counts": np.concatenate([g.counts for g in grids] or [np.empty(0, np.int64)]),
             "stats": np.array([self._stats[k] for k in STATS_KEYS], dtype=np.int64),
+            "reach": np.array(self._reach),
         }
 
     @classmethod
@@ -684,6 +697,11 @@ class LocalMaps:
             if np.any(np.diff(grid.keys) <= 0):
                 raise StateFormatError(f"local maps: voxel keys of feature {fid} not sorted")
         maps._stats = dict(zip(STATS_KEYS, (int(v) for v in stats), strict=True))
+        if "reach" in state:
+            maps._reach = float(state["reach"])
+        elif total:
+            means = sums / counts[:, None]
+            maps._reach = float(np.sqrt((means * means).sum(axis=1).max()))
         return maps
 
 
