@@ -8,11 +8,14 @@ per voxel, the running mean of the points that fell in it and their count. Becau
 points are relative to their feature, an EKF correction of the feature moves its map
 rigidly and no stored point is ever rewritten.
 
-Nothing here needs polygons: cell membership is a nearest-vertex query (``cKDTree``).
-:func:`cell_polygons` builds the clipped cells as polygons for exports and plots only.
+Nothing here needs polygons: cell membership is a nearest-vertex query (``cKDTree``),
+or, for points around one feature, a half-plane test against the few vertices near
+enough to compete. :func:`cell_polygons` builds the clipped cells as polygons for
+exports and plots only.
 
 Storage of one local map: sorted ``int64`` voxel keys ``(V,)``, the per-voxel sums of the
-points ``(V, 2)`` (feature frame, m) and counts ``(V,)``; the voxel mean is sum / count.
+points ``(V, 2)`` (feature frame, m) and counts ``(V,)``; the voxel mean is sum / count
+(32 bytes per voxel, so the default cap of 2000 voxels bounds a cell at 64 kB).
 Moving a voxel to another map moves its sum and count, i.e. a mean of count ``c`` moves
 as one point of weight ``c``, so the total count is conserved by every re-partition.
 """
@@ -123,7 +126,8 @@ def partition_scan(points_robot: np.ndarray, corners_robot: np.ndarray) -> np.nd
 
     Returns:
         ``(N,)`` int: for every point the index (row of ``corners_robot``) of its nearest
-        corner; all ``-1`` when ``m == 0``. Ties go to the lower index.
+        corner; all ``-1`` when ``m == 0``. Ties go to the lower index (up to 32 corners;
+        beyond, the KD-tree picks one).
     """
     points = _as_points(points_robot, "points_robot")
     corners = np.asarray(corners_robot, dtype=float)
