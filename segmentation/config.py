@@ -51,6 +51,11 @@ class SegmentationConfig:
         80.0, unit="m", min=0.01,
         doc="SICK: longest range that is a point (LMS 2xx: 80 m; the log's own maximum, "
             "e.g. 81.91 m = no return, applies as well)")
+    max_range_margin: float = param(
+        3.0, unit="sigma", min=0.0,
+        doc="ranges within this many range stds of the longest usable range are not points: "
+            "noise decides whether such a beam returns at all, so the returns there are "
+            "biased short")
     breakpoint_lambda: float = param(
         math.radians(10.0), unit="rad", min=1e-3, max=math.pi / 2,
         doc="adaptive breakpoint detector (Borges & Aldon): the shallowest incidence angle "
@@ -64,12 +69,17 @@ class SegmentationConfig:
         doc="split and merge: a point farther from the line than this many stds of its "
             "deviation splits the segment; two neighbours merge when no point of the "
             "union is farther")
+    line_probability: float = param(
+        0.999, unit="", min=0.5, max=0.999999,
+        doc="split and merge: a piece is a line when the sum of its squared residuals "
+            "(in stds of the range noise across the line) is inside this chi-square(n - 2) "
+            "quantile, besides the distance test")
     min_segment_points: int = param(
         5, unit="points", min=3, doc="fewest points a line segment is fitted to")
     min_segment_length: float = param(
         0.2, unit="m", min=0.0, doc="shortest line segment kept (between its fitted end points)")
     breakpoint_trim: int = param(
-        1, unit="points", min=0, max=10,
+        0, unit="points", min=0, max=10,
         doc="points dropped on each side of the point shared by two neighbouring segments, "
             "besides that point itself, so neither wall's fit uses a point of the other")
     ambiguity_sigmas: float = param(

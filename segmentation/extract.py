@@ -27,17 +27,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.special import ndtri
 
 from segmentation._angles import wrap_angle
 from segmentation.config import SegmentationConfig
 from segmentation.corners import corners_from_lines
 from segmentation.lines import (
-    _moments,
+    Beams,
     breakpoint_clusters,
-    breakpoint_trim,
     fit_lines,
     merge,
-    shared_ends,
+    refine_breakpoints,
     split,
     xy,
 )
@@ -60,8 +60,9 @@ class Segments:
         cov: ``(K, 2, 2)`` covariance of ``(rho, alpha)``.
         fit_range: ``(K, 2)`` half-open ``[first, stop)`` indices into the points of the
             points the line was fitted to.
-        extent_range: ``(K, 2)`` half-open indices of the points the segment covers (the
-            fitted ones and those left out at its breakpoints).
+        extent_range: ``(K, 2)`` half-open indices of the points the segment covers: the
+            fitted ones, those left out near its breakpoints, and the breakpoint point it
+            shares with a neighbour (so neighbouring extents overlap by one point).
         cluster: ``(K,)`` the cluster (run of beams without a range jump) of each segment.
     """
 
@@ -225,63 +226,67 @@ def extract(
     low, high = range_limits(config, model)
     scan_low = float(extras.get("min_range", 0.0) or 0.0)
     scan_high = extras.get("max_range")
+    longest = high
+    if scan_high is not None and np.isfinite(scan_high):
+        longest = min(high, float(scan_high))
     with np.errstate(invalid="ignore"):
         usable = (valid & np.isfinite(ranges) & np.isfinite(angles)
                   & (ranges >= max(low, scan_low)) & (ranges <= high))
         if scan_high is not None and np.isfinite(scan_high):
             usable &= ranges < float(scan_high)
-    beams = np.flatnonzero(usable)
-    if beams.size > 1 and np.any(np.diff(angles[beams]) <= 0):
-        beams = beams[np.argsort(angles[beams], kind="stable")]
+        # Censoring at the longest range: where noise can push a return beyond it, only
+        # the short ones come back, so returns that close to it are left out.
+        if config.max_range_margin > 0:
+            usable &= ranges + config.max_range_margin * range_sigma(
+                np.minimum(ranges, longest), config, model) < longest
+    index = np.flatnonzero(usable)
+    if index.size > 1 and np.any(np.diff(angles[index]) <= 0):
+        index = index[np.argsort(angles[index], kind="stable")]
         # Equal angles cannot be ordered along a wall; the later beam is dropped.
-        beams = beams[np.diff(angles[beams], prepend=-np.inf) > 0]
-    skipped = len(ranges) - beams.size
-    phi_b, r = angles[beams], ranges[beams]
-    sigma = range_sigma(r, config, model)
-    cos_b, sin_b = np.cos(phi_b), np.sin(phi_b)
-    points_laser = xy(r * cos_b, r * sin_b)
-
-    first, stop = breakpoint_clusters(phi_b, r, beams, sigma, config.breakpoint_lambda,
+        index = index[np.diff(angles[index], prepend=-np.inf) > 0]
+    skipped = len(ranges) - index.size
+    r = ranges[index]
+    beams = Beams.from_polar(angles[index], r, range_sigma(r, config, model))
+    first, stop = breakpoint_clusters(beams, index, config.breakpoint_lambda,
                                       config.breakpoint_sigmas)
     cluster = np.repeat(np.arange(len(first)), stop - first)
     big = (stop - first) >= config.min_segment_points
     segments, corners = _empty_segments(), _empty_corners()
     if np.any(big):
-        segments, corners = _segments_and_corners(
-            points_laser, phi_b, r, sigma, first[big], stop[big], cluster, config)
+        segments, corners = _segments_and_corners(beams, first[big], stop[big], cluster,
+                                                  config)
     segments, corners = _to_robot(segments, corners, pose)
-    points_robot = _transform(pose, points_laser)
-    return Extraction(points=points_robot, beams=beams, ranges=r, sigma=sigma,
+    points_robot = _transform(pose, beams.points)
+    return Extraction(points=points_robot, beams=index, ranges=r, sigma=beams.sigma,
                       cluster=cluster, segments=segments, corners=corners,
                       noise_model=model, skipped=int(skipped))
 
 
-def _segments_and_corners(points, angles, ranges, sigma, first, stop, cluster, config):
+def _segments_and_corners(beams: Beams, first: np.ndarray, stop: np.ndarray,
+                          cluster: np.ndarray, config: SegmentationConfig) -> tuple[
+                              Segments, Corners]:
     """Steps 3–5 of the module docstring, laser frame."""
-    cum = _moments(points, angles, sigma)
-    a, b = split(points, sigma, first, stop, config.split_sigmas)
-    a, b = merge(points, sigma, a, b, config.split_sigmas, moments=cum)
-    shared_before, shared_after = shared_ends(a, b)
-    drop_first, drop_last = breakpoint_trim(points, sigma, a, b, 1 + config.breakpoint_trim,
-                                            config.ambiguity_sigmas, cum)
+    z = float(ndtri(config.line_probability))
+    a, b = split(beams, first, stop, config.split_sigmas, z)
+    a, b = merge(beams, a, b, config.split_sigmas, z)
+    a, b, drop_first, drop_last = refine_breakpoints(
+        beams, a, b, 1 + config.breakpoint_trim, config.ambiguity_sigmas)
     fit_first = a + drop_first
     fit_stop = b + 1 - drop_last
     enough = (fit_stop - fit_first) >= max(config.min_segment_points, 2)
-    seg_cluster = cluster[a]
-    # A segment covers its points up to the shared point, which neither side owns.
-    ext_first = a + shared_before
-    ext_stop = b + 1 - shared_after
-    a, b, fit_first, fit_stop = a[enough], b[enough], fit_first[enough], fit_stop[enough]
-    ext_first, ext_stop, seg_cluster = ext_first[enough], ext_stop[enough], seg_cluster[enough]
+    if not np.any(enough):
+        return _empty_segments(), _empty_corners()
     # Consecutive in the unfiltered list means no segment was dropped in between.
     position = np.flatnonzero(enough)
-    if not a.size:
-        return _empty_segments(), _empty_corners()
-    rho, alpha, cov = fit_lines(angles, ranges, sigma, fit_first, fit_stop, moments=cum)
-    start = _project(points[ext_first], rho, alpha)
-    end = _project(points[ext_stop - 1], rho, alpha)
-    long_enough = np.hypot(*(end - start).T) >= config.min_segment_length
-    keep = np.flatnonzero(long_enough)
+    # A segment covers its beams up to and including the one it shares with its
+    # neighbour (the one nearest to their vertex), though its line is not fitted to it.
+    ext_first, ext_stop = a[enough], b[enough] + 1
+    fit_first, fit_stop = fit_first[enough], fit_stop[enough]
+    seg_cluster = cluster[ext_first]
+    rho, alpha, cov = fit_lines(beams, fit_first, fit_stop)
+    start = _project(beams.x[ext_first], beams.y[ext_first], rho, alpha)
+    end = _project(beams.x[ext_stop - 1], beams.y[ext_stop - 1], rho, alpha)
+    keep = np.flatnonzero(np.hypot(*(end - start).T) >= config.min_segment_length)
     rho, alpha, cov, start, end = rho[keep], alpha[keep], cov[keep], start[keep], end[keep]
     fit_first, fit_stop = fit_first[keep], fit_stop[keep]
     ext_first, ext_stop = ext_first[keep], ext_stop[keep]
@@ -302,11 +307,11 @@ def _segments_and_corners(points, angles, ranges, sigma, first, stop, cluster, c
     return segments, corners
 
 
-def _project(points: np.ndarray, rho: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """``(K, 2)`` foot points of ``points (K, 2)`` on the lines ``(rho, alpha)`` ``(K,)``."""
+def _project(x: np.ndarray, y: np.ndarray, rho: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """``(K, 2)`` foot points of the points ``(x, y)`` ``(K,)`` on the lines ``(rho, alpha)``."""
     c, s = np.cos(alpha), np.sin(alpha)
-    off = points[:, 0] * c + points[:, 1] * s - rho
-    return xy(points[:, 0] - off * c, points[:, 1] - off * s)
+    off = x * c + y * s - rho
+    return xy(x - off * c, y - off * s)
 
 
 def _transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -1,11 +1,11 @@
-"""From ordered laser points to line segments with covariance (DESIGN section 3, step 2).
+"""From ordered laser beams to line segments with covariance (DESIGN section 3, step 2).
 
 All functions work in the **laser frame** (sensor at the origin), where a point is
-``r (cos phi, sin phi)`` and only its range ``r`` is noisy; the caller moves the result
-into the robot frame. Points are ``(N, 2)`` float arrays in beam order; index ranges are
-half-open ``[first, stop)`` into them unless said otherwise. Everything is vectorised over
-segments (cumulative moments, ``reduceat``), so the cost is a few dozen numpy calls per
-scan, not per segment.
+``r (cos b, sin b)`` for a beam at angle ``b`` and only its range ``r`` is noisy; the
+caller moves the result into the robot frame. Beams are in increasing angle order; a
+piece of consecutive beams is given by inclusive end indices ``[a, b]``, a fitted range
+by half-open ``[first, stop)``. Everything is vectorised over segments (cumulative
+moments, ``reduceat``), so the cost is a few dozen numpy calls per scan, not per segment.
 
 A line is ``(rho, alpha)``: the points ``p`` with ``p · (cos alpha, sin alpha) = rho`` and
 ``rho >= 0`` (the normal points from the sensor to the line).
@@ -13,56 +13,17 @@ A line is ``(rho, alpha)``: the points ``p`` with ``p · (cos alpha, sin alpha) 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-# ---------------------------------------------------------------------------- clusters
-
-
-def breakpoint_clusters(
-    angles: np.ndarray,
-    ranges: np.ndarray,
-    beams: np.ndarray,
-    sigma: np.ndarray,
-    incidence: float,
-    noise_sigmas: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Split the ordered points into clusters at missing beams and at range jumps.
-
-    The adaptive breakpoint detector of Borges & Aldon (2004): neighbours ``n-1, n`` stay
-    in one cluster when ``|p_n - p_{n-1}| <= r sin(dphi) / sin(incidence - dphi) + k sigma``,
-    the distance of two beams on a wall seen at the shallowest accepted incidence, plus
-    the range noise. ``r`` is the nearer of the two ranges, so the result does not depend
-    on the direction of the scan.
-
-    Args:
-        angles: ``(N,)`` beam angles of the points, rad, increasing.
-        ranges: ``(N,)`` ranges, m.
-        beams: ``(N,)`` beam index of each point in its scan (a jump = a missing beam).
-        sigma: ``(N,)`` range std, m.
-        incidence: the shallowest incidence (rad) of a wall kept in one cluster.
-        noise_sigmas: the range-noise allowance ``k``, in range stds.
-
-    Returns:
-        ``(first, stop)``: ``(C,)`` int arrays, cluster ``c`` is points ``[first[c], stop[c])``.
-    """
-    n = len(ranges)
-    if n == 0:
-        empty = np.zeros(0, dtype=np.intp)
-        return empty, empty
-    dphi = np.diff(angles)
-    near = np.minimum(ranges[1:], ranges[:-1])
-    step = np.hypot(np.diff(ranges * np.cos(angles)), np.diff(ranges * np.sin(angles)))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        reach = near * np.sin(dphi) / np.sin(incidence - dphi)
-    threshold = reach + noise_sigmas * np.maximum(sigma[1:], sigma[:-1])
-    joined = (np.diff(beams) == 1) & (dphi < incidence) & (step <= threshold)
-    cuts = np.flatnonzero(~joined) + 1
-    first = np.concatenate(([0], cuts)).astype(np.intp)
-    stop = np.concatenate((cuts, [n])).astype(np.intp)
-    return first, stop
-
-
-# ------------------------------------------------------------------- grouped helpers
+# A beam at grazing incidence has almost no noise across the wall; this floor on
+# |cos(incidence)| keeps unmodelled effects (beam width, wall texture) from giving such
+# a beam an unbounded weight in the line tests.
+_ACROSS_FLOOR = 0.1
+# Two lines meeting at less than this angle (rad) have no usable vertex for placing a
+# breakpoint.
+_MIN_MEETING_ANGLE = np.radians(10.0)
 
 
 def xy(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -73,9 +34,101 @@ def xy(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class Beams:
+    """The usable beams of one scan with what every step reuses (laser frame).
+
+    Attributes:
+        angles, ranges, sigma: ``(N,)`` beam angle (rad, increasing), range (m) and range
+            std (m).
+        x, y: ``(N,)`` the points, m; ``c``, ``s``: ``(N,)`` cos and sin of the beam angle.
+        moments: ``(N + 1, 9)`` cumulative ``1, x, y, xx, yy, xy`` and range-noise scatter
+            ``sigma² cc, sigma² ss, sigma² cs``, starting at zero: the moments of any
+            piece are a difference of two rows.
+    """
+
+    angles: np.ndarray
+    ranges: np.ndarray
+    sigma: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    c: np.ndarray
+    s: np.ndarray
+    moments: np.ndarray
+
+    @classmethod
+    def from_polar(cls, angles: np.ndarray, ranges: np.ndarray, sigma: np.ndarray) -> Beams:
+        """Beams at ``angles (N,)`` rad with ``ranges (N,)`` m and range stds ``sigma (N,)`` m."""
+        c, s = np.cos(angles), np.sin(angles)
+        x, y = ranges * c, ranges * s
+        var = sigma * sigma
+        terms = np.empty((len(x) + 1, 9))
+        terms[0] = 0.0
+        for column, values in enumerate((1.0, x, y, x * x, y * y, x * y, var * c * c,
+                                         var * s * s, var * c * s)):
+            terms[1:, column] = values
+        np.cumsum(terms, axis=0, out=terms)
+        return cls(angles=angles, ranges=ranges, sigma=sigma, x=x, y=y, c=c, s=s,
+                   moments=terms)
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    @property
+    def points(self) -> np.ndarray:
+        """``(N, 2)`` the points, m."""
+        return xy(self.x, self.y)
+
+
+# ---------------------------------------------------------------------------- clusters
+
+
+def breakpoint_clusters(
+    beams: Beams,
+    index: np.ndarray,
+    incidence: float,
+    noise_sigmas: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Split the beams into clusters at missing beams and at range jumps.
+
+    The adaptive breakpoint detector of Borges & Aldon (2004): neighbours ``n-1, n`` stay
+    in one cluster when ``|p_n - p_{n-1}| <= r sin(dphi) / sin(incidence - dphi) + k sigma``,
+    the distance of two beams on a wall seen at the shallowest accepted incidence, plus
+    the range noise. ``r`` is the nearer of the two ranges, so the result does not depend
+    on the direction of the scan.
+
+    Args:
+        beams: the usable beams.
+        index: ``(N,)`` each beam's index in its scan (a jump = a missing beam).
+        incidence: the shallowest incidence (rad) of a wall kept in one cluster.
+        noise_sigmas: the range-noise allowance ``k``, in range stds.
+
+    Returns:
+        ``(first, stop)``: ``(C,)`` int arrays, cluster ``c`` is beams ``[first[c], stop[c])``.
+    """
+    n = len(beams)
+    if n == 0:
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty
+    dphi = np.diff(beams.angles)
+    near = np.minimum(beams.ranges[1:], beams.ranges[:-1])
+    step = np.hypot(np.diff(beams.x), np.diff(beams.y))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = near * np.sin(dphi) / np.sin(incidence - dphi)
+    threshold = reach + noise_sigmas * np.maximum(beams.sigma[1:], beams.sigma[:-1])
+    joined = (np.diff(index) == 1) & (dphi < incidence) & (step <= threshold)
+    cuts = np.flatnonzero(~joined) + 1
+    first = np.concatenate(([0], cuts)).astype(np.intp)
+    stop = np.concatenate((cuts, [n])).astype(np.intp)
+    return first, stop
+
+
+# ------------------------------------------------------------------- grouped helpers
+
+
 def shared_ends(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For pieces with inclusive ends ``a, b`` ``(K,)``: whether each shares its first
-    point with the previous piece, and its last point with the next one."""
+    beam with the previous piece, and its last beam with the next one."""
     before = np.zeros(len(a), dtype=bool)
     after = np.zeros(len(a), dtype=bool)
     joint = a[1:] == b[:-1]
@@ -84,179 +137,92 @@ def shared_ends(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return before, after
 
 
-def _group_indices(first: np.ndarray, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The concatenated ``arange(first[g], stop[g])`` and the group of each entry."""
+def _group_indices(first: np.ndarray, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                  np.ndarray]:
+    """The concatenated ``arange(first[g], stop[g])`` (non-empty groups), the group of each
+    entry, and where each group starts in it."""
     counts = stop - first
+    starts = np.cumsum(counts) - counts
     group = np.repeat(np.arange(len(first)), counts)
-    offsets = np.cumsum(counts) - counts
-    index = first[group] + (np.arange(group.size) - offsets[group])
-    return index, group
+    index = np.arange(group.size) + (first - starts)[group]
+    return index, group, starts
 
 
-def _group_argmax(values: np.ndarray, group: np.ndarray, groups: int) -> tuple[np.ndarray,
-                                                                               np.ndarray]:
+def _group_argmax(values: np.ndarray, group: np.ndarray, starts: np.ndarray) -> tuple[
+        np.ndarray, np.ndarray]:
     """Per group: the maximum of ``values`` and the position (into ``values``) of its first
-    occurrence; groups must be contiguous and non-empty."""
-    starts = np.flatnonzero(np.diff(group, prepend=-1))
+    occurrence; ``group`` is sorted, its groups non-empty and starting at ``starts``."""
     maxima = np.maximum.reduceat(values, starts)
     hits = np.flatnonzero(values == maxima[group])
-    _, first_hit = np.unique(group[hits], return_index=True)
+    first_hit = np.searchsorted(group[hits], np.arange(len(starts)))
     return maxima, hits[first_hit]
-
-
-def _chord_threshold(sigma_point: np.ndarray, sigma_a: np.ndarray, sigma_b: np.ndarray,
-                     sigmas: float) -> np.ndarray:
-    """How far (m) a point may lie from a line through two noisy end points: ``k`` stds of
-    the point's own noise combined with the line's (about that of the mean end point)."""
-    return sigmas * np.sqrt(sigma_point**2 + 0.5 * (sigma_a**2 + sigma_b**2))
-
-
-# ----------------------------------------------------------------------------- split
-
-
-def split(
-    points: np.ndarray,
-    sigma: np.ndarray,
-    first: np.ndarray,
-    stop: np.ndarray,
-    sigmas: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Iterative end-point fit: split every cluster until each piece is a line.
-
-    A piece ``[a, b]`` (inclusive) is split at its point farthest from the chord ``p_a p_b``
-    (measured in units of :func:`_chord_threshold`) while that point is out of threshold;
-    the two halves share the split point. All pieces of one depth are split at once.
-
-    Args:
-        points: ``(N, 2)`` points, m (laser frame).
-        sigma: ``(N,)`` range std of each point, m.
-        first, stop: ``(C,)`` the clusters as half-open index ranges.
-        sigmas: the threshold in stds.
-
-    Returns:
-        ``(a, b)``: ``(K,)`` inclusive end indices of the pieces, in beam order;
-        neighbouring pieces of one cluster share an end index.
-    """
-    done_a: list[np.ndarray] = []
-    done_b: list[np.ndarray] = []
-    a = np.asarray(first, dtype=np.intp)
-    b = np.asarray(stop, dtype=np.intp) - 1
-    while a.size:
-        has_inside = b - a >= 2
-        done_a.append(a[~has_inside])
-        done_b.append(b[~has_inside])
-        a, b = a[has_inside], b[has_inside]
-        if not a.size:
-            break
-        index, group = _group_indices(a + 1, b)
-        pa, pb = points[a], points[b]
-        chord = pb - pa
-        length = np.hypot(chord[:, 0], chord[:, 1])
-        rel = points[index] - pa[group]
-        distance = np.abs(chord[group, 0] * rel[:, 1] - chord[group, 1] * rel[:, 0])
-        distance /= np.maximum(length[group], 1e-12)
-        ratio = distance / _chord_threshold(sigma[index], sigma[a][group], sigma[b][group],
-                                            sigmas)
-        worst, at = _group_argmax(ratio, group, a.size)
-        cut = worst > 1.0
-        done_a.append(a[~cut])
-        done_b.append(b[~cut])
-        k = index[at[cut]]
-        a = np.concatenate((a[cut], k))
-        b = np.concatenate((k, b[cut]))
-    a = np.concatenate(done_a) if done_a else np.zeros(0, dtype=np.intp)
-    b = np.concatenate(done_b) if done_b else np.zeros(0, dtype=np.intp)
-    order = np.lexsort((b, a))
-    return a[order], b[order]
 
 
 # ------------------------------------------------------------------ total least squares
 
 
-def _moments(points: np.ndarray, angles: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """``(N + 1, 9)`` cumulative moments of the points, starting at zero.
-
-    Columns: ``1, x, y, xx, yy, xy`` and the range-noise scatter ``sigma² cc, sigma² ss,
-    sigma² cs`` (``c, s`` = cos, sin of the beam angle).
-    """
-    x, y = points[:, 0], points[:, 1]
-    c, s, var = np.cos(angles), np.sin(angles), sigma**2
-    terms = np.column_stack((np.ones_like(x), x, y, x * x, y * y, x * y,
-                             var * c * c, var * s * s, var * c * s))
-    return np.vstack((np.zeros((1, 9)), np.cumsum(terms, axis=0)))
-
-
 def _lines_from_moments(m: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Bias-corrected total-least-squares lines of point groups from summed moments ``(G, 9)``.
+    """Bias-corrected total-least-squares lines of beam groups from summed moments ``(G, 9)``.
 
     Range noise along the beam is anisotropic: it adds ``sum sigma_i² b_i b_iᵀ`` (``b_i`` the
     beam direction) to the expected scatter of the points, which turns the plain TLS
     normal by up to ``12 sigma² / L²`` rad — a bias as large as the line's own std on a
     short wall seen obliquely. The expected noise scatter is therefore subtracted before
     the direction is taken (the "adjusted" errors-in-variables estimator), which makes
-    the fit consistent. Returns ``rho, alpha, mean (G, 2), num, den`` where
+    the fit consistent. Returns ``rho, alpha, mean_x, mean_y, num, den`` where
     ``2 alpha = atan2(num, den)`` (before the flip that makes ``rho >= 0``).
     """
     n = m[:, 0]
-    mean = m[:, 1:3] / n[:, None]
+    mean_x, mean_y = m[:, 1] / n, m[:, 2] / n
     centring = 1.0 - 1.0 / n
-    sxx = m[:, 3] - n * mean[:, 0] ** 2 - centring * m[:, 6]
-    syy = m[:, 4] - n * mean[:, 1] ** 2 - centring * m[:, 7]
-    sxy = m[:, 5] - n * mean[:, 0] * mean[:, 1] - centring * m[:, 8]
+    sxx = m[:, 3] - n * mean_x * mean_x - centring * m[:, 6]
+    syy = m[:, 4] - n * mean_y * mean_y - centring * m[:, 7]
+    sxy = m[:, 5] - n * mean_x * mean_y - centring * m[:, 8]
     num = -2.0 * sxy
     den = syy - sxx
     alpha = 0.5 * np.arctan2(num, den)
-    rho = mean[:, 0] * np.cos(alpha) + mean[:, 1] * np.sin(alpha)
+    rho = mean_x * np.cos(alpha) + mean_y * np.sin(alpha)
     flip = rho < 0
-    rho = np.where(flip, -rho, rho)
-    alpha = np.where(flip, alpha + np.pi, alpha)
-    return rho, alpha, mean, num, den
+    rho[flip] = -rho[flip]
+    alpha[flip] += np.pi
+    return rho, alpha, mean_x, mean_y, num, den
 
 
-def _line_gradients(
-    points: np.ndarray, angles: np.ndarray, first: np.ndarray, stop: np.ndarray,
-    moments: np.ndarray,
-) -> tuple[np.ndarray, ...]:
-    """Lines of the ranges ``[first, stop)`` and, per fitted point, ``d(rho, alpha) / d r_i``.
+def _line_gradients(beams: Beams, first: np.ndarray, stop: np.ndarray) -> tuple[np.ndarray,
+                                                                                 ...]:
+    """Lines of the ranges ``[first, stop)`` and, per fitted beam, ``d(rho, alpha) / d r_i``.
 
-    With ``N = -2 Sxy`` and ``D = Syy - Sxx`` (noise-corrected, the correction does not
+    With ``N = -2 Sxy`` and ``D = Syy - Sxx`` (noise-corrected; the correction does not
     depend on the ranges: ``sigma`` is taken as given), ``alpha = atan2(N, D) / 2`` and
     ``rho = mean · (cos alpha, sin alpha)``; the chain rule through ``x_i = r_i cos b_i``,
     ``y_i = r_i sin b_i`` gives the gradients.
 
-    Returns ``rho (K,), alpha (K,), index (P,), group (P,), g_rho (P,), g_alpha (P,)``:
-    the fitted points' indices, their segment and their gradients.
+    Returns ``rho (K,), alpha (K,), index (P,), starts (K,), g_rho (P,), g_alpha (P,)``:
+    the fitted beams, where each segment's start in them, and their gradients.
     """
-    rho, alpha, mean, num, den = _lines_from_moments(moments[stop] - moments[first])
+    m = beams.moments
+    rho, alpha, mean_x, mean_y, num, den = _lines_from_moments(m[stop] - m[first])
+    index, group, starts = _group_indices(first, stop)
     count = (stop - first).astype(float)
-    index, group = _group_indices(first, stop)
-    dx = points[index, 0] - mean[group, 0]
-    dy = points[index, 1] - mean[group, 1]
-    scale = 1.0 / np.maximum(num**2 + den**2, 1e-300)
-    da_dx = (num[group] * dx - den[group] * dy) * scale[group]
-    da_dy = -(den[group] * dx + num[group] * dy) * scale[group]
+    dx = beams.x[index] - mean_x[group]
+    dy = beams.y[index] - mean_y[group]
+    scale = 1.0 / np.maximum(num * num + den * den, 1e-300)
+    num_s, den_s = (num * scale)[group], (den * scale)[group]
+    da_dx = num_s * dx - den_s * dy
+    da_dy = -(den_s * dx + num_s * dy)
     c, s = np.cos(alpha), np.sin(alpha)
-    along = -mean[:, 0] * s + mean[:, 1] * c  # d rho / d alpha at a fixed centroid
-    dr_dx = c[group] / count[group] + along[group] * da_dx
-    dr_dy = s[group] / count[group] + along[group] * da_dy
-    cos_b, sin_b = np.cos(angles[index]), np.sin(angles[index])
-    g_rho = dr_dx * cos_b + dr_dy * sin_b
+    along = (-mean_x * s + mean_y * c)[group]  # d rho / d alpha at a fixed centroid
+    c_n, s_n = (c / count)[group], (s / count)[group]
+    cos_b, sin_b = beams.c[index], beams.s[index]
     g_alpha = da_dx * cos_b + da_dy * sin_b
-    return rho, alpha, index, group, g_rho, g_alpha
-
-
-def polar_points(angles: np.ndarray, ranges: np.ndarray) -> np.ndarray:
-    """``(N, 2)`` points ``r (cos, sin)`` of beams at ``angles`` (rad) with ``ranges`` (m)."""
-    return xy(ranges * np.cos(angles), ranges * np.sin(angles))
+    g_rho = c_n * cos_b + s_n * sin_b + along * g_alpha
+    return rho, alpha, index, starts, g_rho, g_alpha
 
 
 def fit_lines(
-    angles: np.ndarray,
-    ranges: np.ndarray,
-    sigma: np.ndarray,
+    beams: Beams,
     first: np.ndarray,
     stop: np.ndarray,
-    moments: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Bias-corrected total-least-squares lines and their covariance from the range noise.
 
@@ -265,27 +231,23 @@ def fit_lines(
     (Arras & Siegwart 1997; Pfister et al. 2003); the ranges are independent.
 
     Args:
-        angles, ranges, sigma: ``(N,)`` beam angle (rad), range (m) and range std (m),
-            laser frame.
-        first, stop: ``(K,)`` half-open index ranges with at least two points each.
-        moments: the cumulative moments (:func:`_moments`) if already computed.
+        beams: the beams (laser frame).
+        first, stop: ``(K,)`` half-open index ranges with at least two beams each.
 
     Returns:
         ``rho (K,)`` m (>= 0), ``alpha (K,)`` rad (not wrapped), ``cov (K, 2, 2)`` of
         ``(rho, alpha)``.
     """
-    points = polar_points(angles, ranges)
-    cum = _moments(points, angles, sigma) if moments is None else moments
-    rho, alpha, index, group, g_rho, g_alpha = _line_gradients(points, angles, first, stop,
-                                                               cum)
-    g_rho = g_rho * sigma[index]
-    g_alpha = g_alpha * sigma[index]
     cov = np.empty((len(first), 2, 2))
-    if len(first):
-        starts = np.flatnonzero(np.diff(group, prepend=-1))
-        cov[:, 0, 0] = np.add.reduceat(g_rho * g_rho, starts)
-        cov[:, 1, 1] = np.add.reduceat(g_alpha * g_alpha, starts)
-        cov[:, 0, 1] = cov[:, 1, 0] = np.add.reduceat(g_rho * g_alpha, starts)
+    if not len(first):
+        return np.zeros(0), np.zeros(0), cov
+    rho, alpha, index, starts, g_rho, g_alpha = _line_gradients(beams, first, stop)
+    sigma = beams.sigma[index]
+    g_rho *= sigma
+    g_alpha *= sigma
+    cov[:, 0, 0] = np.add.reduceat(g_rho * g_rho, starts)
+    cov[:, 1, 1] = np.add.reduceat(g_alpha * g_alpha, starts)
+    cov[:, 0, 1] = cov[:, 1, 0] = np.add.reduceat(g_rho * g_alpha, starts)
     return rho, alpha, cov
 
 
@@ -301,60 +263,171 @@ def line_range_jacobian(angles: np.ndarray, ranges: np.ndarray,
         ``rho`` m, ``alpha`` rad and the ``(2, N)`` Jacobian that :func:`fit_lines`
         propagates.
     """
-    points = polar_points(angles, ranges)
-    cum = _moments(points, angles, sigma)
-    rho, alpha, _, _, g_rho, g_alpha = _line_gradients(
-        points, angles, np.array([0]), np.array([len(ranges)]), cum)
+    beams = Beams.from_polar(np.asarray(angles, float), np.asarray(ranges, float),
+                             np.asarray(sigma, float))
+    rho, alpha, _, _, g_rho, g_alpha = _line_gradients(beams, np.array([0]),
+                                                       np.array([len(beams)]))
     return float(rho[0]), float(alpha[0]), np.vstack((g_rho, g_alpha))
+
+
+# ----------------------------------------------------------------------- line test
+
+
+def chi2_quantile(dof: np.ndarray, z: float) -> np.ndarray:
+    """The chi-square quantile of ``dof`` degrees of freedom at the normal quantile ``z``
+    (Wilson & Hilferty 1931; within 1 % of the exact value from 3 dof on, vectorised)."""
+    dof = np.maximum(np.asarray(dof, dtype=float), 1.0)
+    h = 2.0 / (9.0 * dof)
+    return dof * (1.0 - h + z * np.sqrt(h)) ** 3
+
+
+def line_misfit(beams: Beams, lo: np.ndarray, hi: np.ndarray, sigmas: float,
+                z: float) -> np.ndarray:
+    """How badly the beams ``[lo, hi]`` (inclusive, ``(G,)``) fit one line: at most 1 for
+    a straight wall, 0 for fewer than three beams.
+
+    The line is the beams' own (bias-corrected TLS) fit. Two tests against the noise
+    model, both must pass: no point farther from the line than ``sigmas`` of its range
+    std, and the sum of squared residuals, each in units of the point's noise across the
+    line (``sigma_i |cos(beam_i - alpha)|``), inside the chi-square quantile of ``n - 2``
+    dof at the normal quantile ``z``. The score is the larger of the two ratios.
+    """
+    count = hi + 1 - lo
+    score = np.zeros(len(lo))
+    testable = count >= 3
+    if not np.any(testable):
+        return score
+    lo, hi, count = lo[testable], hi[testable], count[testable]
+    m = beams.moments
+    rho, alpha, *_ = _lines_from_moments(m[hi + 1] - m[lo])
+    index, group, starts = _group_indices(lo, hi + 1)
+    cos_a, sin_a = np.cos(alpha)[group], np.sin(alpha)[group]
+    residual = np.abs(beams.x[index] * cos_a + beams.y[index] * sin_a - rho[group])
+    sigma = beams.sigma[index]
+    worst = np.maximum.reduceat(residual / sigma, starts) / sigmas
+    across = np.abs(beams.c[index] * cos_a + beams.s[index] * sin_a)
+    normalised = residual / (sigma * np.maximum(across, _ACROSS_FLOOR))
+    chi2 = np.add.reduceat(normalised * normalised, starts)
+    score[testable] = np.maximum(worst, chi2 / chi2_quantile(count - 2, z))
+    return score
+
+
+# ----------------------------------------------------------------------------- split
+
+
+def split(
+    beams: Beams,
+    first: np.ndarray,
+    stop: np.ndarray,
+    sigmas: float,
+    z: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Iterative end-point fit: split every cluster until each piece is a line.
+
+    A piece ``[a, b]`` (inclusive) is split at its point farthest from the chord ``p_a p_b``
+    (in stds of the point's and the chord's noise) while that point is more than
+    ``sigmas`` stds off the chord or the piece fails the line test of
+    :func:`line_misfit`; the two halves share the split point. All pieces of one depth
+    are split at once.
+
+    Args:
+        beams: the beams (laser frame).
+        first, stop: ``(C,)`` the clusters as half-open index ranges.
+        sigmas: the distance threshold in stds; ``z``: the normal quantile of the
+            chi-square test.
+
+    Returns:
+        ``(a, b)``: ``(K,)`` inclusive end indices of the pieces, in beam order;
+        neighbouring pieces of one cluster share an end index.
+    """
+    x, y, var = beams.x, beams.y, beams.sigma ** 2
+    done_a: list[np.ndarray] = []
+    done_b: list[np.ndarray] = []
+    a = np.asarray(first, dtype=np.intp)
+    b = np.asarray(stop, dtype=np.intp) - 1
+    is_first = np.zeros(len(beams), dtype=bool)
+    is_last = np.zeros(len(beams), dtype=bool)
+    is_first[a] = True
+    is_last[b] = True
+    # Pieces that pass the distance test wait here for the (costlier) line test, which is
+    # run on all of them at once when no piece is left to split by distance.
+    held: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    while a.size or held:
+        if not a.size:
+            ha, hb, hk = (np.concatenate(parts) for parts in zip(*held, strict=True))
+            held = []
+            # a split point may belong to either wall, so the line test leaves it out
+            bad = line_misfit(beams, ha + ~is_first[ha], hb - ~is_last[hb], sigmas, z) > 1.0
+            done_a.append(ha[~bad])
+            done_b.append(hb[~bad])
+            a = np.concatenate((ha[bad], hk[bad]))
+            b = np.concatenate((hk[bad], hb[bad]))
+            continue
+        has_inside = b - a >= 2
+        if not np.all(has_inside):
+            done_a.append(a[~has_inside])
+            done_b.append(b[~has_inside])
+            a, b = a[has_inside], b[has_inside]
+            if not a.size:
+                continue
+        index, group, starts = _group_indices(a + 1, b)
+        xa, ya = x[a], y[a]
+        dx, dy = x[b] - xa, y[b] - ya
+        # squared distance to the chord over the squared threshold: k² (var_i + mean var)
+        cross = dx[group] * (y[index] - ya[group]) - dy[group] * (x[index] - xa[group])
+        chord_var = 0.5 * (var[a] + var[b])
+        ratio = cross * cross / ((dx * dx + dy * dy + 1e-24)[group]
+                                 * (var[index] + chord_var[group]))
+        worst, at = _group_argmax(ratio, group, starts)
+        k = index[at]
+        cut = worst > sigmas * sigmas
+        # (all points exactly on the chord: nowhere to split, and the piece is a line)
+        on_chord = worst <= 0.0
+        done_a.append(a[on_chord])
+        done_b.append(b[on_chord])
+        wait = ~cut & ~on_chord
+        if np.any(wait):
+            held.append((a[wait], b[wait], k[wait]))
+        a, b = np.concatenate((a[cut], k[cut])), np.concatenate((k[cut], b[cut]))
+    a = np.concatenate(done_a) if done_a else np.zeros(0, dtype=np.intp)
+    b = np.concatenate(done_b) if done_b else np.zeros(0, dtype=np.intp)
+    order = np.lexsort((b, a))
+    return a[order], b[order]
 
 
 # ----------------------------------------------------------------------------- merge
 
 
-def merge(
-    points: np.ndarray,
-    sigma: np.ndarray,
-    a: np.ndarray,
-    b: np.ndarray,
-    sigmas: float,
-    moments: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+def merge(beams: Beams, a: np.ndarray, b: np.ndarray, sigmas: float,
+          z: float) -> tuple[np.ndarray, np.ndarray]:
     """Merge neighbouring pieces (sharing an end point) that together are one line.
 
-    Two neighbours merge when every point of their union lies within the split threshold
-    of the union's line; of overlapping candidates the better fitting pair merges first,
-    and the test is repeated until nothing merges.
+    Two neighbours merge when their union passes the line test of :func:`line_misfit`
+    (the split's; the union's outer ends, where shared with further pieces, are left out
+    of the test as in the split); of overlapping candidates the better fitting pair
+    merges first, and the test is repeated until nothing merges.
 
     Args:
-        points, sigma: ``(N, 2)`` points (m) and ``(N,)`` range stds (m).
+        beams: the beams (laser frame).
         a, b: ``(K,)`` inclusive end indices of the pieces, as :func:`split` returns them.
-        sigmas: the threshold in stds (the same as the split's).
-        moments: the cumulative moments of the points (:func:`_moments`).
+        sigmas, z: the thresholds of the line test (the split's).
 
     Returns:
         ``(a, b)`` of the merged pieces.
     """
     while True:
-        pair = np.flatnonzero(b[:-1] == a[1:])
+        shared_before, shared_after = shared_ends(a, b)
+        pair = np.flatnonzero(shared_after)
         if not pair.size:
             return a, b
-        lo, hi = a[pair], b[pair + 1]
-        rho, alpha, *_ = _lines_from_moments(moments[hi + 1] - moments[lo])
-        index, group = _group_indices(lo, hi + 1)
-        p = points[index]
-        distance = np.abs(p[:, 0] * np.cos(alpha)[group] + p[:, 1] * np.sin(alpha)[group]
-                          - rho[group])
-        ratio = distance / _chord_threshold(sigma[index], sigma[lo][group], sigma[hi][group],
-                                            sigmas)
-        worst = np.maximum.reduceat(ratio, np.cumsum(hi + 1 - lo) - (hi + 1 - lo))
-        # A pair merges when it fits and fits better than the overlapping pairs beside it.
-        score = np.full(len(a), np.inf)
-        score[pair] = worst
-        left = np.full(len(a), np.inf)
-        left[1:] = score[:-1]
-        right = np.full(len(a), np.inf)
-        right[:-1] = score[1:]
-        chosen = np.flatnonzero((score <= 1.0) & (score < left) & (score <= right))
+        lo = a[pair] + shared_before[pair]
+        hi = b[pair + 1] - shared_after[pair + 1]
+        score = np.full(len(a) + 1, np.inf)
+        score[pair + 1] = line_misfit(beams, lo, hi, sigmas, z)
+        # score[j + 1] is the pair (j, j + 1): it merges when it fits and fits better than
+        # the overlapping pairs beside it.
+        here, left, right = score[1:-1], score[:-2], score[2:]
+        chosen = np.flatnonzero((here <= 1.0) & (here < left) & (here <= right))
         if not chosen.size:
             return a, b
         b = b.copy()
@@ -364,72 +437,105 @@ def merge(
         a, b = a[keep], b[keep]
 
 
-# --------------------------------------------------------------- breakpoint trimming
+# -------------------------------------------------------------- breakpoint refinement
 
 
-def breakpoint_trim(
-    points: np.ndarray,
-    sigma: np.ndarray,
+def refine_breakpoints(
+    beams: Beams,
     a: np.ndarray,
     b: np.ndarray,
     drop: int,
     sigmas: float,
-    moments: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """How many points to leave out of each fit at the breakpoints it shares.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Place each shared breakpoint at the vertex and leave its ambiguous beams out.
 
-    Near the vertex of two walls the split cannot tell which wall a point belongs to: a
-    point of one wall that lands in the other's fit pulls that line towards the vertex
-    and biases the corner. So at every shared breakpoint at least ``drop`` points are
-    left out of both fits (the shared point and its neighbours), and further the run of
-    points next to the breakpoint that lies within ``sigmas`` range stds of the
-    *neighbour's* line (fitted without them) — the points that could be the neighbour's.
-    At most half of a segment is left out this way (nearly collinear neighbours, which
-    make no corner, would otherwise eat each other).
+    The split puts a breakpoint at the point farthest from a chord, which depends on that
+    point's noise, and any rule that drops points by their own noisy positions selects
+    on the noise and biases the fits. So both are decided from the lines alone:
+
+    1. the two neighbours are fitted without the ``drop`` beams around their shared
+       beam; where their lines meet (at more than 10°), the breakpoint moves to the beam
+       pointing closest to the vertex — beam angles are exact;
+    2. a beam is ambiguous when the point where it meets its own line lies within
+       ``sigmas`` stds (of its noise across the other line) of the neighbour's line; the
+       ambiguous beams next to the breakpoint, and at least ``drop``, are left out of the
+       fit. At most half of a segment is left out.
 
     Args:
-        points, sigma: ``(N, 2)`` points (m) and ``(N,)`` range stds (m).
+        beams: the beams (laser frame).
         a, b: ``(K,)`` inclusive end indices of the pieces (neighbours share an end).
-        drop: the fewest points left out at a shared breakpoint.
-        sigmas: the ambiguity threshold in range stds.
-        moments: the cumulative moments of the points (:func:`_moments`).
+        drop: the fewest beams left out at a shared breakpoint (the shared one + more).
+        sigmas: the ambiguity threshold in stds.
 
     Returns:
-        ``(drop_first, drop_last)`` ``(K,)``: points left out at the start and at the end.
+        ``(a, b, drop_first, drop_last)``: the pieces with moved breakpoints, and how
+        many beams to leave out of each fit at its start and at its end.
     """
     k = len(a)
     shared_before, shared_after = shared_ends(a, b)
     drop_first = np.where(shared_before, drop, 0)
     drop_last = np.where(shared_after, drop, 0)
     first, stop = a + drop_first, b + 1 - drop_last
-    fits = stop - first >= 2
-    if not np.any(shared_after[:-1] & fits[:-1] & fits[1:]):
-        return drop_first, drop_last
+    fits = stop - first >= 3
+    joint = np.flatnonzero(shared_after[:-1] & fits[:-1] & fits[1:])
+    if not joint.size:
+        return a, b, drop_first, drop_last
+    m = beams.moments
     safe_first = np.where(fits, first, a)
-    safe_stop = np.where(fits, stop, np.maximum(a + 2, b + 1))
-    rho, alpha, *_ = _lines_from_moments(moments[safe_stop] - moments[safe_first])
-    rho = np.where(fits, rho, np.nan)
-    length = b + 1 - a
-    index, group = _group_indices(a, b + 1)
-    local = index - a[group]
-    starts = np.cumsum(length) - length
+    safe_stop = np.where(fits, stop, np.minimum(a + 3, b + 1))
+    rho, alpha, *_ = _lines_from_moments(m[safe_stop] - m[safe_first])
     cos_a, sin_a = np.cos(alpha), np.sin(alpha)
-    # the neighbour's line beside each point: the next segment's at the end, the
-    # previous one's at the start (NaN where there is none, which is never ambiguous)
+
+    # 1. the breakpoint at the beam nearest to the vertex of the two lines
+    i, j = joint, joint + 1
+    det = cos_a[i] * sin_a[j] - sin_a[i] * cos_a[j]
+    meets = np.abs(det) > np.sin(_MIN_MEETING_ANGLE)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vx = (sin_a[j] * rho[i] - sin_a[i] * rho[j]) / det
+        vy = (cos_a[i] * rho[j] - cos_a[j] * rho[i]) / det
+    angles = beams.angles
+    old = b[i]
+    # the bearing of the vertex, unwrapped next to the old breakpoint's beam
+    bearing = angles[old] + np.angle(np.exp(1j * (np.arctan2(vy, vx) - angles[old])))
+    new = np.clip(np.searchsorted(angles, bearing), 1, len(angles) - 1)
+    new -= np.abs(angles[new - 1] - bearing) <= np.abs(angles[new] - bearing)
+    # it stays strictly inside both pieces, each keeping at least half of its beams
+    low = np.maximum(a[i] + 1, old - (old - a[i]) // 2)
+    high = np.minimum(b[j] - 1, old + (b[j] - old) // 2)
+    moved = np.where(meets & (new >= low) & (new <= high), new, old)
+    a, b = a.copy(), b.copy()
+    b[i] = moved
+    a[j] = moved
+
+    # 2. the ambiguous beams beside each breakpoint, from the lines
+    length = b + 1 - a
+    index, group, starts = _group_indices(a, b + 1)
+    local = index - a[group]
+    has_next = np.zeros(k, dtype=bool)
+    has_prev = np.zeros(k, dtype=bool)
+    has_next[i] = meets
+    has_prev[j] = meets
     nxt = np.minimum(group + 1, k - 1)
     prv = np.maximum(group - 1, 0)
-    limit = sigmas * sigma[index]
-    with np.errstate(invalid="ignore"):
-        p = points[index]
-        d_next = np.abs(p[:, 0] * cos_a[nxt] + p[:, 1] * sin_a[nxt] - rho[nxt])
-        d_prev = np.abs(p[:, 0] * cos_a[prv] + p[:, 1] * sin_a[prv] - rho[prv])
-        near_next = shared_after[group] & (d_next < limit)
-        near_prev = shared_before[group] & (d_prev < limit)
-    last_clear = np.maximum.reduceat(np.where(near_next, -1, local), starts)
-    first_clear = np.minimum.reduceat(np.where(near_prev, length[group], local), starts)
+    cos_b, sin_b = beams.c[index], beams.s[index]
+    limit = sigmas * beams.sigma[index]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # where the beam meets its own segment's line (noise-free along the beam)
+        reach = rho[group] / (cos_b * cos_a[group] + sin_b * sin_a[group])
+        qx, qy = reach * cos_b, reach * sin_b
+        across_next = np.maximum(np.abs(cos_b * cos_a[nxt] + sin_b * sin_a[nxt]),
+                                 _ACROSS_FLOOR)
+        across_prev = np.maximum(np.abs(cos_b * cos_a[prv] + sin_b * sin_a[prv]),
+                                 _ACROSS_FLOOR)
+        near_next = has_next[group] & (reach > 0) & (
+            np.abs(qx * cos_a[nxt] + qy * sin_a[nxt] - rho[nxt]) < limit * across_next)
+        near_prev = has_prev[group] & (reach > 0) & (
+            np.abs(qx * cos_a[prv] + qy * sin_a[prv] - rho[prv]) < limit * across_prev)
+    nearest_next = np.minimum.reduceat(np.where(near_next, local, length[group]), starts)
+    farthest_prev = np.maximum.reduceat(np.where(near_prev, local, -1), starts)
     cap = length // 2
-    drop_last = np.where(shared_after, np.maximum(drop_last,
-                                                  np.minimum(length - 1 - last_clear, cap)), 0)
-    drop_first = np.where(shared_before, np.maximum(drop_first, np.minimum(first_clear, cap)),
-                          0)
-    return drop_first, drop_last
+    drop_last = np.where(shared_after,
+                         np.maximum(drop, np.minimum(length - nearest_next, cap)), 0)
+    drop_first = np.where(shared_before,
+                          np.maximum(drop, np.minimum(farthest_prev + 1, cap)), 0)
+    return a, b, drop_first, drop_last

@@ -13,7 +13,7 @@ import pytest
 
 from segmentation import SegmentationConfig, extract
 from segmentation.corners import corner_jacobian, intersect
-from segmentation.lines import fit_lines, line_range_jacobian
+from segmentation.lines import Beams, fit_lines, line_range_jacobian
 
 STEP = 1e-7
 
@@ -57,7 +57,7 @@ def test_line_covariance_is_the_propagated_range_noise() -> None:
     angles, ranges = np.r_[a1, a2], np.r_[r1, r2]
     sigma = rng.uniform(0.005, 0.02, ranges.shape)
     first, stop = np.array([0, 40]), np.array([40, 65])
-    rho, alpha, cov = fit_lines(angles, ranges, sigma, first, stop)
+    rho, alpha, cov = fit_lines(Beams.from_polar(angles, ranges, sigma), first, stop)
     for k in range(2):
         part = slice(first[k], stop[k])
         r, a, jac = line_range_jacobian(angles[part], ranges[part], sigma[part])
