@@ -9,9 +9,11 @@ that changes every step (as EKF corrections would), so nothing is cached across 
 Timed per step, as the pipeline calls them (DESIGN steps 3 and 9): ``partition_scan``,
 one ``integrate`` per observed corner (its part of the scan in its frame), ``add_feature``
 + ``integrate`` + ``transfer_to_new`` for a corner seen for the first time, and
-``repartition`` every ``repartition_every`` steps. Prints the median and p95 per step
-(all steps, and the steps with 80-120 features), the repartition time, the amortised
-mean, and the local maps' memory at the end.
+``repartition`` every ``repartition_every`` steps; cutting the scan into its parts (the
+pipeline's work) is timed with them. Prints the median and p95 per step (all steps, and
+the steps with 80-120 features; wall and CPU time), the module's calls alone, one
+``integrate``, ``transfer_to_new`` and ``repartition`` alone, the amortised mean, and the
+local maps' memory at the end.
 
     python examples/bench_local_maps.py [--pillars 75] [--seed 0]
 """
@@ -90,7 +92,8 @@ def main() -> None:
     known: list[int] = []
     step_ms, step_cpu_ms, repartition_ms, repartition_step = [], [], [], []
     corners_seen, sizes, scan_sizes = [], [], []
-    parts: dict[str, list[float]] = {"partition": [], "integrate": [], "transfer": []}
+    parts: dict[str, list[float]] = {"partition": [], "integrate": [], "transfer": [],
+                                     "own": []}
     length = args.pillars * PITCH + PITCH / 2
     steps = int((length - 1.0) / STEP)
     for k in range(steps):
@@ -113,21 +116,23 @@ def main() -> None:
         wall0, cpu0 = time.perf_counter(), time.process_time()
         labels = partition_scan(points_robot, observed[:, :2])
         wall1 = time.perf_counter()
-        integrate_s = 0.0
+        integrate_s = transfer_s = 0.0
         for j, fid in enumerate(visible.tolist()):
             part_feature = inverse_transform_points(observed[j], points_robot[labels == j])
+            t0 = time.perf_counter()
             if fid in new:
                 maps.add_feature(fid)
-            t0 = time.perf_counter()
             maps.integrate(fid, part_feature, features_world, ids)
-            integrate_s += time.perf_counter() - t0
+            t1 = time.perf_counter()
+            integrate_s += t1 - t0
             if fid in new:
-                t0 = time.perf_counter()
                 maps.transfer_to_new(fid, features_world, ids)
-                parts["transfer"].append(1e3 * (time.perf_counter() - t0))
+                transfer_s += time.perf_counter() - t1
+                parts["transfer"].append(1e3 * (time.perf_counter() - t1))
         wall2 = time.perf_counter()
         parts["partition"].append(1e3 * (wall1 - wall0))
         parts["integrate"].append(1e3 * integrate_s / max(len(visible), 1))
+        parts["own"].append(1e3 * (wall1 - wall0 + integrate_s + transfer_s))
         if (k + 1) % config.repartition_every == 0:
             maps.repartition(features_world, ids)
             repartition_ms.append(1e3 * (time.perf_counter() - wall2))
@@ -153,6 +158,9 @@ def main() -> None:
           f"{np.median(cpu_array[plain]):.3f} ms")
     print(f"  at 80-120 features:   wall median {np.median(step_ms_array[window]):.3f} ms, "
           f"cpu median {np.median(cpu_array[window]):.3f} ms ({window.sum()} steps)")
+    own = np.array(parts["own"])
+    print(f"  the module's calls alone (without cutting the scan into parts): median "
+          f"{np.median(own[plain]):.3f} ms, at 80-120 features {np.median(own[window]):.3f} ms")
     print(f"  partition_scan alone: median {np.median(parts['partition']):.3f} ms; one "
           f"integrate: median {np.median(parts['integrate']):.3f} ms; "
           f"transfer_to_new ({len(parts['transfer'])} calls): median "
