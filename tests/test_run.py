@@ -18,7 +18,8 @@ from vorslam.runner import run_log
 from vorslam.sim import load_world, simulate, write_simulation
 
 RUN_FILES = ("trajectory.tum", "pose_covariance.csv", "features.csv", "associations.csv",
-             "config.toml", "summary.json", "local_maps.npz")
+             "config.toml", "summary.json", "local_maps.npz", "cells.geojson", "map.pgm",
+             "map.yaml")
 
 
 @pytest.fixture(scope="module")

@@ -21,6 +21,7 @@ from segmentation import SegmentationConfig
 from vorslam.association.config import AssociationConfig
 from vorslam.ekf import EKFConfig
 from vorslam.errors import ConfigError
+from vorslam.io.output import OutputConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 from vorslam.pipeline import PipelineConfig
 from vorslam.voronoi import LocalMapConfig
@@ -37,6 +38,7 @@ class Config:
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
     association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
+    output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:
         for name, _ in CONFIG_SECTIONS:

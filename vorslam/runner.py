@@ -17,11 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from vorslam._version import __version__
 from vorslam.config import Config, config_to_dict, dump_config
 from vorslam.io.logs import open_log
+from vorslam.io.maps import (
+    OccupancyGridBuilder,
+    map_bounds,
+    write_cells_geojson,
+    write_local_maps_npz,
+    write_map_pgm_yaml,
+)
 from vorslam.io.options import LogOptions
 from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
 from vorslam.pipeline import SLAM, Oracle, StepRecord
@@ -91,6 +96,10 @@ def run_log(
     reader = open_log(log_path, options or LogOptions())
     slam = SLAM(config, simulated=reader.meta.simulated, oracle=oracle)
     atomic_write_text(out / "config.toml", dump_config(config))
+    output = config.output
+    grid = (OccupancyGridBuilder(output.occupancy_resolution,
+                                 max_range=output.occupancy_max_range)
+            if output.occupancy else None)
     files = StepFiles(out)
     interrupted = False
     first_stamp: float | None = None
@@ -111,6 +120,10 @@ def run_log(
                 break
             record: StepRecord = slam.step(scan)
             files.write(record)
+            if grid is not None:
+                # The filtered pose of each scan is what trajectory.tum holds: the grid is
+                # built from exactly the published trajectory, without re-reading the log.
+                grid.add_scan(record.pose, scan.points_robot(), scan.laser_pose[:2])
             first_stamp = scan.timestamp if first_stamp is None else first_stamp
             last_stamp = scan.timestamp
             if progress is not None:
@@ -123,19 +136,25 @@ def run_log(
             signal.signal(signal.SIGTERM, previous_handler)
         files.close()
         summary = _finish(out, slam, reader, started, interrupted, first_stamp, last_stamp,
-                          config)
+                          config, grid)
     return RunResult(out, summary, slam)
 
 
 def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: bool,
-            first_stamp: float | None, last_stamp: float | None, config: Config) -> dict:
+            first_stamp: float | None, last_stamp: float | None, config: Config,
+            grid: OccupancyGridBuilder | None) -> dict:
     """Write the end-of-run files and the summary; returns the summary."""
     slam.finish()
     table = slam.feature_table()
     write_features_csv(out / "features.csv", table)
-    np.savez_compressed(out / "local_maps.npz", **{
-        f"f{int(fid)}": slam.local_maps.points(int(fid)) if int(fid) in slam.local_maps
-        else np.zeros((0, 2)) for fid in table["ids"]})
+    write_local_maps_npz(out / "local_maps.npz", slam.local_maps, table["ids"])
+    map_points, _ = slam.local_maps.all_world_points(table["features"], table["ids"])
+    bounds = map_bounds(table["features"], map_points, margin=config.output.cells_margin)
+    write_cells_geojson(out / "cells.geojson", table["features"], table["ids"], bounds,
+                        slam.local_maps)
+    if grid is not None:
+        grid.add_occupied(map_points)
+        write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started
     duration = (last_stamp - first_stamp) if first_stamp is not None else 0.0
     summary = {
