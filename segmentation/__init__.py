@@ -16,7 +16,7 @@ A leaf package: it imports numpy and scipy only, nothing of ``vorslam``.
 """
 
 from segmentation.config import SegmentationConfig
-from segmentation.extract import CONCAVE, CONVEX, Corners, Extraction, Segments, extract
+from segmentation.extraction import CONCAVE, CONVEX, Corners, Extraction, Segments, extract
 from segmentation.noise import range_limits, range_sigma, resolve_model
 
 __all__ = [

@@ -374,10 +374,10 @@ def split(
         xa, ya = x[a], y[a]
         dx, dy = x[b] - xa, y[b] - ya
         # squared distance to the chord over the squared threshold: k² (var_i + mean var)
-        cross = dx[group] * (y[index] - ya[group]) - dy[group] * (x[index] - xa[group])
-        chord_var = 0.5 * (var[a] + var[b])
-        ratio = cross * cross / ((dx * dx + dy * dy + 1e-24)[group]
-                                 * (var[index] + chord_var[group]))
+        cross = (x[index] * dy[group] - y[index] * dx[group]
+                 - (xa * dy - ya * dx)[group])
+        ratio = cross * cross / ((dx * dx + dy * dy + 1e-24)[group] * (
+            var[index] + (0.5 * (var[a] + var[b]))[group]))
         worst, at = _group_argmax(ratio, group, starts)
         k = index[at]
         cut = worst > sigmas * sigmas
@@ -396,6 +396,29 @@ def split(
 
 
 # ----------------------------------------------------------------------------- merge
+
+
+def _may_merge(beams: Beams, a: np.ndarray, b: np.ndarray, pair: np.ndarray, lo: np.ndarray,
+               hi: np.ndarray, sigmas: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The candidate pairs whose two pieces could be one line, by a cheap test first.
+
+    From the moments alone: the direction std of a piece is at most ``sigma_rms / sqrt(S)``
+    (``S`` the scatter along it), since the noise across a line is at most the range
+    noise. Pieces whose directions differ by more than ``2 sigmas`` of that cannot pass
+    the full test, which then runs only on the rest (the few pairs a split cut too
+    finely).
+    """
+    m = beams.moments
+    parts = np.concatenate((m[b[pair] + 1] - m[a[pair]], m[b[pair + 1] + 1] - m[a[pair + 1]]))
+    _, alpha, mean_x, mean_y, num, den = _lines_from_moments(parts)
+    n = parts[:, 0]
+    total = parts[:, 3] + parts[:, 4] - n * (mean_x * mean_x + mean_y * mean_y)
+    along = 0.5 * (total + np.hypot(num, den))  # the larger eigenvalue of the scatter
+    var_alpha = (parts[:, 6] + parts[:, 7]) / n / np.maximum(along, 1e-300)
+    half = len(pair)
+    turn = np.abs(np.angle(np.exp(2j * (alpha[:half] - alpha[half:])))) / 2  # mod pi
+    ok = turn <= 2.0 * sigmas * np.sqrt(var_alpha[:half] + var_alpha[half:])
+    return pair[ok], lo[ok], hi[ok]
 
 
 def merge(beams: Beams, a: np.ndarray, b: np.ndarray, sigmas: float,
@@ -422,6 +445,7 @@ def merge(beams: Beams, a: np.ndarray, b: np.ndarray, sigmas: float,
             return a, b
         lo = a[pair] + shared_before[pair]
         hi = b[pair + 1] - shared_after[pair + 1]
+        pair, lo, hi = _may_merge(beams, a, b, pair, lo, hi, sigmas)
         score = np.full(len(a) + 1, np.inf)
         score[pair + 1] = line_misfit(beams, lo, hi, sigmas, z)
         # score[j + 1] is the pair (j, j + 1): it merges when it fits and fits better than
@@ -438,6 +462,43 @@ def merge(beams: Beams, a: np.ndarray, b: np.ndarray, sigmas: float,
 
 
 # -------------------------------------------------------------- breakpoint refinement
+
+
+def dissolve_short(a: np.ndarray, b: np.ndarray, min_beams: int) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+    """Remove pieces of fewer than ``min_beams`` beams that sit between two neighbours.
+
+    The split often cuts the few beams at a vertex into a piece of their own (two cuts a
+    beam apart); such a piece is too short to be a wall and would keep its neighbours
+    from meeting in a corner. The neighbours are joined in the middle of it instead
+    (:func:`refine_breakpoints` then moves the joint to their vertex).
+
+    Args:
+        a, b: ``(K,)`` inclusive end indices of the pieces (neighbours share an end).
+        min_beams: the fewest beams of a piece that stays.
+
+    Returns:
+        ``(a, b)`` without the dissolved pieces.
+    """
+    shared_before, shared_after = shared_ends(a, b)
+    short = (b + 1 - a < min_beams) & shared_before & shared_after
+    if not np.any(short):
+        return a, b
+    a, b = a.copy(), b.copy()
+    k = 0
+    while k < len(a):
+        if not short[k]:
+            k += 1
+            continue
+        run_end = k
+        while run_end + 1 < len(a) and short[run_end + 1]:
+            run_end += 1
+        joint = (a[k] + b[run_end]) // 2
+        b[k - 1] = joint  # pieces k - 1 and run_end + 1 exist: the run is shared on both sides
+        a[run_end + 1] = joint
+        k = run_end + 1
+    return a[~short], b[~short]
+
 
 
 def refine_breakpoints(

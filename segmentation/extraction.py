@@ -35,6 +35,7 @@ from segmentation.corners import corners_from_lines
 from segmentation.lines import (
     Beams,
     breakpoint_clusters,
+    dissolve_short,
     fit_lines,
     merge,
     refine_breakpoints,
@@ -269,6 +270,7 @@ def _segments_and_corners(beams: Beams, first: np.ndarray, stop: np.ndarray,
     z = float(ndtri(config.line_probability))
     a, b = split(beams, first, stop, config.split_sigmas, z)
     a, b = merge(beams, a, b, config.split_sigmas, z)
+    a, b = dissolve_short(a, b, config.min_segment_points)
     a, b, drop_first, drop_last = refine_breakpoints(
         beams, a, b, 1 + config.breakpoint_trim, config.ambiguity_sigmas)
     fit_first = a + drop_first
