@@ -262,11 +262,10 @@ class SLAM:
     # ------------------------------------------------------------------ 3. partition
     def _partition(self, points_robot: np.ndarray, observations: Observations
                    ) -> list[np.ndarray]:
-        """The scan split by the Voronoi diagram of the observed corners: part ``o'_j``
-        ``(N_j, 2)`` of every observation, in the observed corner's frame ``F_f'j``."""
+        """The scan split by the Voronoi diagram of the observed corners (DESIGN step 3):
+        the part ``o'_j`` ``(N_j, 2)`` of every observation, robot frame."""
         labels = partition_scan(points_robot, observations.z[:, :2])
-        return [inverse_transform_points(observations.z[j], points_robot[labels == j])
-                for j in range(len(observations))]
+        return [points_robot[labels == j] for j in range(len(observations))]
 
     # ------------------------------------------------------------------ 9. local maps
     def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
@@ -275,15 +274,24 @@ class SLAM:
         New features first take over the points of their neighbours that now lie in their
         cells; then every matched or new feature keeps the points of its part ``o'_j``
         inside its global cell. Parts of rejected corners are not stored.
+
+        A part goes into its feature's frame by the filter's posterior relative pose
+        ``⊖x_r ⊕ f_i`` rather than by the raw corner ``z_j``: both relate the scan to the
+        feature without the robot's world pose, but the posterior fuses every observation
+        of the feature, while one corner's bisector is off by about 1.5° (2.5 cm at 1 m),
+        which would smear the map around its vertex.
         """
         ids = self.ekf.ids
         features_world = self.ekf.features()
+        robot = self.ekf.robot
         for row in rows:
             if row.decision == NEW:
                 self.local_maps.transfer_to_new(row.chosen, features_world, ids)
         for row in rows:
             if row.decision in (MATCHED, NEW):
-                self.local_maps.integrate(row.chosen, parts[row.obs], features_world, ids)
+                frame = relative(robot, features_world[self.ekf.slot(row.chosen)])
+                points_feature = inverse_transform_points(frame, parts[row.obs])
+                self.local_maps.integrate(row.chosen, points_feature, features_world, ids)
         if self.steps_done > 0 and self.steps_done % self.config.local_maps.repartition_every == 0:
             self.local_maps.repartition(features_world, ids)
 
