@@ -1,0 +1,155 @@
+"""Environment visibility (paper eqs. 18-21): the VS / VB comparison of the surroundings of
+a map feature and of an observed corner, each seen from its own feature frame.
+
+A **visibility profile** of a point set seen from a frame origin is, over ``B`` equal
+angular bins of the full circle, the range of the nearest point in each bin (points
+closer than ``r_min`` ignored: they are the corner's own walls); an empty run of bins is
+filled by linear interpolation of the range when the two points bounding it are closer
+than ``gap`` (a sparse wall is bridged, a door-sized opening is not). With ``r1``, ``r2``
+the profiles of the two sides (map side, observation side):
+
+* ``VS = Σ 0.5 |r1² − r2²| Δθ`` over the bins where both sides have a range: the area
+  between the two visibility contours (m², paper eq. 20);
+* ``VB = Σ Δθ`` over the bins inside the angular span the observation side covers where
+  exactly one side has a range (rad, paper eq. 21).
+
+Everything is vectorised: binning is a sort with a minimum per bin, gap filling one
+``searchsorted``; there is no Python loop over points or runs of bins.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A visibility profile: ``ranges (B,)`` m (inf where empty) over bins of width
+    ``2π / B`` starting at angle -π."""
+
+    ranges: np.ndarray
+
+    @property
+    def bins(self) -> int:
+        """Number of bins B."""
+        return len(self.ranges)
+
+    @property
+    def covered(self) -> np.ndarray:
+        """``(B,)`` True where the profile has a range."""
+        return np.isfinite(self.ranges)
+
+
+def bin_centres(bins: int) -> np.ndarray:
+    """Angles ``(B,)`` of the bin centres, rad, from ``-π + Δθ/2``."""
+    width = TWO_PI / bins
+    return -np.pi + width * (np.arange(bins) + 0.5)
+
+
+def visibility_profile(points: np.ndarray, bins: int = 1024, r_min: float = 0.15,
+                       gap: float = 0.4, r_max: float = np.inf) -> Profile:
+    """The visibility profile of ``(N, 2)`` points seen from the origin of their frame.
+
+    Points closer than ``r_min`` or farther than ``r_max`` (m) are ignored. Empty runs of
+    bins between two points closer than ``gap`` (m) to each other are filled by linear
+    interpolation of the range over the angle.
+    """
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    ranges = np.full(bins, np.inf)
+    r = np.hypot(points[:, 0], points[:, 1])
+    keep = (r >= r_min) & (r <= r_max) & np.isfinite(r)
+    if not keep.any():
+        return Profile(ranges)
+    r = r[keep]
+    theta = np.arctan2(points[keep, 1], points[keep, 0])
+    index = np.floor((theta + np.pi) * (bins / TWO_PI)).astype(np.int64) % bins
+    # Nearest point per bin: sort by (bin, range) and keep each bin's first entry.
+    order = np.lexsort((r, index))
+    index, r = index[order], r[order]
+    first = np.r_[True, index[1:] != index[:-1]]
+    ranges[index[first]] = r[first]
+    return Profile(_fill_gaps(ranges, gap))
+
+
+def _fill_gaps(ranges: np.ndarray, gap: float) -> np.ndarray:
+    """Fill empty runs of bins bounded by two points closer than ``gap`` (circularly)."""
+    bins = len(ranges)
+    covered = np.flatnonzero(np.isfinite(ranges))
+    if len(covered) < 2 or gap <= 0:
+        return ranges
+    empty = np.flatnonzero(~np.isfinite(ranges))
+    if len(empty) == 0:
+        return ranges
+    # Bounding covered bins of every empty bin (circular).
+    after = np.searchsorted(covered, empty)
+    right = covered[after % len(covered)]
+    left = covered[(after - 1) % len(covered)]
+    span = (right - left) % bins  # bins from left to right (the run plus one)
+    span = np.where(span == 0, bins, span)
+    offset = (empty - left) % bins
+    centres = bin_centres(bins)
+    r_left, r_right = ranges[left], ranges[right]
+    chord = np.hypot(r_left * np.cos(centres[left]) - r_right * np.cos(centres[right]),
+                     r_left * np.sin(centres[left]) - r_right * np.sin(centres[right]))
+    fill = (chord < gap) & (span > 1)
+    t = offset / span
+    out = ranges.copy()
+    out[empty[fill]] = (r_left + t * (r_right - r_left))[fill]
+    return out
+
+
+def observation_span(profile: Profile) -> np.ndarray:
+    """``(B,)`` the bins of the smallest circular arc that contains every covered bin
+    (the angular span the observation side covers)."""
+    covered = profile.covered
+    bins = profile.bins
+    span = np.zeros(bins, dtype=bool)
+    idx = np.flatnonzero(covered)
+    if len(idx) == 0:
+        return span
+    if len(idx) == 1:
+        span[idx] = True
+        return span
+    # The complement of the largest empty circular run between consecutive covered bins.
+    gaps = np.diff(np.r_[idx, idx[0] + bins])
+    k = int(np.argmax(gaps))
+    start = idx[(k + 1) % len(idx)]
+    length = bins - int(gaps[k]) + 1
+    span[(start + np.arange(length)) % bins] = True
+    return span
+
+
+@dataclass(frozen=True)
+class Visibility:
+    """The VS / VB comparison of two sides (paper eqs. 20-21)."""
+
+    vs: float  # m², area between the two contours where both sides have a range
+    vb: float  # rad, angle inside the observation's span where exactly one side has one
+    both: int  # bins where both sides have a range
+    span: int  # bins of the observation's span
+
+
+def compare_profiles(map_side: Profile, observation_side: Profile,
+                     mask: np.ndarray | None = None) -> Visibility:
+    """VS and VB of two profiles over the same bins; ``mask (B,)`` restricts the bins
+    compared (e.g. the half plane in front of the corner in the paper's variant)."""
+    bins = map_side.bins
+    width = TWO_PI / bins
+    r1, r2 = map_side.ranges, observation_side.ranges
+    c1, c2 = map_side.covered, observation_side.covered
+    span = observation_span(observation_side)
+    if mask is not None:
+        c1, c2, span = c1 & mask, c2 & mask, span & mask
+    both = c1 & c2
+    vs = 0.5 * float(np.sum(np.abs(r1[both] ** 2 - r2[both] ** 2))) * width
+    vb = float(np.count_nonzero(span & (c1 ^ c2))) * width
+    return Visibility(vs, vb, int(both.sum()), int(span.sum()))
+
+
+def front_half_plane(bins: int) -> np.ndarray:
+    """``(B,)`` the bins in front of the corner (|θ| < π/2, along its bisector ``phi``)."""
+    return np.abs(bin_centres(bins)) < 0.5 * np.pi
