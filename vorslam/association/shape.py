@@ -13,7 +13,7 @@ the profiles of the two sides (map side, observation side):
 * ``VB = Σ Δθ`` over the bins inside the angular span the observation side covers where
   exactly one side has a range (rad, paper eq. 21).
 
-Everything is vectorised: binning is a sort with a minimum per bin, gap filling one
+Everything is vectorised: binning is one unbuffered minimum per bin, gap filling one
 ``searchsorted``; there is no Python loop over points or runs of bins.
 """
 
@@ -67,11 +67,7 @@ def visibility_profile(points: np.ndarray, bins: int = 1024, r_min: float = 0.15
     r = r[keep]
     theta = np.arctan2(points[keep, 1], points[keep, 0])
     index = np.floor((theta + np.pi) * (bins / TWO_PI)).astype(np.int64) % bins
-    # Nearest point per bin: sort by (bin, range) and keep each bin's first entry.
-    order = np.lexsort((r, index))
-    index, r = index[order], r[order]
-    first = np.r_[True, index[1:] != index[:-1]]
-    ranges[index[first]] = r[first]
+    np.minimum.at(ranges, index, r)  # nearest point per bin (unbuffered: 30x a sort)
     return Profile(_fill_gaps(ranges, gap))
 
 
