@@ -42,7 +42,7 @@ from segmentation.lines import (
     split,
     xy,
 )
-from segmentation.noise import range_limits, range_sigma, resolve_model
+from segmentation.noise import censoring_limit, range_limits, range_sigma, resolve_model
 
 CONCAVE = "concave"
 CONVEX = "convex"
@@ -225,21 +225,17 @@ def extract(
                       else extras.get("laser_pose", np.zeros(3)), dtype=float).reshape(3)
     model = resolve_model(config, sensor if sensor is not None else extras.get("sensor"))
     low, high = range_limits(config, model)
-    scan_low = float(extras.get("min_range", 0.0) or 0.0)
+    low = max(low, float(extras.get("min_range", 0.0) or 0.0))
     scan_high = extras.get("max_range")
-    longest = high
-    if scan_high is not None and np.isfinite(scan_high):
-        longest = min(high, float(scan_high))
-    with np.errstate(invalid="ignore"):
-        usable = (valid & np.isfinite(ranges) & np.isfinite(angles)
-                  & (ranges >= max(low, scan_low)) & (ranges <= high))
-        if scan_high is not None and np.isfinite(scan_high):
-            usable &= ranges < float(scan_high)
-        # Censoring at the longest range: where noise can push a return beyond it, only
-        # the short ones come back, so returns that close to it are left out.
-        if config.max_range_margin > 0:
-            usable &= ranges + config.max_range_margin * range_sigma(
-                np.minimum(ranges, longest), config, model) < longest
+    scan_high = float(scan_high) if scan_high is not None and np.isfinite(scan_high) else None
+    usable = valid & (ranges >= low) & (ranges <= high)
+    if scan_high is not None:
+        usable &= ranges < scan_high  # at or beyond the scan's maximum: no return
+    if config.max_range_margin > 0:
+        longest = high if scan_high is None else min(high, scan_high)
+        usable &= ranges < censoring_limit(config, model, longest, config.max_range_margin)
+    if not np.all(np.isfinite(angles)):
+        usable &= np.isfinite(angles)
     index = np.flatnonzero(usable)
     if index.size > 1 and np.any(np.diff(angles[index]) <= 0):
         index = index[np.argsort(angles[index], kind="stable")]

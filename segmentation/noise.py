@@ -51,3 +51,20 @@ def range_sigma(ranges: np.ndarray, config: SegmentationConfig, model: str) -> n
     if model == "sick":
         return np.full(ranges.shape, config.sick_sigma)
     raise ValueError(f"unknown noise model {model!r}; expected one of {', '.join(SENSORS)}")
+
+
+def censoring_limit(config: SegmentationConfig, model: str, longest: float,
+                    sigmas: float) -> float:
+    """The longest range ``r`` (m) with ``r + sigmas * sigma(r) < longest``.
+
+    Where noise can push a return beyond the longest reported range, only the short
+    returns come back, so the returns that close to it are biased short and are left out.
+    """
+    if model == "urg04lx":
+        beyond = longest / (1.0 + sigmas * config.urg_sigma_fraction)
+        if beyond >= config.urg_near_range:
+            return beyond
+        return longest - sigmas * config.urg_sigma_near
+    if model == "sick":
+        return longest - sigmas * config.sick_sigma
+    raise ValueError(f"unknown noise model {model!r}; expected one of {', '.join(SENSORS)}")
