@@ -26,6 +26,11 @@ _ACROSS_FLOOR = 0.1
 _MIN_MEETING_ANGLE = np.radians(10.0)
 
 
+def _nonzero(mask: np.ndarray) -> np.ndarray:
+    """Indices where a 1-D mask is true (``flatnonzero`` without its ``ravel``)."""
+    return mask.nonzero()[0]
+
+
 def xy(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``(N, 2)`` array of the columns ``x``, ``y`` (cheaper than ``column_stack``)."""
     out = np.empty((len(x), 2))
@@ -117,7 +122,7 @@ def breakpoint_clusters(
         reach = near * np.sin(dphi) / np.sin(incidence - dphi)
     threshold = reach + noise_sigmas * np.maximum(beams.sigma[1:], beams.sigma[:-1])
     joined = (np.diff(index) == 1) & (dphi < incidence) & (step <= threshold)
-    cuts = np.flatnonzero(~joined) + 1
+    cuts = _nonzero(~joined) + 1
     first = np.concatenate(([0], cuts)).astype(np.intp)
     stop = np.concatenate((cuts, [n])).astype(np.intp)
     return first, stop
@@ -153,7 +158,7 @@ def _group_argmax(values: np.ndarray, group: np.ndarray, starts: np.ndarray) -> 
     """Per group: the maximum of ``values`` and the position (into ``values``) of its first
     occurrence; ``group`` is sorted, its groups non-empty and starting at ``starts``."""
     maxima = np.maximum.reduceat(values, starts)
-    hits = np.flatnonzero(values == maxima[group])
+    hits = _nonzero(values == maxima[group])
     first_hit = np.searchsorted(group[hits], np.arange(len(starts)))
     return maxima, hits[first_hit]
 
@@ -172,19 +177,16 @@ def _lines_from_moments(m: np.ndarray) -> tuple[np.ndarray, ...]:
     the fit consistent. Returns ``rho, alpha, mean_x, mean_y, num, den`` where
     ``2 alpha = atan2(num, den)`` (before the flip that makes ``rho >= 0``).
     """
-    n = m[:, 0]
-    mean_x, mean_y = m[:, 1] / n, m[:, 2] / n
+    n, sx, sy, sxx, syy, sxy, nxx, nyy, nxy = m.T
+    mean_x, mean_y = sx / n, sy / n
     centring = 1.0 - 1.0 / n
-    sxx = m[:, 3] - n * mean_x * mean_x - centring * m[:, 6]
-    syy = m[:, 4] - n * mean_y * mean_y - centring * m[:, 7]
-    sxy = m[:, 5] - n * mean_x * mean_y - centring * m[:, 8]
-    num = -2.0 * sxy
-    den = syy - sxx
+    num = -2.0 * (sxy - n * mean_x * mean_y - centring * nxy)
+    den = (syy - n * mean_y * mean_y - centring * nyy) - (sxx - n * mean_x * mean_x
+                                                          - centring * nxx)
     alpha = 0.5 * np.arctan2(num, den)
-    rho = mean_x * np.cos(alpha) + mean_y * np.sin(alpha)
-    flip = rho < 0
-    rho[flip] = -rho[flip]
-    alpha[flip] += np.pi
+    signed = mean_x * np.cos(alpha) + mean_y * np.sin(alpha)
+    rho = np.abs(signed)
+    alpha += np.pi * (signed < 0)
     return rho, alpha, mean_x, mean_y, num, den
 
 
@@ -295,7 +297,7 @@ def line_misfit(beams: Beams, lo: np.ndarray, hi: np.ndarray, sigmas: float,
     count = hi + 1 - lo
     score = np.zeros(len(lo))
     testable = count >= 3
-    if not np.any(testable):
+    if not testable.any():
         return score
     lo, hi, count = lo[testable], hi[testable], count[testable]
     m = beams.moments
@@ -364,7 +366,7 @@ def split(
             b = np.concatenate((hk[bad], hb[bad]))
             continue
         has_inside = b - a >= 2
-        if not np.all(has_inside):
+        if not has_inside.all():
             done_a.append(a[~has_inside])
             done_b.append(b[~has_inside])
             a, b = a[has_inside], b[has_inside]
@@ -386,7 +388,7 @@ def split(
         done_a.append(a[on_chord])
         done_b.append(b[on_chord])
         wait = ~cut & ~on_chord
-        if np.any(wait):
+        if wait.any():
             held.append((a[wait], b[wait], k[wait]))
         a, b = np.concatenate((a[cut], k[cut])), np.concatenate((k[cut], b[cut]))
     a = np.concatenate(done_a) if done_a else np.zeros(0, dtype=np.intp)
@@ -438,27 +440,39 @@ def merge(beams: Beams, a: np.ndarray, b: np.ndarray, sigmas: float,
     Returns:
         ``(a, b)`` of the merged pieces.
     """
-    while True:
+    # score[j] is the misfit of the union of pieces j and j + 1 (inf: they cannot merge,
+    # NaN: not tested yet); a merge leaves the scores of untouched pairs as they are.
+    score = np.full(max(len(a) - 1, 0), np.nan)
+    while len(score):
         shared_before, shared_after = shared_ends(a, b)
-        pair = np.flatnonzero(shared_after)
-        if not pair.size:
-            return a, b
-        lo = a[pair] + shared_before[pair]
-        hi = b[pair + 1] - shared_after[pair + 1]
-        pair, lo, hi = _may_merge(beams, a, b, pair, lo, hi, sigmas)
-        score = np.full(len(a) + 1, np.inf)
-        score[pair + 1] = line_misfit(beams, lo, hi, sigmas, z)
-        # score[j + 1] is the pair (j, j + 1): it merges when it fits and fits better than
-        # the overlapping pairs beside it.
-        here, left, right = score[1:-1], score[:-2], score[2:]
-        chosen = np.flatnonzero((here <= 1.0) & (here < left) & (here <= right))
+        pending = _nonzero(np.isnan(score))
+        if pending.size:
+            score[pending] = np.inf
+            pair = pending[shared_after[pending]]
+            lo = a[pair] + shared_before[pair]
+            hi = b[pair + 1] - shared_after[pair + 1]
+            pair, lo, hi = _may_merge(beams, a, b, pair, lo, hi, sigmas)
+            if pair.size:
+                score[pair] = line_misfit(beams, lo, hi, sigmas, z)
+        # a pair merges when it fits and fits better than the overlapping pairs beside it
+        left = np.concatenate(([np.inf], score[:-1]))
+        right = np.concatenate((score[1:], [np.inf]))
+        chosen = _nonzero((score <= 1.0) & (score < left) & (score <= right))
         if not chosen.size:
-            return a, b
+            break
         b = b.copy()
         b[chosen] = b[chosen + 1]
-        keep = np.ones(len(a), dtype=bool)
-        keep[chosen + 1] = False
-        a, b = a[keep], b[keep]
+        removed = np.zeros(len(a), dtype=bool)
+        removed[chosen + 1] = True
+        touched = removed.copy()
+        touched[chosen] = True
+        new_index = np.arange(len(a)) - np.cumsum(removed)
+        a, b = a[~removed], b[~removed]
+        kept_pairs = _nonzero(~touched[:-1] & ~touched[1:])
+        carried = score[kept_pairs]
+        score = np.full(len(a) - 1, np.nan)
+        score[new_index[kept_pairs]] = carried
+    return a, b
 
 
 # -------------------------------------------------------------- breakpoint refinement
@@ -482,7 +496,7 @@ def dissolve_short(a: np.ndarray, b: np.ndarray, min_beams: int) -> tuple[np.nda
     """
     shared_before, shared_after = shared_ends(a, b)
     short = (b + 1 - a < min_beams) & shared_before & shared_after
-    if not np.any(short):
+    if not short.any():
         return a, b
     a, b = a.copy(), b.copy()
     k = 0
@@ -538,7 +552,7 @@ def refine_breakpoints(
     drop_last = np.where(shared_after, drop, 0)
     first, stop = a + drop_first, b + 1 - drop_last
     fits = stop - first >= 3
-    joint = np.flatnonzero(shared_after[:-1] & fits[:-1] & fits[1:])
+    joint = _nonzero(shared_after[:-1] & fits[:-1] & fits[1:])
     if not joint.size:
         return a, b, drop_first, drop_last
     m = beams.moments

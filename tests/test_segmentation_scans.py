@@ -53,9 +53,14 @@ def polygon(*corners: tuple[float, float]) -> list:
     return [(corners[k], corners[(k + 1) % len(corners)]) for k in range(len(corners))]
 
 
-def urg_noise(ranges: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The paper's URG-04LX range noise added to exact ranges."""
-    sigma = np.where(ranges < 1.0, 0.01, 0.01 * ranges)
+def urg_noise(ranges: np.ndarray, rng: np.random.Generator, sensor: str = "urg04lx"
+              ) -> np.ndarray:
+    """The range noise of the sensor's model (the paper's URG-04LX: 10 mm below 1 m, 1 %
+    beyond; SICK: 10 mm) added to exact ranges."""
+    if sensor == "sick":
+        sigma = np.full(ranges.shape, 0.01)
+    else:
+        sigma = np.where(ranges < 1.0, 0.01, 0.01 * ranges)
     return ranges + rng.standard_normal(ranges.shape) * np.where(np.isfinite(ranges), sigma, 0)
 
 
@@ -324,7 +329,7 @@ def test_straight_wall_with_bad_beams_has_no_corner(distance: float, direction: 
     foot = distance * normal
     along = np.array([-normal[1], normal[0]])
     wall = [tuple(foot - 20 * along), tuple(foot + 20 * along)]
-    ranges = urg_noise(raycast([wall], URG_ANGLES), rng)
+    ranges = urg_noise(raycast([wall], URG_ANGLES), rng, sensor)
     bad = rng.random(len(ranges)) < dropout
     ranges[bad] = rng.choice([np.nan, np.inf, 0.0, 4.0, -2.0], size=int(bad.sum()))
     found = extract(SimpleNamespace(angles=URG_ANGLES, ranges=ranges,
