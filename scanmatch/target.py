@@ -1,0 +1,234 @@
+"""A registration target built once and matched many times: voxel map, KD-tree, local lines.
+
+The local line of a target point is the total-least-squares line through its
+``normal_neighbors`` nearest target points within ``normal_radius`` (local PCA). Lines are
+computed lazily, the first time a source point pairs with that target point, and cached,
+so a large map costs only the lines that are used; each is still computed once per target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from scanmatch._kiss import KissVoxelMap
+from scanmatch.config import ICPConfig
+
+
+@dataclass(frozen=True)
+class LocalLines:
+    """Local line fits of some target points (rows follow the requested indices).
+
+    Attributes:
+        mean: ``(K, 2)`` centroid of the neighbours, target frame, m.
+        normal: ``(K, 2)`` unit normal of the fitted line.
+        tangent: ``(K, 2)`` unit direction of the fitted line.
+        neighbors: ``(K, k)`` indices of the neighbours into the target points (valid where
+            ``neighbor_mask``).
+        neighbor_mask: ``(K, k)`` True for an actual neighbour.
+        along: ``(K, k)`` neighbour coordinates along the line from the centroid, m (0 where
+            masked).
+        along_sq_sum: ``(K,)`` sum of ``along**2``, m².
+        count: ``(K,)`` number of neighbours.
+        is_line: ``(K,)`` True where the neighbourhood is flat enough to be a line.
+        scatter: ``(K,)`` unbiased variance of the neighbours across the line, m².
+    """
+
+    mean: np.ndarray
+    normal: np.ndarray
+    tangent: np.ndarray
+    neighbors: np.ndarray
+    neighbor_mask: np.ndarray
+    along: np.ndarray
+    along_sq_sum: np.ndarray
+    count: np.ndarray
+    is_line: np.ndarray
+    scatter: np.ndarray
+
+    def subset(self, rows: np.ndarray) -> LocalLines:
+        """The lines of ``rows`` (a boolean mask or indices into these rows)."""
+        return LocalLines(*(getattr(self, f.name)[rows] for f in fields(self)))
+
+
+class Target:
+    """Target points prepared for repeated registration (see :meth:`from_points`).
+
+    Attributes:
+        points: ``(M, 2)`` target points in the target frame, m.
+        config: the :class:`ICPConfig` the target was built for.
+        tree: KD-tree over ``points``.
+        voxel_map: kiss-icp voxel map of ``points``.
+    """
+
+    def __init__(self, points: np.ndarray, config: ICPConfig) -> None:
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        if not np.all(np.isfinite(points)):
+            raise ValueError("target points must be finite")
+        self.points = points
+        self.config = config
+        self.tree = cKDTree(points) if len(points) else None
+        self.voxel_map = KissVoxelMap(config.voxel_size, config.max_points_per_voxel)
+        self.voxel_map.add_points(points)
+        m, k = len(points), config.normal_neighbors
+        self._done = np.zeros(m, dtype=bool)
+        self._mean = np.zeros((m, 2))
+        self._normal = np.zeros((m, 2))
+        self._tangent = np.zeros((m, 2))
+        self._neighbors = np.zeros((m, k), dtype=np.intp)
+        self._mask = np.zeros((m, k), dtype=bool)
+        self._along = np.zeros((m, k))
+        self._along_sq = np.zeros(m)
+        self._count = np.zeros(m, dtype=np.intp)
+        self._is_line = np.zeros(m, dtype=bool)
+        self._scatter = np.zeros(m)
+
+    @classmethod
+    def from_points(cls, points: np.ndarray, config: ICPConfig | None = None) -> Target:
+        """Build a target from ``(M, 2)`` points (target frame, m) for ``config``."""
+        return cls(points, config if config is not None else ICPConfig())
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def lines(self, indices: np.ndarray) -> LocalLines:
+        """The local lines of the target points ``indices`` ``(K,)`` (computed once, cached)."""
+        indices = np.asarray(indices, dtype=np.intp)
+        missing = np.unique(indices[~self._done[indices]])
+        if len(missing):
+            self._fit_lines(missing)
+        return LocalLines(
+            mean=self._mean[indices], normal=self._normal[indices],
+            tangent=self._tangent[indices], neighbors=self._neighbors[indices],
+            neighbor_mask=self._mask[indices], along=self._along[indices],
+            along_sq_sum=self._along_sq[indices], count=self._count[indices],
+            is_line=self._is_line[indices], scatter=self._scatter[indices])
+
+    def _fit_lines(self, indices: np.ndarray) -> None:
+        cfg = self.config
+        k = min(cfg.normal_neighbors, len(self.points))
+        distances, neighbors = self.tree.query(self.points[indices], k=k,
+                                               distance_upper_bound=cfg.normal_radius)
+        distances = distances.reshape(len(indices), k)
+        neighbors = neighbors.reshape(len(indices), k)
+        mask = np.isfinite(distances)
+        neighbors = np.where(mask, neighbors, 0)
+        gathered = self.points[neighbors]                      # (K, k, 2)
+        mask = _dominant_line_inliers(gathered, mask, cfg.sigma_floor)
+        fit = _fit(gathered, mask)
+        count = mask.sum(axis=1)
+        along = np.einsum("ijk,ik->ij", fit.centred, fit.tangent)
+        kk = self._neighbors.shape[1]
+        if k < kk:  # fewer target points than neighbours asked for: pad the cache rows
+            pad = ((0, 0), (0, kk - k))
+            neighbors, mask, along = (np.pad(a, pad) for a in (neighbors, mask, along))
+        self._mean[indices] = fit.mean
+        self._normal[indices] = fit.normal
+        self._tangent[indices] = fit.tangent
+        self._neighbors[indices] = neighbors
+        self._mask[indices] = mask
+        self._along[indices] = along
+        self._along_sq[indices] = np.sum(along**2, axis=1)
+        self._count[indices] = count
+        with np.errstate(divide="ignore", invalid="ignore"):
+            flatness = np.where(fit.major > 0.0, fit.minor / fit.major, 1.0)
+            # minor = (1/n) sum of squared offsets across the line; n - 2 dof remain after
+            # fitting its offset and angle.
+            scatter = np.where(count > 2, np.maximum(fit.minor, 0.0) * count / (count - 2),
+                               0.0)
+        self._is_line[indices] = (count >= 3) & (flatness <= cfg.max_line_flatness)
+        self._scatter[indices] = scatter
+        self._done[indices] = True
+
+
+# Candidate directions tried per neighbourhood (through the point and its farthest
+# neighbours) and the inlier gate around the chosen line, in robust noise scales.
+_CANDIDATES = 8
+_INLIER_GATE = 3.5
+_MAD_TO_SIGMA = 1.4826
+# The least-median scale of n points with 2 fitted parameters is corrected by this
+# small-sample factor (Rousseeuw and Leroy 1987): 1 + 5 / (n - 2).
+_LMEDS_SMALL_SAMPLE = 5.0
+
+
+def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``values`` where ``mask`` (lower median; inf if empty)."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=-1)
+    middle = np.maximum(mask.sum(axis=-1) - 1, 0) // 2
+    return np.take_along_axis(ordered, middle[..., None], axis=-1)[..., 0]
+
+
+def _dominant_line_inliers(gathered: np.ndarray, mask: np.ndarray,
+                           sigma_floor: float) -> np.ndarray:
+    """``(K, k)`` mask of the neighbours on the dominant line of each neighbourhood.
+
+    A neighbourhood at the end of a wall reaches round the corner onto the next wall; a
+    least-squares line through all of it tilts between the two. The dominant line is found
+    by least median of squares (robust to up to half the points off it): among lines
+    through the point itself (``gathered[:, 0]``, the nearest neighbour of a query is the
+    point) and one of its farthest neighbours, the one with the smallest median offset.
+    Its inliers are the neighbours within ``_INLIER_GATE`` robust scales, refined once
+    by a least-squares fit to them.
+    """
+    n_rows, k, _ = gathered.shape
+    count = mask.sum(axis=1)
+    centre = gathered[:, 0, :]
+    m = min(_CANDIDATES, k - 1)
+    picks = np.arange(k - m, k)
+    # Farthest valid neighbours: the query returns them sorted, invalid ones last.
+    last_valid = np.maximum(count - 1, 1)
+    cand_index = np.clip(last_valid[:, None] - (k - 1 - picks)[None, :], 1, k - 1)
+    cand_valid = (np.take_along_axis(mask, cand_index, axis=1)
+                  & (cand_index <= last_valid[:, None]))
+    direction = np.take_along_axis(gathered, cand_index[..., None], axis=1) - centre[:, None]
+    length = np.linalg.norm(direction, axis=2)
+    cand_valid &= length > 0.0
+    direction /= np.maximum(length, 1e-12)[..., None]
+    normal = np.stack((-direction[..., 1], direction[..., 0]), axis=-1)        # (K, m, 2)
+    relative = gathered - centre[:, None, :]                                   # (K, k, 2)
+    offsets = np.abs(np.einsum("imc,ijc->imj", normal, relative))              # (K, m, k)
+    median = _masked_median(offsets, np.broadcast_to(mask[:, None, :], offsets.shape))
+    median = np.where(cand_valid, median, np.inf)
+    best = np.argmin(median, axis=1)
+    best_median = median[np.arange(n_rows), best]
+    best_offsets = offsets[np.arange(n_rows), best]                            # (K, k)
+    dof = np.maximum(count - 2, 1)
+    scale = _MAD_TO_SIGMA * (1.0 + _LMEDS_SMALL_SAMPLE / dof) * np.where(
+        np.isfinite(best_median), best_median, 0.0)
+    gate = _INLIER_GATE * np.maximum(scale, sigma_floor)[:, None]
+    inliers = mask & (best_offsets <= gate)
+    fit = _fit(gathered, inliers)
+    refined = np.abs(np.einsum("ijc,ic->ij", gathered - fit.mean[:, None, :], fit.normal))
+    refined_inliers = mask & (refined <= gate)
+    # Rows with no valid candidate (fewer than two points) keep what they had.
+    return np.where(np.isfinite(best_median)[:, None], refined_inliers, mask)
+
+
+@dataclass(frozen=True)
+class _Fit:
+    mean: np.ndarray        # (K, 2)
+    tangent: np.ndarray     # (K, 2)
+    normal: np.ndarray      # (K, 2)
+    major: np.ndarray       # (K,) scatter along the line, m²
+    minor: np.ndarray       # (K,) scatter across the line, m²
+    centred: np.ndarray     # (K, k, 2) neighbours minus the mean (0 where masked)
+
+
+def _fit(gathered: np.ndarray, mask: np.ndarray) -> _Fit:
+    """Total-least-squares lines through the masked rows of ``gathered`` ``(K, k, 2)``."""
+    count = mask.sum(axis=1)
+    weights = mask / np.maximum(count, 1)[:, None]
+    mean = np.einsum("ij,ijk->ik", weights, gathered)
+    centred = (gathered - mean[:, None, :]) * mask[..., None]
+    sxx = np.einsum("ij,ij->i", weights, centred[..., 0] ** 2)
+    syy = np.einsum("ij,ij->i", weights, centred[..., 1] ** 2)
+    sxy = np.einsum("ij,ij,ij->i", weights, centred[..., 0], centred[..., 1])
+    # Closed-form eigen-decomposition of the 2x2 scatter matrix.
+    half_gap = np.hypot(0.5 * (sxx - syy), sxy)
+    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    tangent = np.column_stack((np.cos(phi), np.sin(phi)))
+    normal = np.column_stack((-tangent[:, 1], tangent[:, 0]))
+    return _Fit(mean=mean, tangent=tangent, normal=normal,
+                major=0.5 * (sxx + syy) + half_gap, minor=0.5 * (sxx + syy) - half_gap,
+                centred=centred)
