@@ -85,6 +85,10 @@ def test_corners_accepts_config_overrides(simulated_log: Path, tmp_path: Path,
     assert main(["corners", str(simulated_log), "-o", str(out), "--set",
                  "segmentation.split_sigmas=-1"]) == 1
     assert "segmentation.split_sigmas" in capsys.readouterr().err
+    # a cross-field check of the section is an error message too, not a traceback
+    assert main(["plot-scan", str(simulated_log), "--scan", "0", "-o", str(tmp_path / "x.png"),
+                 "--set", "segmentation.corner_min_angle=2.5"]) == 1
+    assert "corner_min_angle" in capsys.readouterr().err
 
 
 def test_corners_reports_a_missing_log(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -28,6 +28,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def segmentation_config(args: argparse.Namespace):  # -> segmentation.SegmentationConfig
+    """The ``segmentation`` section of ``--config``/``--set``, with the section's own
+    cross-field checks reported as configuration errors (not tracebacks)."""
+    from vorslam.errors import ConfigError, VorSLAMError
+
+    try:
+        return config_from_args(args).segmentation
+    except VorSLAMError:
+        raise
+    except ValueError as error:  # SegmentationConfig.__post_init__ (a leaf package)
+        import re
+
+        found = re.match(r"configuration key '([^']+)': (.*)", str(error), re.S)
+        key, reason = found.groups() if found else ("segmentation", str(error))
+        raise ConfigError(key, reason) from error
+
+
 def corner_rows(step: int, stamp: str, corners) -> list[str]:
     """The CSV lines (without newline) of one scan's :class:`segmentation.Corners`."""
     from vorslam.io.results import number
@@ -51,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from segmentation import extract
     from vorslam.io.logs import open_log
 
-    config = config_from_args(args).segmentation
+    config = segmentation_config(args)
     reader = open_log(args.log, log_options(args))
     per_scan: list[int] = []
     started = time.perf_counter()

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
+from vorslam.cli.common import add_config_options, add_log_options, log_options
 
 
 def _scan_index(text: str) -> int:
@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from segmentation import extract
+    from vorslam.cli.corners import segmentation_config
     from vorslam.errors import VorSLAMError
     from vorslam.io.logs import open_log
     from vorslam.plot.scan import save_scan_figure
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if suffix not in (".png", ".svg", ".pdf"):
         raise VorSLAMError(f"{args.output}: the figure format follows the suffix; expected "
                            ".png, .svg or .pdf, got {suffix or 'none'!r}")
-    config = config_from_args(args).segmentation
+    config = segmentation_config(args)
     reader = open_log(args.log, log_options(args))
     count = 0
     for scan in reader:
