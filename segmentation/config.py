@@ -84,9 +84,10 @@ class SegmentationConfig:
             "besides that point itself, so neither wall's fit uses a point of the other")
     ambiguity_sigmas: float = param(
         3.0, unit="sigma", min=0.0,
-        doc="near a shared breakpoint, points within this many range stds of the "
-            "neighbouring segment's line may belong to either wall and are left out of "
-            "both fits (0 = only breakpoint_trim)")
+        doc="near a breakpoint between two walls, a beam that meets its own wall's line "
+            "within this many stds (of its noise across the other line) of the neighbouring "
+            "wall's line may belong to either wall and is left out of both fits "
+            "(0 = only breakpoint_trim; measured: 3 gives the best NEES)")
     corner_min_angle: float = param(
         math.radians(45.0), unit="rad", min=0.01, max=math.pi - 0.01,
         doc="smallest angle between the two walls of a corner (concave: the opening "

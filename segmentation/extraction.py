@@ -2,21 +2,30 @@
 
 :func:`extract` is the package's one entry point. In order:
 
-1. the valid beams (finite, inside the noise model's and the scan's range limits) become
+1. the usable beams (valid, finite, inside the noise model's and the scan's range limits,
+   and not so close to the longest range that noise decides whether they return) become
    points ``r (cos, sin)`` in the laser frame, each with its range std ``sigma(r)``;
 2. clusters: split at missing beams and at range jumps (adaptive breakpoint detector);
-3. segments: iterative end-point fit (split), then merge of collinear neighbours, with
-   thresholds in stds of the range noise;
-4. a total-least-squares line per segment with its ``2×2`` covariance propagated from the
-   ranges; the point two neighbouring segments share, and ``breakpoint_trim`` points on
-   either side of it, are left out of both fits (they may belong to either wall and would
-   pull both lines towards the other, biasing the corner); segments shorter than
-   ``min_segment_length`` or with fewer than ``min_segment_points`` fitted points are
-   dropped;
+3. segments: iterative end-point fit (split) and merge of neighbours that are one line,
+   both with a distance test and a chi-square test in stds of the range noise; pieces of
+   a few beams between two walls (the beams at a vertex) are dissolved;
+4. each breakpoint between two walls is moved to the beam pointing at the vertex of their
+   lines, and the beams near it that could belong to either wall (judged from the lines,
+   never from the beams' own noisy ranges, which would bias the fits) are left out of
+   both fits; then a bias-corrected total-least-squares line per segment with its ``2×2``
+   covariance propagated from the ranges; segments with fewer than
+   ``min_segment_points`` fitted beams or shorter than ``min_segment_length`` are dropped;
 5. corners: intersections of consecutive segments of one cluster that meet (vertex within
    ``corner_max_gap`` of both facing ends) at an angle inside the band, with the ``3×3``
    covariance of ``(x, y, phi)``;
 6. everything is moved from the laser frame into the robot frame by the laser pose.
+
+Measured on simulated runs of the project's worlds (``tests/test_segmentation_sim.py``):
+recall 97–100 % of the visible corners within 3 m, no false detections, mean NEES ≈ 3
+within 3 m. Placing the breakpoints at the split point instead biased the vertex along
+the bisector by 0.4–0.7 std (into free space for concave corners, into the wall for
+convex ones). Beyond 3 m, where the URG-04LX noise reaches 3–4 cm, walls shorter than
+about ten noise stds can blend into their neighbours and the NEES there rises to about 4.
 """
 
 from __future__ import annotations
