@@ -90,12 +90,12 @@ class SegmentationConfig:
             "(0 = only breakpoint_trim; measured: 3 gives the best NEES)")
     corner_min_angle: float = param(
         math.radians(45.0), unit="rad", min=0.01, max=math.pi - 0.01,
-        doc="smallest angle between the two walls of a corner (concave: the opening "
+        doc="smallest angle between the two walls of a corner, 45° (concave: the opening "
             "'angle'; convex: 2π − 'angle')")
     corner_max_angle: float = param(
         math.radians(135.0), unit="rad", min=0.01, max=math.pi - 0.01,
-        doc="largest angle between the two walls of a corner (the band is mirrored for "
-            "convex corners: 'angle' in [2π − max, 2π − min])")
+        doc="largest angle between the two walls of a corner, 135° (the band is mirrored "
+            "for convex corners: 'angle' in [2π − max, 2π − min])")
     corner_max_gap: float = param(
         0.2, unit="m", min=0.0,
         doc="largest distance from the corner vertex to the facing end of either wall "
