@@ -260,6 +260,18 @@ def test_returns_near_the_maximum_range_are_censored() -> None:
     np.testing.assert_array_equal(extract((angles, ranges), no_margin).beams, [0, 1, 2, 3, 4])
 
 
+def test_chi2_quantile_of_the_line_test() -> None:
+    from scipy.special import ndtri
+    from scipy.stats import chi2
+
+    from segmentation.lines import chi2_quantile
+
+    dof = np.arange(1, 1001)
+    for probability, tolerance in ((0.99, 0.01), (0.999, 0.03)):
+        approx = chi2_quantile(dof, float(ndtri(probability)))
+        np.testing.assert_allclose(approx, chi2.ppf(probability, dof), rtol=tolerance)
+
+
 def test_config_validation_names_the_key() -> None:
     with pytest.raises(ValueError, match="segmentation.split_sigmas"):
         SegmentationConfig(split_sigmas=-1.0)
