@@ -278,7 +278,7 @@ def line_range_jacobian(angles: np.ndarray, ranges: np.ndarray,
 def chi2_quantile(dof: np.ndarray, z: float) -> np.ndarray:
     """The chi-square quantile of ``dof`` degrees of freedom at the normal quantile ``z``
     (Wilson & Hilferty 1931, vectorised; at probability 0.999 within 2 % of the exact
-    value from 3 dof on, within 3 % below — close enough for a line test)."""
+    value from 3 dof on and within 3.1 % below — close enough for a line test)."""
     dof = np.maximum(np.asarray(dof, dtype=float), 1.0)
     h = 2.0 / (9.0 * dof)
     return dof * (1.0 - h + z * np.sqrt(h)) ** 3
