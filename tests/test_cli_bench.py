@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
-from tests.conftest import REPO
 from vorslam.cli.main import main
 
-SAMPLE = REPO / "data" / "samples" / "square_room" / "log.clf"
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "samples" / "square_room" / "log.clf"
 
 
 def test_full_pipeline_reports_every_stage(capsys) -> None:

@@ -71,6 +71,8 @@ def test_file_may_start_from_a_preset(tmp_path) -> None:
         ("ekf.initial_capacity=2.5", "ekf.initial_capacity"),
         ("ekf.gate_probability=true", "ekf.gate_probability"),
         ("justakey", "justakey"),
+        # a section's own cross-field check (min below max) is a configuration error too
+        ("segmentation.corner_min_angle=2.5", "corner_min_angle"),
     ],
 )
 def test_bad_overrides_name_the_key(override: str, message: str) -> None:

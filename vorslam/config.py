@@ -17,7 +17,9 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from scanmatch import ICPConfig
 from segmentation import SegmentationConfig
+from vorslam.association.check import ShapeCheckConfig
 from vorslam.association.config import AssociationConfig
 from vorslam.ekf import EKFConfig
 from vorslam.errors import ConfigError
@@ -37,7 +39,9 @@ class Config:
     segmentation: SegmentationConfig = dataclasses.field(default_factory=SegmentationConfig)
     ekf: EKFConfig = dataclasses.field(default_factory=EKFConfig)
     association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)
+    shape: ShapeCheckConfig = dataclasses.field(default_factory=ShapeCheckConfig)
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
+    scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:
@@ -88,11 +92,11 @@ def with_overrides(config: Config, overrides: dict[str, Any]) -> Config:
         if reason:
             raise ConfigError(key, reason)
         per_section.setdefault(section_name, {})[name] = value
-    changes = {
-        name: dataclasses.replace(getattr(config, name), **values)
-        for name, values in per_section.items()
-    }
     try:
+        changes = {
+            name: dataclasses.replace(getattr(config, name), **values)
+            for name, values in per_section.items()
+        }
         return dataclasses.replace(config, **changes)
     except ConfigError:
         raise
