@@ -19,12 +19,14 @@ import numpy as np
 import segmentation
 from vorslam.association import (
     Gating,
+    JointCompatibility,
     Observations,
     individual_compatibility,
     is_distinct,
     jcbb,
     nearest_neighbour,
 )
+from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
 from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import compose, inverse_transform_points, relative
 from vorslam.params import param
@@ -147,6 +149,11 @@ class StageTimer:
         return out
 
 
+def _fitness(score: PairScore) -> float:
+    """How well a passing pair fits: the ICP outlier fraction, else VS (smaller is better)."""
+    return score.icp_outlier if np.isfinite(score.icp_outlier) else score.vs
+
+
 Oracle = Callable[[int, np.ndarray], np.ndarray]
 """Simulator truth for tests: ``oracle(scan_index, corners_robot (m, 2)) -> labels (m,)``,
 the true corner id of every observed corner or -1."""
@@ -172,6 +179,7 @@ class SLAM:
         self.ekf: EKF | None = None
         self.features: dict[int, FeatureInfo] = {}
         self.local_maps = LocalMaps(config.local_maps)
+        self.shape_checker = ShapeChecker(config.shape, config.scanmatch)
         self.timer = StageTimer()
         self.counters: dict[str, int] = defaultdict(int)
         self._last_odometry: np.ndarray | None = None
@@ -198,7 +206,8 @@ class SLAM:
                                float(observations.angle[j])) for j in range(len(observations))]
         labels = self._labels(scan, observations)
         with self.timer("association"):
-            assigned, unmatched = self._associate(observations, rows, labels)
+            assigned, unmatched = self._associate(observations, rows, labels, points_robot,
+                                                  scan.index)
         with self.timer("update"):
             self._update(scan.index, observations, rows, assigned)
         with self.timer("augment"):
@@ -317,10 +326,11 @@ class SLAM:
 
     def _associate(
         self, observations: Observations, rows: list[AssociationRow],
-        labels: np.ndarray | None,
+        labels: np.ndarray | None, points_robot: np.ndarray, step: int,
     ) -> tuple[dict[int, int], np.ndarray]:
-        """Fill ``nn`` of every row; return matched ``{obs: feature id}`` and the
-        observations that have no candidate (they may become features)."""
+        """Steps 4-5: fill ``nn`` (and the shape scores) of every row; return matched
+        ``{obs: feature id}`` and the observations without candidate (they may become
+        features)."""
         m = len(observations)
         if m == 0:
             return {}, np.zeros(0, dtype=int)
@@ -336,7 +346,11 @@ class SLAM:
             row.d2 = float(nearest_d2[j])
         if self.method == "oracle":
             return self._associate_oracle(rows, labels)
-        if self.method == "jcbb":
+        if self.method == "vorslam":
+            with self.timer("shape_check"):
+                assigned_slots = self._shape_checked(observations, rows, gating, points_robot,
+                                                     step)
+        elif self.method == "jcbb":
             result = jcbb(self.ekf, observations, gating, cfg)
             if result.truncated:
                 self.counters["jcbb_truncated"] += 1
@@ -348,9 +362,100 @@ class SLAM:
             assigned_slots, conflict = nearest_neighbour(gating)
             for j in np.flatnonzero(conflict):
                 rows[j].reason = "lost_conflict"
+        if self.method != "vorslam" and self.config.shape.score_every_method:
+            with self.timer("shape_check"):
+                self._score_nn_pairs(rows, nearest, points_robot, observations)
         matched = {j: int(ids[s]) for j, s in enumerate(assigned_slots) if s >= 0}
         unmatched = np.array([j for j in range(m) if len(gating.candidates[j]) == 0], dtype=int)
         return matched, unmatched
+
+    # ------------------------------------------------------------------ 5. check shapes
+    def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray) -> PairScore:
+        score = self.shape_checker.score(self.local_maps, self.ekf.features(), self.ekf.ids,
+                                         int(slot), points_robot, z)
+        self.counters[f"check_{score.verdict}"] += 1
+        return score
+
+    @staticmethod
+    def _log_score(row: AssociationRow, score: PairScore) -> None:
+        row.vs, row.vb, row.check = score.vs, score.vb, score.verdict
+        row.extra["icp_outlier"] = score.icp_outlier
+        row.extra["icp_shift"] = score.icp_shift
+
+    def _score_nn_pairs(self, rows: list[AssociationRow], nearest: np.ndarray,
+                        points_robot: np.ndarray, observations: Observations) -> None:
+        """Methods nn and jcbb: score the NN pair of every observation, for the record."""
+        for j, row in enumerate(rows):
+            if nearest[j] >= 0:
+                self._log_score(row, self._score(nearest[j], points_robot, observations.z[j]))
+
+    def _shape_checked(self, observations: Observations, rows: list[AssociationRow],
+                       gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:
+        """VorSLAM's association (DESIGN step 5): NN proposes, the shapes decide.
+
+        The nearest ``max_candidates`` gated candidates of each observation are scored;
+        among those that pass, the best ICP fitness (or VS without ICP) wins. A nearest
+        candidate whose sides are too thin to compare is ``unknown``: NN decides. When
+        every candidate fails the observation is rejected: it neither updates nor creates
+        a feature. At most one observation per feature (the smaller D² wins), and a set
+        of pairs that revisits features last seen long ago must be jointly compatible.
+        """
+        cfg = self.config.shape
+        m = len(observations)
+        assigned = -np.ones(m, dtype=int)
+        assigned_d2 = np.full(m, np.inf)
+        passed: list[list[int]] = [[] for _ in range(m)]
+        for j in range(m):
+            candidates = gating.candidates[j][: cfg.max_candidates]
+            if len(candidates) == 0:
+                continue
+            scores = [self._score(c, points_robot, observations.z[j]) for c in candidates]
+            if scores[0].verdict == UNKNOWN:
+                assigned[j], assigned_d2[j] = candidates[0], gating.d2[j][0]
+                self._log_score(rows[j], scores[0])
+                passed[j] = [int(candidates[0])]
+                continue
+            ok = [k for k, sc in enumerate(scores) if sc.verdict == PASS]
+            passed[j] = [int(candidates[k]) for k in ok]
+            if not ok:
+                self._log_score(rows[j], scores[0])
+                rows[j].reason = "shape_check_failed:" + scores[0].reason
+                continue
+            best = min(ok, key=lambda k: (_fitness(scores[k]), gating.d2[j][k]))
+            assigned[j], assigned_d2[j] = candidates[best], gating.d2[j][best]
+            self._log_score(rows[j], scores[best])
+        for slot in np.unique(assigned[assigned >= 0]):
+            rivals = np.flatnonzero(assigned == slot)
+            if len(rivals) > 1:
+                winner = rivals[np.argmin(assigned_d2[rivals])]
+                for j in rivals[rivals != winner]:
+                    assigned[j] = -1
+                    rows[j].reason = "lost_conflict"
+        return self._revisit_test(observations, rows, gating, assigned, passed, step)
+
+    def _revisit_test(self, observations: Observations, rows: list[AssociationRow],
+                      gating: Gating, assigned: np.ndarray, passed: list[list[int]],
+                      step: int) -> np.ndarray:
+        """A set of pairs with a feature last seen more than ``revisit_steps`` ago must be
+        jointly compatible; if it is not, JCBB picks among the pairs that passed."""
+        pairs = [(j, int(s)) for j, s in enumerate(assigned) if s >= 0]
+        ids = self.ekf.ids
+        revisit = any(step - self.features[int(ids[s])].last_seen > self.config.shape.revisit_steps
+                      for _, s in pairs)
+        if not revisit:
+            return assigned
+        self.counters["revisits"] += 1
+        nis = JointCompatibility(self.ekf, observations).nis(pairs)
+        if nis < self.config.association.joint_gate(3 * len(pairs)):
+            return assigned
+        self.counters["revisit_jc_failed"] += 1
+        restricted = Gating([np.array(c, dtype=int) for c in passed],
+                            [np.zeros(len(c)) for c in passed])
+        result = jcbb(self.ekf, observations, restricted, self.config.association)
+        for j in range(len(assigned)):
+            if assigned[j] >= 0 and result.assigned[j] < 0:
+                rows[j].reason = "revisit_not_jointly_compatible"
+        return result.assigned
 
     def _associate_oracle(
         self, rows: list[AssociationRow], labels: np.ndarray

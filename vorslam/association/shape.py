@@ -23,6 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vorslam.geometry import inverse_transform_points, relative, transform_points
+from vorslam.voronoi import LocalMaps
+
 TWO_PI = 2.0 * np.pi
 
 
@@ -149,3 +152,44 @@ def compare_profiles(map_side: Profile, observation_side: Profile,
 def front_half_plane(bins: int) -> np.ndarray:
     """``(B,)`` the bins in front of the corner (|θ| < π/2, along its bisector ``phi``)."""
     return np.abs(bin_centres(bins)) < 0.5 * np.pi
+
+
+
+def map_side(local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray, slot: int,
+             radius: float, with_neighbours: bool = True) -> np.ndarray:
+    """The map side of a pair (DESIGN step 5): ``(N, 2)`` points in the frame ``F_fi`` of
+    the feature in ``slot``, within ``radius`` m of its vertex.
+
+    The feature's own local map together with (``with_neighbours``) the local maps of the
+    features within ``radius`` of it, brought into ``F_fi`` with the map estimates
+    ``features_world (n, 3)`` (world frame; ``ids (n,)`` in the same order).
+    """
+    feature = features_world[slot]
+    if with_neighbours:
+        near = np.flatnonzero(np.hypot(features_world[:, 0] - feature[0],
+                                       features_world[:, 1] - feature[1]) <= radius)
+    else:
+        near = np.array([slot])
+    chunks = []
+    for k in near:
+        fid = int(ids[k])
+        if fid not in local_maps:
+            continue
+        points = local_maps.points(fid)
+        if len(points) == 0:
+            continue
+        if k != slot:
+            points = transform_points(relative(feature, features_world[k]), points)
+        chunks.append(points)
+    if not chunks:
+        return np.zeros((0, 2))
+    points = np.concatenate(chunks)
+    return points[np.hypot(points[:, 0], points[:, 1]) <= radius]
+
+
+def observation_side(points_robot: np.ndarray, corner_robot: np.ndarray,
+                     radius: float) -> np.ndarray:
+    """The observation side of a pair (DESIGN step 5): the scan's ``(N, 2)`` robot-frame
+    points within ``radius`` m of the observed corner ``(3,)``, in its frame ``F_f'j``."""
+    local = inverse_transform_points(corner_robot, points_robot)
+    return local[np.hypot(local[:, 0], local[:, 1]) <= radius]

@@ -1,0 +1,204 @@
+"""Shape-checked association (DESIGN section 3, step 5): nearest neighbour proposes, the
+shape of the surroundings decides.
+
+For a candidate pair ``(f_i, f'_j)`` the map side (the local maps around ``f_i`` in
+``F_fi``) and the observation side (the scan around ``f'_j`` in ``F_f'j``) are compared in
+their own feature frames, so the test does not depend on the robot pose estimate. Two
+scores: the paper's environment visibility (VS, VB; :mod:`vorslam.association.shape`) and,
+beyond the paper, the ICP fitness (the outlier fraction of the observation side after
+registering it onto the map side, and the size of that correction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vorslam.association.shape import (
+    compare_profiles,
+    front_half_plane,
+    map_side,
+    observation_side,
+    visibility_profile,
+)
+from vorslam.geometry import transform_points
+from vorslam.params import param
+from vorslam.voronoi import LocalMaps
+
+PASS = "pass"
+FAIL = "fail"
+UNKNOWN = "unknown"
+
+
+@dataclass(frozen=True)
+class ShapeCheckConfig:
+    """Shape checks of proposed pairs: sides, VS/VB, ICP fitness, thresholds."""
+
+    mode: str = param(
+        "default", unit="", choices=("default", "paper"),
+        doc="'default': the sides of DESIGN step 5 over the full circle; 'paper': the "
+            "observation clipped to the candidate's Voronoi cell, the candidate's own local "
+            "map, only the half plane in front of the corner")
+    radius: float = param(4.0, unit="m", min=0.1,
+                          doc="R: points within this of the corner form each side")
+    bins: int = param(1024, unit="bins", min=16,
+                      doc="B: angular bins of the full circle (1024 = the URG-04LX's pi/512)")
+    r_min: float = param(0.15, unit="m", min=0.0,
+                         doc="points nearer than this to the corner (its own walls) ignored")
+    gap: float = param(0.4, unit="m", min=0.0,
+                       doc="empty runs of bins between points closer than this are filled")
+    vs_max: float = param(3.0, unit="m^2", min=0.0,
+                          doc="a pair fails when VS exceeds this (paper: 0.2)")
+    vb_max: float = param(2.3, unit="rad", min=0.0,
+                          doc="a pair fails when VB exceeds this (paper: pi/6)")
+    icp_fitness: bool = param(True, unit="",
+                              doc="also score pairs by ICP fitness (beyond the paper)")
+    icp_outlier_distance: float = param(
+        0.1, unit="m", min=0.001,
+        doc="an observation point farther than this from the map side after alignment is "
+            "an outlier")
+    icp_thinning: float = param(
+        0.05, unit="m", min=0.0,
+        doc="both sides are thinned to one point per square of this size before the ICP "
+            "fitness (cost bound; 0 = no thinning)")
+    icp_outlier_max: float = param(0.3, unit="", min=0.0, max=1.0,
+                                   doc="a pair fails when the ICP outlier fraction exceeds this")
+    icp_shift_max: float = param(0.5, unit="m", min=0.0,
+                                 doc="a pair fails when the ICP correction moves farther")
+    min_side_points: int = param(
+        30, unit="points", min=1,
+        doc="a side with fewer points makes the check 'unknown' (NN decides)")
+    max_candidates: int = param(3, unit="candidates", min=1,
+                                doc="gated candidates checked per observation, nearest first")
+    score_every_method: bool = param(
+        True, unit="",
+        doc="also score the NN pair of methods nn and jcbb (for associations.csv and the "
+            "study; costs about a millisecond per corner)")
+    revisit_steps: int = param(
+        100, unit="steps", min=1,
+        doc="a pair is a revisit when its feature was last seen more than this many steps "
+            "ago; a set of pairs with a revisit must also be jointly compatible")
+
+    PAPER = {"mode": "paper", "vs_max": 0.2, "vb_max": float(np.pi / 6), "icp_fitness": False}
+
+
+@dataclass(frozen=True)
+class PairScore:
+    """The scores of one candidate pair and the check's verdict."""
+
+    vs: float
+    vb: float
+    icp_outlier: float
+    icp_shift: float
+    verdict: str  # pass, fail, unknown
+    reason: str = ""
+
+    @classmethod
+    def unknown(cls, reason: str) -> PairScore:
+        """A pair whose sides are too thin to compare."""
+        nan = float("nan")
+        return cls(nan, nan, nan, nan, UNKNOWN, reason)
+
+
+def icp_fitness(map_points: np.ndarray, observation_points: np.ndarray, icp_config,
+                outlier_distance: float, compared: np.ndarray | None = None
+                ) -> tuple[float, float, bool]:
+    """Register the observation side onto the map side (identity guess: both are in the
+    hypothesised common frame) and measure how well it fits.
+
+    Returns the fraction of the ``compared`` observation points (default all) farther
+    than ``outlier_distance`` from the map side after alignment, the size of the
+    correction (m, translation plus heading at 1 m) and whether ICP gave a pose.
+    """
+    import scanmatch
+
+    result = scanmatch.match(observation_points, map_points, np.zeros(3), icp_config)
+    # The refinement's failure tests do not apply here: a partly mapped cell gives a low
+    # inlier ratio and a corridor a degenerate Hessian, yet the alignment is what is
+    # scored. Only without any estimate does the identity stand.
+    has_pose = result.failure not in ("too_few_points",) and np.all(np.isfinite(result.pose))
+    pose = result.pose if has_pose else np.zeros(3)
+    points = observation_points if compared is None else observation_points[compared]
+    if len(points) == 0:
+        return float("nan"), float("nan"), bool(has_pose)
+    moved = transform_points(pose, points)
+    distance, _ = cKDTree(map_points).query(moved, distance_upper_bound=outlier_distance)
+    outliers = float(np.mean(~np.isfinite(distance)))
+    shift = float(np.hypot(pose[0], pose[1]) + abs(pose[2]))
+    return outliers, shift, bool(has_pose)
+
+
+def thin(points: np.ndarray, cell: float) -> np.ndarray:
+    """One point per ``cell`` m square (the first in order): an even subsample that keeps
+    the shape while bounding the cost of the ICP fitness."""
+    if len(points) == 0 or cell <= 0:
+        return points
+    keys = np.floor(points / cell).astype(np.int64)
+    _, first = np.unique(keys[:, 0] * 1_000_003 + keys[:, 1], return_index=True)
+    return points[np.sort(first)]
+
+
+class ShapeChecker:
+    """Scores candidate pairs against the local maps of one step."""
+
+    def __init__(self, config: ShapeCheckConfig, icp_config=None) -> None:
+        self.config = config
+        self.icp_config = icp_config
+        self._front = front_half_plane(config.bins)
+
+    def score(self, local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray,
+              slot: int, points_robot: np.ndarray, corner_robot: np.ndarray,
+              use_icp: bool | None = None) -> PairScore:
+        """Score the pair (feature in ``slot``, observed corner ``corner_robot (3,)``) with the
+        scan's points ``points_robot (N, 2)``; VS/VB always, ICP fitness if enabled."""
+        cfg = self.config
+        paper = cfg.mode == "paper"
+        map_points = map_side(local_maps, features_world, ids, slot, cfg.radius,
+                              with_neighbours=not paper)
+        obs_points = observation_side(points_robot, corner_robot, cfg.radius)
+        if paper and len(obs_points):
+            obs_points = obs_points[_in_cell(obs_points, features_world, slot)]
+        if len(map_points) < cfg.min_side_points:
+            return PairScore.unknown("map_side_empty")
+        if len(obs_points) < cfg.min_side_points:
+            return PairScore.unknown("observation_side_empty")
+        profile_map = visibility_profile(map_points, cfg.bins, cfg.r_min, cfg.gap)
+        profile_obs = visibility_profile(obs_points, cfg.bins, cfg.r_min, cfg.gap)
+        visibility = compare_profiles(profile_map, profile_obs, self._front if paper else None)
+        outliers = shift = float("nan")
+        failed = []
+        if visibility.vs > cfg.vs_max:
+            failed.append("vs")
+        if visibility.vb > cfg.vb_max:
+            failed.append("vb")
+        if (cfg.icp_fitness if use_icp is None else use_icp) and self.icp_config is not None:
+            # Only where both sides see something can the map contradict the scan: the
+            # scan also sees places the map has not mapped yet (they are not outliers).
+            both = profile_map.covered & profile_obs.covered
+            obs_thin = thin(obs_points, cfg.icp_thinning)
+            compared = both[_bins_of(obs_thin, cfg.bins)]
+            outliers, shift, _ = icp_fitness(thin(map_points, cfg.icp_thinning), obs_thin,
+                                             self.icp_config, cfg.icp_outlier_distance,
+                                             compared)
+            if outliers > cfg.icp_outlier_max:
+                failed.append("icp_outlier")
+            if shift > cfg.icp_shift_max:
+                failed.append("icp_shift")
+        verdict = FAIL if failed else PASS
+        return PairScore(visibility.vs, visibility.vb, outliers, shift, verdict,
+                         ",".join(failed))
+
+
+def _bins_of(points: np.ndarray, bins: int) -> np.ndarray:
+    """The visibility bin ``(N,)`` of each point seen from its frame's origin."""
+    theta = np.arctan2(points[:, 1], points[:, 0])
+    return np.floor((theta + np.pi) * (bins / (2 * np.pi))).astype(np.int64) % bins
+
+
+def _in_cell(points_feature: np.ndarray, features_world: np.ndarray, slot: int) -> np.ndarray:
+    """``(N,)`` which points (given in feature ``slot``'s frame) lie in its Voronoi cell."""
+    world = transform_points(features_world[slot], points_feature)
+    _, nearest = cKDTree(features_world[:, :2]).query(world)
+    return nearest == slot
