@@ -13,7 +13,7 @@ import numpy as np
 from vorslam.config import Config
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
-from vorslam.pipeline import SLAM
+from vorslam.runner import make_slam
 
 STANDALONE_STAGES = ("read", "segmentation")
 
@@ -35,7 +35,7 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     """
     started = time.perf_counter()
     reader = open_log(log_path, options or LogOptions())
-    slam = SLAM(config, simulated=reader.meta.simulated)
+    slam = make_slam(config, simulated=reader.meta.simulated)
     read_times: list[float] = []
     step_times: list[float] = []
     first = last = None
@@ -54,7 +54,7 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     wall = time.perf_counter() - started
     duration = (last - first) if first is not None else 0.0
     stages = {"read": _stats(read_times), **slam.timer.summary(), "step": _stats(step_times)}
-    return {"scans": len(step_times), "features": slam.ekf.num_features if slam.ekf else 0,
+    return {"scans": len(step_times), "features": slam.num_features,
             "wall_s": wall, "log_duration_s": duration,
             "real_time_factor": duration / wall if wall > 0 else float("nan"),
             "stages": stages, "counts": dict(slam.counters)}

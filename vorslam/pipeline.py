@@ -29,11 +29,10 @@ from vorslam.association import (
 from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
 from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import compose, inverse_transform_points, relative
+from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
 from vorslam.scan import Scan
 from vorslam.voronoi import LocalMaps, partition_scan
-
-METHODS = ("vorslam", "nn", "jcbb", "oracle")
 
 # Per-observation decisions (DESIGN section 5, associations.csv).
 MATCHED = "matched"
@@ -47,9 +46,9 @@ class PipelineConfig:
 
     method: str = param(
         "vorslam", unit="", choices=METHODS,
-        doc="association method: 'vorslam' (NN + shape checks + local maps), 'nn' (gated "
-            "nearest neighbour), 'jcbb' (joint compatibility); 'oracle' uses simulator "
-            "truth (tests only)")
+        doc="method: 'vorslam' (NN + shape checks + local maps), 'nn' (gated nearest "
+            "neighbour), 'jcbb' (joint compatibility), the particle filters 'fastslam2' and "
+            "'ufastslam'; 'oracle' uses simulator truth (tests only)")
     predict_source: str = param(
         "auto", unit="", choices=("auto", "odometry", "scanmatch"),
         doc="prediction: wheel 'odometry' (the paper's), laser odometry 'scanmatch', or "
@@ -534,6 +533,11 @@ class SLAM:
         )
 
     # ------------------------------------------------------------------ results
+    @property
+    def num_features(self) -> int:
+        """Features in the map."""
+        return 0 if self.ekf is None else self.ekf.num_features
+
     def feature_table(self) -> dict[str, np.ndarray]:
         """The map: ids ``(n,)``, features ``(n, 3)`` world frame, marginal stds ``(n, 3)``,
         kinds ``(n,)`` and angles ``(n,)``."""

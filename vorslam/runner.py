@@ -29,6 +29,7 @@ from vorslam.io.maps import (
 )
 from vorslam.io.options import LogOptions
 from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
 
 
@@ -78,6 +79,16 @@ def _peak_memory_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
+def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None):
+    """The filter of the configured method: :class:`SLAM` (EKF methods) or a particle
+    filter (``fastslam2``, ``ufastslam``); both take scans through ``step(scan)``."""
+    if config.pipeline.method in PARTICLE_METHODS:
+        from vorslam.fastslam import FastSLAM
+
+        return FastSLAM(config, simulated=simulated, oracle=oracle)
+    return SLAM(config, simulated=simulated, oracle=oracle)
+
+
 def run_log(
     log_path: str | Path,
     out_dir: str | Path,
@@ -94,7 +105,7 @@ def run_log(
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     reader = open_log(log_path, options or LogOptions())
-    slam = SLAM(config, simulated=reader.meta.simulated, oracle=oracle)
+    slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle)
     atomic_write_text(out / "config.toml", dump_config(config))
     output = config.output
     grid = (OccupancyGridBuilder(output.occupancy_resolution,
@@ -163,7 +174,7 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
         "interrupted": interrupted,
         "scans": slam.steps_done,
         "last_step": slam.last_index,
-        "features": slam.ekf.num_features if slam.ekf is not None else 0,
+        "features": slam.num_features,
         "counts": dict(slam.counters),
         "local_maps": {"voxels": slam.local_maps.total_points(),
                        "count": slam.local_maps.total_count(),

@@ -6,6 +6,7 @@ import argparse
 import json
 
 from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
+from vorslam.methods import USER_METHODS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -16,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("log", metavar="LOG", help="the laser log")
     parser.add_argument("--stage", metavar="NAME",
                         help="time one stage alone: read, segmentation")
-    parser.add_argument("--method", choices=("vorslam", "nn", "jcbb"),
+    parser.add_argument("--method", choices=USER_METHODS,
                         help="association method of the full pipeline")
     parser.add_argument("--stop-after", type=int, metavar="N", help="only the first N scans")
     parser.add_argument("--repeat", type=int, default=3, metavar="R",

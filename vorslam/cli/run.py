@@ -7,6 +7,7 @@ import sys
 import time
 
 from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
+from vorslam.methods import USER_METHODS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -20,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("log", metavar="LOG", help="the laser log")
     parser.add_argument("-o", "--output", required=True, metavar="DIR",
                         help="folder for the result files (created if missing)")
-    parser.add_argument("--method", choices=("vorslam", "nn", "jcbb"),
+    parser.add_argument("--method", choices=USER_METHODS,
                         help="association method (default: the configuration's, vorslam)")
     refine = parser.add_mutually_exclusive_group()
     refine.add_argument("--refine", dest="refine", action="store_true", default=None,
