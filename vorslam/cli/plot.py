@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -26,9 +28,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(default: RUN_DIR/partition.png and RUN_DIR/partition.svg)")
     parser.add_argument("--no-ids", action="store_true", help="do not label features")
     parser.add_argument("--dpi", type=int, default=200, help="resolution of raster images")
-    # --vsvb (the paper's Fig. 7) goes here: a flag whose figure is drawn beside the
-    # partition in run() below (see the marked place there).
+    parser.add_argument("--vsvb", action="store_true",
+                        help="also draw the paper's Fig. 7: VS and 0.5·VB (and the ICP "
+                             "outlier fraction) over the steps with their thresholds, the "
+                             "steps where NN's proposal was wrong marked (needs --truth), "
+                             "to <FILE>_vsvb.png/.svg")
     parser.set_defaults(func=run)
+
+
+def vsvb(run_dir: Path, truth_dir: str | None):
+    """The Fig. 7 figure of a run directory (thresholds from its config.toml)."""
+    import tomllib
+
+    from vorslam.io.results import floats, ints, read_csv_columns
+    from vorslam.plot.vsvb import vsvb_figure
+
+    cols = read_csv_columns(run_dir / "associations.csv")
+    thresholds = {}
+    config_path = run_dir / "config.toml"
+    if config_path.is_file():
+        shape = tomllib.loads(config_path.read_text()).get("shape", {})
+        thresholds = {k: float(shape[k]) for k in ("vs_max", "vb_max", "icp_outlier_max")
+                      if k in shape}
+    wrong: list[int] = []
+    if truth_dir:
+        from vorslam.evaluate.run import evaluate_truth
+
+        wrong = evaluate_truth(run_dir, truth_dir)["association"]["nn_wrong_steps"]
+    icp = floats(cols["icp_outlier"]) if "icp_outlier" in cols else np.full(len(cols["step"]),
+                                                                             np.nan)
+    return vsvb_figure(ints(cols["step"]), floats(cols["vs"]), floats(cols["vb"]), icp,
+                       thresholds, wrong)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
 
     target = Path(args.output) if args.output else run_dir / "partition"
     figures = [(partition_figure(maps, truth, show_ids=not args.no_ids), output_paths(target))]
-    # --vsvb: append (figure, paths) of the VS/VB curves here, e.g. next to `target` as
-    # `<stem>_vsvb.png` / `.svg`.
+    if args.vsvb:
+        stem = target.with_suffix("") if target.suffix else target
+        vsvb_target = stem.with_name(stem.name + "_vsvb" + target.suffix)
+        figures.append((vsvb(run_dir, args.truth), output_paths(vsvb_target)))
     for figure, paths in figures:
         for path in paths:
             path.parent.mkdir(parents=True, exist_ok=True)
