@@ -24,6 +24,7 @@ from vorslam.association.config import AssociationConfig
 from vorslam.ekf import EKFConfig
 from vorslam.errors import ConfigError
 from vorslam.io.output import OutputConfig
+from vorslam.odometry import LaserOdometryConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 from vorslam.pipeline import PipelineConfig
 from vorslam.voronoi import LocalMapConfig
@@ -42,6 +43,7 @@ class Config:
     shape: ShapeCheckConfig = dataclasses.field(default_factory=ShapeCheckConfig)
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
     scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
+    odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:

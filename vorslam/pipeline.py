@@ -28,7 +28,7 @@ from vorslam.association import (
 )
 from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
 from vorslam.ekf import EKF, motion_noise
-from vorslam.geometry import compose, inverse_transform_points, relative
+from vorslam.geometry import compose, compose_jacobians, inverse_transform_points, relative
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
 from vorslam.scan import Scan
@@ -183,9 +183,27 @@ class SLAM:
         self.counters: dict[str, int] = defaultdict(int)
         self._last_odometry: np.ndarray | None = None
         self._pending = np.zeros(3)  # odometry increment accumulated over skipped scans
+        self._pending_cov = np.zeros((3, 3))
+        self.registrations: dict[str, dict] = {
+            kind: {"attempted": 0, "succeeded": 0, "failures": {}}
+            for kind in ("icp", "odometry", "loops")}
+        self.predict_source = self._resolve_predict_source()
+        self.laser_odometry = None
+        if self.predict_source == "scanmatch":
+            from vorslam.odometry import LaserOdometry
+
+            self.laser_odometry = LaserOdometry(config.odometry)
         self._label_to_feature: dict[int, int] = {}
         self.steps_done = 0
         self.last_index = -1
+
+    def _resolve_predict_source(self) -> str:
+        """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
+        (and for logs without odometry, decided at the first scan)."""
+        source = self.config.pipeline.predict_source
+        if source == "auto":
+            return "odometry" if self.simulated else "scanmatch"
+        return source
 
     # ------------------------------------------------------------------ the step
     def step(self, scan: Scan) -> StepRecord:
@@ -218,7 +236,13 @@ class SLAM:
     def _first_step(self, scan: Scan) -> StepRecord:
         pose = np.zeros(3) if scan.odometry is None else np.asarray(scan.odometry, dtype=float)
         self.ekf = EKF(pose, np.zeros((3, 3)), capacity=self.config.ekf.initial_capacity)
-        self._last_odometry = None if scan.odometry is None else pose.copy()
+        if scan.odometry is None and self.laser_odometry is None:
+            # Without wheel odometry the only prediction is laser odometry (DESIGN step 1).
+            from vorslam.odometry import LaserOdometry
+
+            self.predict_source = "scanmatch"
+            self.laser_odometry = LaserOdometry(self.config.odometry)
+        self._motion(scan)
         with self.timer("segmentation"):
             points_robot, observations = self._extract_corners(scan)
         with self.timer("partition"):
@@ -235,22 +259,52 @@ class SLAM:
 
     # ------------------------------------------------------------------ 1. predict
     def _predict(self, scan: Scan) -> bool:
-        """Predict with the odometry increment; False when the robot stood still."""
-        if scan.odometry is None or self._last_odometry is None:
-            # TODO(laser odometry): logs without odometry predict from scan matching.
-            increment = np.zeros(3)
-        else:
-            increment = relative(self._last_odometry, scan.odometry)
-            self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
+        """Step 1: predict with the motion since the last processed scan; False when the
+        robot stood still (the motion is kept and added to the next processed scan's)."""
+        increment, covariance = self._motion(scan)
+        jac_pending, jac_increment = compose_jacobians(self._pending, increment)
         self._pending = compose(self._pending, increment)
+        if covariance is not None:
+            self._pending_cov = (jac_pending @ self._pending_cov @ jac_pending.T
+                                 + jac_increment @ covariance @ jac_increment.T)
         cfg = self.config.pipeline
         if (np.hypot(self._pending[0], self._pending[1]) < cfg.min_translation
                 and abs(self._pending[2]) < cfg.min_rotation):
             return False
-        noise = motion_noise(self.config.ekf, self._pending, self.simulated)
+        if self.laser_odometry is not None:
+            noise = self._pending_cov
+        else:
+            noise = motion_noise(self.config.ekf, self._pending, self.simulated)
         self.ekf.predict(self._pending, noise)
         self._pending = np.zeros(3)
+        self._pending_cov = np.zeros((3, 3))
         return True
+
+    def _motion(self, scan: Scan) -> tuple[np.ndarray, np.ndarray | None]:
+        """The robot's motion since the previous scan (previous robot frame) and, from
+        laser odometry, its covariance (None: the motion model gives it)."""
+        wheel = None
+        if scan.odometry is not None and self._last_odometry is not None:
+            wheel = relative(self._last_odometry, scan.odometry)
+        if scan.odometry is not None:
+            self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
+        if self.laser_odometry is None:
+            return (np.zeros(3) if wheel is None else wheel), None
+        with self.timer("odometry"):
+            result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
+        self._count_registration("odometry", result.registration, result.failed)
+        return result.increment, result.covariance
+
+    def _count_registration(self, kind: str, registration, failed: bool) -> None:
+        """Count a registration and its failure reason for summary.json."""
+        stats = self.registrations[kind]
+        stats["attempted"] += 1
+        reason = None if registration is None else registration.failure
+        if failed or reason is not None:
+            key = reason or "failed"
+            stats["failures"][key] = stats["failures"].get(key, 0) + 1
+        if not failed:
+            stats["succeeded"] += 1
 
     # ------------------------------------------------------------------ 2. corners
     def _extract_corners(self, scan: Scan) -> tuple[np.ndarray, Observations]:

@@ -186,9 +186,10 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
         "log_duration_s": duration,
         "real_time_factor": duration / wall if wall > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
-        "icp": {"attempted": 0, "succeeded": 0, "failures": {}},
-        "odometry": {"attempted": 0, "succeeded": 0, "failures": {}},
-        "loops": {"attempted": 0, "succeeded": 0, "failures": {}},
+        "predict_source": getattr(slam, "predict_source", None),
+        **getattr(slam, "registrations", {
+            kind: {"attempted": 0, "succeeded": 0, "failures": {}}
+            for kind in ("icp", "odometry", "loops")}),
         "config": config_to_dict(config),
         "versions": _versions(),
     }
