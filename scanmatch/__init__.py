@@ -21,8 +21,10 @@ True
 True
 """
 
+from scanmatch._kiss import KissVoxelMap
 from scanmatch.config import ICPConfig
-from scanmatch.icp import FAILURE_REASONS, MatchResult, match, match_target
+from scanmatch.icp import FAILURE_REASONS, MatchResult, match, match_target, screen_starts
 from scanmatch.target import Target
 
-__all__ = ["FAILURE_REASONS", "ICPConfig", "MatchResult", "Target", "match", "match_target"]
+__all__ = ["FAILURE_REASONS", "ICPConfig", "KissVoxelMap", "MatchResult", "Target", "match",
+           "match_target", "screen_starts"]

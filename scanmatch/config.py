@@ -40,7 +40,7 @@ class ICPConfig:
     coarse_distance: float = param(
         0.2, unit="m", min=0.001,
         doc="first point-to-line stage (no residual gate): a source point pairs with its "
-            "nearest target point within this")
+            "nearest target point within this (skipped unless above fine_distance)")
     fine_distance: float = param(
         0.1, unit="m", min=0.001,
         doc="final point-to-line stage (gated): a source point pairs with its nearest "

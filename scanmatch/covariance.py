@@ -37,6 +37,10 @@ import numpy as np
 from scanmatch.config import ICPConfig
 from scanmatch.target import LocalLines
 
+UNCONSTRAINED_VARIANCE = 1.0e4
+"""Variance (m², m·rad, rad²) given to a pose direction the pairs do not constrain at all
+(a singular point-to-line Hessian, e.g. exactly one straight wall)."""
+
 
 @dataclass(frozen=True)
 class CovarianceEstimate:
@@ -46,7 +50,8 @@ class CovarianceEstimate:
         covariance: ``(3, 3)`` covariance of ``(x, y, theta)``, m² / m·rad / rad².
         sigma_source: source noise std across the lines, m.
         sigma_target: target noise std across the lines, m (0 when ignored).
-        ok: False when the Hessian is singular (the covariance then uses a pseudo-inverse).
+        ok: False when the Hessian is singular (its null directions get
+            :data:`UNCONSTRAINED_VARIANCE`).
     """
 
     covariance: np.ndarray
@@ -202,6 +207,11 @@ def covariance(jacobian: np.ndarray, residual: np.ndarray, points_target: np.nda
             @ hessian_inv
 
     cov = 0.5 * (cov + cov.T)
+    if not ok:
+        # A direction the pairs do not constrain at all: say so with a huge variance
+        # instead of the zero a pseudo-inverse would put there.
+        null = eigenvectors[:, inverse_eigenvalues == 0.0]
+        cov += UNCONSTRAINED_VARIANCE * null @ null.T
     cov += np.diag([config.covariance_floor_xy**2, config.covariance_floor_xy**2,
                     config.covariance_floor_theta**2])
     return CovarianceEstimate(covariance=cov, sigma_source=math.sqrt(var_source),

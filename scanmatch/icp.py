@@ -24,7 +24,7 @@ from scanmatch._kiss import KissRegistration
 from scanmatch._se2 import rotation, wrap_angle
 from scanmatch.config import ICPConfig
 from scanmatch.covariance import CovarianceEstimate, covariance, incidence_profile
-from scanmatch.target import LocalLines, Target
+from scanmatch.target import Target
 
 FAILURE_REASONS = ("too_few_points", "empty_target", "registration_failed", "out_of_plane",
                    "degenerate", "low_inlier_ratio", "not_converged", "large_correction")
@@ -95,10 +95,9 @@ class _Pairs:
     """The point-to-line pairs of the source at one pose (inlier rows only, except masks)."""
 
     inlier: np.ndarray          # (N,) bool: paired, on a line, inside the residual gate
-    paired: np.ndarray          # (N,) bool: has a target point within the distance
-    residual_all: np.ndarray    # (N,) signed point-to-line distance, m (0 where unpaired)
     target_index: np.ndarray    # (K,) nearest target point of each inlier
-    lines: LocalLines           # (K,) their lines
+    mean: np.ndarray            # (K, 2) centroids of their lines, m
+    normal: np.ndarray          # (K, 2) normals of their lines
     residual: np.ndarray        # (K,) inlier residuals, m
     points_target: np.ndarray   # (K, 2) inlier source points in the target frame, m
     beam: np.ndarray | None     # (K, 2) their unit beam directions (range noise model)
@@ -107,6 +106,11 @@ class _Pairs:
     @property
     def count(self) -> int:
         return len(self.residual)
+
+
+def _beams(source: np.ndarray, source_origin: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    beam = (source - source_origin) @ rot.T
+    return beam / np.maximum(np.sqrt(np.einsum("ij,ij->i", beam, beam)), 1e-12)[:, None]
 
 
 def _pair(source: np.ndarray, target: Target, pose: np.ndarray, config: ICPConfig,
@@ -122,21 +126,17 @@ def _pair(source: np.ndarray, target: Target, pose: np.ndarray, config: ICPConfi
     rot = rotation(pose[2])
     points_target = source @ rot.T + pose[:2]
     distance, index = target.tree.query(points_target, distance_upper_bound=max_distance)
-    paired = np.isfinite(distance)
-    rows = np.flatnonzero(paired)
-    lines = target.lines(index[rows])
-    on_line = lines.is_line
-    rows, index = rows[on_line], index[rows[on_line]]
-    lines = lines.subset(on_line)
+    rows = np.flatnonzero(np.isfinite(distance))
+    index = index[rows]
+    mean, normal, on_line = target.line_geometry(index)
+    if not np.all(on_line):
+        rows, index, mean, normal = rows[on_line], index[on_line], mean[on_line], normal[on_line]
     points = points_target[rows]
-    residual = np.einsum("ij,ij->i", lines.normal, points - lines.mean)
-    beam = None
-    if config.noise_model == "range":
-        beam = (source[rows] - source_origin) @ rot.T
-        beam /= np.maximum(np.linalg.norm(beam, axis=1), 1e-12)[:, None]
+    residual = np.einsum("ij,ij->i", normal, points - mean)
+    beam = _beams(source[rows], source_origin, rot) if config.noise_model == "range" else None
     gate_sigmas = float("inf")
     if gated and len(rows):
-        profile = incidence_profile(lines.normal, beam)
+        profile = incidence_profile(normal, beam)
         scaled = np.abs(residual) / np.sqrt(profile)
         sigma = _MAD_TO_SIGMA * float(np.median(scaled))
         keep = ((scaled <= config.residual_gate * sigma)
@@ -144,21 +144,18 @@ def _pair(source: np.ndarray, target: Target, pose: np.ndarray, config: ICPConfi
         if sigma > 0.0:
             gate_sigmas = config.residual_gate
         if not np.all(keep):
-            rows, index, points, residual = rows[keep], index[keep], points[keep], residual[keep]
-            lines = lines.subset(keep)
+            rows, index, mean, normal = rows[keep], index[keep], mean[keep], normal[keep]
+            points, residual = points[keep], residual[keep]
             beam = None if beam is None else beam[keep]
     inlier = np.zeros(len(source), dtype=bool)
     inlier[rows] = True
-    residual_all = np.zeros(len(source))
-    residual_all[rows] = residual
-    return _Pairs(inlier=inlier, paired=paired, residual_all=residual_all, target_index=index,
-                  lines=lines, residual=residual, points_target=points, beam=beam,
-                  gate_sigmas=gate_sigmas)
+    return _Pairs(inlier=inlier, target_index=index, mean=mean, normal=normal,
+                  residual=residual, points_target=points, beam=beam, gate_sigmas=gate_sigmas)
 
 
 def _jacobian(pairs: _Pairs, pose: np.ndarray) -> np.ndarray:
     """``(K, 3)`` derivatives of the inlier residuals by ``(x, y, theta)`` of ``pose``."""
-    normal = pairs.lines.normal
+    normal = pairs.normal
     arm = pairs.points_target - pose[:2]                      # R p, target frame
     d_theta = normal[:, 1] * arm[:, 0] - normal[:, 0] * arm[:, 1]
     return np.column_stack((normal, d_theta))
@@ -231,16 +228,11 @@ def _moved(pairs: _Pairs, source: np.ndarray, pose: np.ndarray,
     """The same pairing with the source points, residuals and beams at ``pose``."""
     rot = rotation(pose[2])
     points = source[pairs.inlier] @ rot.T + pose[:2]
-    residual = np.einsum("ij,ij->i", pairs.lines.normal, points - pairs.lines.mean)
-    residual_all = np.zeros(len(source))
-    residual_all[pairs.inlier] = residual
-    beam = pairs.beam
-    if beam is not None:
-        beam = (source[pairs.inlier] - source_origin) @ rot.T
-        beam /= np.maximum(np.linalg.norm(beam, axis=1), 1e-12)[:, None]
-    return _Pairs(inlier=pairs.inlier, paired=pairs.paired, residual_all=residual_all,
-                  target_index=pairs.target_index, lines=pairs.lines, residual=residual,
-                  points_target=points, beam=beam, gate_sigmas=pairs.gate_sigmas)
+    residual = np.einsum("ij,ij->i", pairs.normal, points - pairs.mean)
+    beam = None if pairs.beam is None else _beams(source[pairs.inlier], source_origin, rot)
+    return _Pairs(inlier=pairs.inlier, target_index=pairs.target_index, mean=pairs.mean,
+                  normal=pairs.normal, residual=residual, points_target=points, beam=beam,
+                  gate_sigmas=pairs.gate_sigmas)
 
 
 def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
@@ -286,8 +278,10 @@ def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
     # Point-to-line, first at coarse_distance without the residual gate (so the few points
     # that constrain a weak direction, e.g. a door jamb along a corridor, still pull where
     # point-to-point ICP leaves them centimetres off), then at fine_distance gated.
-    pose, _, coarse_iterations, _ = _gauss_newton(
-        source, target, pose, config, config.coarse_distance, False, source_origin)
+    coarse_iterations = 0
+    if config.coarse_distance > config.fine_distance:
+        pose, _, coarse_iterations, _ = _gauss_newton(
+            source, target, pose, config, config.coarse_distance, False, source_origin)
     pose, converged, fine_iterations, pairs = _gauss_newton(
         source, target, pose, config, config.fine_distance, True, source_origin)
     iterations = coarse_iterations + fine_iterations
@@ -309,9 +303,9 @@ def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
 
     jac = _jacobian(pairs, pose)
     estimate: CovarianceEstimate = covariance(
-        jac, pairs.residual, pairs.points_target, pairs.lines, config, pairs.beam,
-        pairs.gate_sigmas)
-    min_eig = _constraint_strength(pairs.points_target, pairs.lines.normal)
+        jac, pairs.residual, pairs.points_target, target.lines(pairs.target_index), config,
+        pairs.beam, pairs.gate_sigmas)
+    min_eig = _constraint_strength(pairs.points_target, pairs.normal)
     degenerate = min_eig < config.degenerate_eigenvalue or not estimate.ok
 
     correction_xy = float(np.hypot(*(pose[:2] - guess[:2])))
@@ -332,6 +326,51 @@ def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
         converged=converged, degenerate=degenerate, failure=failure, iterations=iterations,
         min_eigenvalue=min_eig, sigma_source=estimate.sigma_source,
         sigma_target=estimate.sigma_target, initial_guess=guess)
+
+
+def screen_starts(source: np.ndarray, target: Target, starts: np.ndarray,
+                  config: ICPConfig | None = None,
+                  registration: KissRegistration | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Cheaply rank initial guesses for a multi-start search.
+
+    Each start gets the kiss-icp stage alone (on at most ``kiss_max_points`` source
+    points) and is scored by the fraction of those points with a target point within
+    ``fine_distance`` afterwards. Run :func:`match_target` from the best few only.
+
+    Args:
+        source: ``(N, 2)`` points in the source frame, m.
+        target: the prepared target.
+        starts: ``(S, 3)`` initial guesses (target ≈ pose ⊕ source), m and rad.
+        config: parameters; defaults to ``target.config``.
+        registration: a kiss-icp registration object to reuse.
+
+    Returns:
+        ``(poses (S, 3), scores (S,))``: the poses after the kiss-icp stage and their
+        overlap scores in [0, 1] (0 for a start kiss-icp could not register).
+    """
+    config = config if config is not None else target.config
+    source = np.ascontiguousarray(source, dtype=np.float64).reshape(-1, 2)
+    if len(source) > config.kiss_max_points:
+        source = source[np.linspace(0, len(source) - 1, config.kiss_max_points).astype(int)]
+    if registration is None:
+        registration = KissRegistration(config.kiss_max_iterations, config.kiss_convergence,
+                                        config.max_threads)
+    starts = np.asarray(starts, dtype=float).reshape(-1, 3)
+    poses = starts.copy()
+    scores = np.zeros(len(starts))
+    if len(source) == 0 or len(target) == 0:
+        return poses, scores
+    for k, start in enumerate(starts):
+        pose, failure = registration.align(source, target.voxel_map, start,
+                                           config.kiss_distance,
+                                           config.kiss_distance * _KERNEL_PER_DISTANCE)
+        if failure is not None:
+            continue
+        poses[k] = pose
+        moved = source @ rotation(pose[2]).T + pose[:2]
+        distance, _ = target.tree.query(moved, distance_upper_bound=config.fine_distance)
+        scores[k] = float(np.mean(np.isfinite(distance)))
+    return poses, scores
 
 
 def match(source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None,

@@ -59,18 +59,26 @@ class Target:
         points: ``(M, 2)`` target points in the target frame, m.
         config: the :class:`ICPConfig` the target was built for.
         tree: KD-tree over ``points``.
-        voxel_map: kiss-icp voxel map of ``points``.
+        voxel_map: kiss-icp voxel map of ``points`` (its own, or one shared with the caller).
     """
 
-    def __init__(self, points: np.ndarray, config: ICPConfig) -> None:
+    def __init__(self, points: np.ndarray, config: ICPConfig,
+                 voxel_map: KissVoxelMap | None = None) -> None:
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
         if not np.all(np.isfinite(points)):
             raise ValueError("target points must be finite")
         self.points = points
         self.config = config
         self.tree = cKDTree(points) if len(points) else None
-        self.voxel_map = KissVoxelMap(config.voxel_size, config.max_points_per_voxel)
-        self.voxel_map.add_points(points)
+        if voxel_map is None:
+            voxel_map = KissVoxelMap(config.voxel_size, config.max_points_per_voxel)
+            voxel_map.add_points(points)
+        elif voxel_map.voxel_size < config.kiss_distance:
+            raise ValueError(
+                f"voxel map of {voxel_map.voxel_size!r} m voxels is smaller than kiss_distance "
+                f"{config.kiss_distance!r} m: kiss-icp searches only the 27 voxels around a "
+                "point and would silently miss farther correspondences")
+        self.voxel_map = voxel_map
         m, k = len(points), config.normal_neighbors
         self._done = np.zeros(m, dtype=bool)
         self._mean = np.zeros((m, 2))
@@ -89,15 +97,36 @@ class Target:
         """Build a target from ``(M, 2)`` points (target frame, m) for ``config``."""
         return cls(points, config if config is not None else ICPConfig())
 
+    @classmethod
+    def from_voxel_map(cls, voxel_map: KissVoxelMap, config: ICPConfig) -> Target:
+        """A target over the points of an existing kiss-icp voxel map (shared, not copied).
+
+        For a map that grows scan by scan (laser odometry): the registration uses the map
+        itself and only the KD-tree and the lines are built here. The map's voxels must be
+        at least ``config.kiss_distance`` (the 27-voxel pitfall), else ``ValueError``.
+        """
+        return cls(voxel_map.points(), config, voxel_map=voxel_map)
+
     def __len__(self) -> int:
         return len(self.points)
+
+    def ensure_lines(self, indices: np.ndarray) -> None:
+        """Fit the local lines of the target points ``indices`` not fitted yet."""
+        missing = indices[~self._done[indices]]
+        if len(missing):
+            self._fit_lines(np.unique(missing))
+
+    def line_geometry(self, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(mean (K, 2), normal (K, 2), is_line (K,))`` of the lines of ``indices``: the
+        part of :meth:`lines` the registration iterations need (fitted on demand)."""
+        indices = np.asarray(indices, dtype=np.intp)
+        self.ensure_lines(indices)
+        return self._mean[indices], self._normal[indices], self._is_line[indices]
 
     def lines(self, indices: np.ndarray) -> LocalLines:
         """The local lines of the target points ``indices`` ``(K,)`` (computed once, cached)."""
         indices = np.asarray(indices, dtype=np.intp)
-        missing = np.unique(indices[~self._done[indices]])
-        if len(missing):
-            self._fit_lines(missing)
+        self.ensure_lines(indices)
         return LocalLines(
             mean=self._mean[indices], normal=self._normal[indices],
             tangent=self._tangent[indices], neighbors=self._neighbors[indices],
@@ -115,8 +144,20 @@ class Target:
         mask = np.isfinite(distances)
         neighbors = np.where(mask, neighbors, 0)
         gathered = self.points[neighbors]                      # (K, k, 2)
-        mask = _dominant_line_inliers(gathered, mask, cfg.sigma_floor)
         fit = _fit(gathered, mask)
+        # The robust search is needed only where the plain fit may straddle two walls: a
+        # neighbourhood that is not thin, or has a point far off the line for its scatter.
+        offset = np.abs(np.einsum("ijc,ic->ij", fit.centred, fit.normal))
+        robust = _MAD_TO_SIGMA * _masked_median(offset, mask)
+        gate = _INLIER_GATE * np.maximum(robust, cfg.sigma_floor)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            thin = fit.minor <= _CLEAN_FLATNESS * fit.major
+        suspect = ~(thin & np.all(~mask | (offset <= gate[:, None]), axis=1))
+        if np.any(suspect):
+            mask = mask.copy()
+            mask[suspect] = _dominant_line_inliers(gathered[suspect], mask[suspect],
+                                                   cfg.sigma_floor)
+            fit = _fit(gathered, mask)
         count = mask.sum(axis=1)
         along = np.einsum("ijk,ik->ij", fit.centred, fit.tangent)
         kk = self._neighbors.shape[1]
@@ -146,6 +187,9 @@ class Target:
 # neighbours) and the inlier gate around the chosen line, in robust noise scales.
 _CANDIDATES = 8
 _INLIER_GATE = 3.5
+# A plain fit thinner than this (smallest / largest scatter) with no point beyond the gate
+# is taken as clean and skips the robust search.
+_CLEAN_FLATNESS = 0.005
 _MAD_TO_SIGMA = 1.4826
 # The least-median scale of n points with 2 fitted parameters is corrected by this
 # small-sample factor (Rousseeuw and Leroy 1987): 1 + 5 / (n - 2).

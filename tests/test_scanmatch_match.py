@@ -195,7 +195,6 @@ def test_pose_jacobian_matches_finite_differences() -> None:
     pose = sensor + np.array([0.012, -0.018, 0.011])
     pairs = _pair(source, target, pose, config, config.fine_distance, True, np.zeros(2))
     jac = _jacobian(pairs, pose)
-    lines = pairs.lines
     rows = pairs.inlier
     step = 1e-7
     for axis in range(3):
@@ -206,7 +205,7 @@ def test_pose_jacobian_matches_finite_differences() -> None:
             p = pose + sign * delta
             c, s = np.cos(p[2]), np.sin(p[2])
             pts = source[rows] @ np.array([[c, -s], [s, c]]).T + p[:2]
-            moved.append(np.einsum("ij,ij->i", lines.normal, pts - lines.mean))
+            moved.append(np.einsum("ij,ij->i", pairs.normal, pts - pairs.mean))
         numeric = (moved[0] - moved[1]) / (2 * step)
         np.testing.assert_allclose(jac[:, axis], numeric, rtol=1e-6, atol=1e-8)
 
