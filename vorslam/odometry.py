@@ -277,7 +277,11 @@ class LaserOdometry:
         if self._poor(best):
             multistart = True
             tried: list[float] = [0.0]
-            for half_width in (cfg.multistart_half_width, cfg.multistart_wide_half_width):
+            widths = [cfg.multistart_half_width, cfg.multistart_wide_half_width]
+            if guess_kind == "odometry":
+                # Beyond what the odometry can err by, a heading would be rejected anyway.
+                widths = [min(w, cfg.max_guess_error_theta) for w in widths]
+            for half_width in widths:
                 offsets = [o for o in _headings(half_width, cfg.multistart_step)
                            if all(abs(o - t) > 1e-9 for t in tried)]
                 if not offsets:

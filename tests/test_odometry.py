@@ -1,0 +1,175 @@
+"""Laser odometry (vorslam.odometry): real MIT CSAIL scans against the corrected poses,
+simulated corridors against ground truth and wheel odometry, standstill, no odometry,
+configuration."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vorslam.config import Config, dump_config, load_config
+from vorslam.geometry import relative, wrap_angle
+from vorslam.io.logs import open_log
+from vorslam.odometry import LaserOdometry, LaserOdometryConfig, _headings
+from vorslam.sim.simulate import simulate
+from vorslam.sim.worlds import standard_world
+
+
+def run(scans: list, config: LaserOdometryConfig | None = None, use_odometry: bool = True
+        ) -> tuple[np.ndarray, list]:
+    """Laser odometry over ``scans``: poses ``(N, 3)`` in its own frame and the results."""
+    odometry = LaserOdometry(config)
+    poses, results, previous = [], [], None
+    for scan in scans:
+        increment = None
+        if use_odometry and previous is not None:
+            increment = relative(previous.odometry, scan.odometry)
+        result = odometry.step(scan.points_robot(), increment, scan.laser_pose[:2])
+        poses.append(result.pose)
+        results.append(result)
+        previous = scan
+    return np.array(poses), results
+
+
+def translational_ate(poses: np.ndarray, truth: np.ndarray) -> float:
+    """RMS position error of ``poses`` (frame of the first pose) against ``truth``."""
+    reference = np.array([relative(truth[0], p) for p in truth])
+    return float(np.sqrt(np.mean(np.sum((poses[:, :2] - reference[:, :2]) ** 2, axis=1))))
+
+
+def assert_spd(cov: np.ndarray) -> None:
+    assert np.allclose(cov, cov.T)
+    assert np.all(np.linalg.eigvalsh(cov) > 0.0)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_csail_increments_agree_with_corrected_poses(shared_data) -> None:
+    """Consecutive increments of the first 200 corrected scans (ROBOTLASER1, paired with the
+    raw FLASER scans by timestamp; laser odometry runs on every raw scan in between).
+
+    Measured: translation median 0.021 m, p95 0.059 m; heading median 0.25 deg (its p95,
+    ~13 deg, comes from the reference itself: during fast turns single corrected poses
+    jump, and the two increments around one are off by the same amount in opposite
+    directions); raw odometry: median 0.035 m, 2.2 deg."""
+    folder = shared_data / "mit-csail"
+    reference = list(open_log(folder / "csail-course-robotlaser1.log"))[:200]
+    corrected = {scan.stamp: scan.odometry for scan in reference}
+    raw = [scan for scan in open_log(folder / "mit-csail.clf.gz")
+           if scan.timestamp <= reference[-1].timestamp + 1e-6]
+    assert sum(scan.stamp in corrected for scan in raw) == len(reference)
+    poses, results = run(raw)
+    at_reference = [k for k, scan in enumerate(raw) if scan.stamp in corrected]
+    trans, rot, odometry_trans = [], [], []
+    for a, b in zip(at_reference, at_reference[1:], strict=False):
+        truth = relative(corrected[raw[a].stamp], corrected[raw[b].stamp])
+        error = relative(truth, relative(poses[a], poses[b]))
+        trans.append(math.hypot(error[0], error[1]))
+        rot.append(math.degrees(abs(wrap_angle(error[2]))))
+        wheel = relative(truth, relative(raw[a].odometry, raw[b].odometry))
+        odometry_trans.append(math.hypot(wheel[0], wheel[1]))
+    trans, rot = np.array(trans), np.array(rot)
+    assert np.median(trans) <= 0.025
+    assert np.percentile(trans, 95) <= 0.08
+    assert np.median(rot) <= 0.3
+    assert np.median(trans) < 0.7 * np.median(odometry_trans)
+    for result in results:
+        assert_spd(result.covariance)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("noise", ["default", "paper"])
+def test_simulated_corridor_beats_wheel_odometry(noise: str) -> None:
+    """The arched corridor: along its axis the scans say little (degenerate registrations
+    leave that direction to the odometry), across it and in heading they say much.
+    Measured ATE: 0.18 m vs 0.55 m (default noise), 0.34 m vs 1.67 m (paper noise)."""
+    simulation = simulate(standard_world("arched_corridor"), 3, steps=200, noise=noise)
+    poses, results = run(simulation.scans)
+    laser_ate = translational_ate(poses, simulation.poses_true)
+    wheel = np.array([relative(simulation.poses_odometry[0], p)
+                      for p in simulation.poses_odometry])
+    wheel_ate = translational_ate(wheel, simulation.poses_true)
+    assert laser_ate < 0.5 * wheel_ate
+    heading_errors = [abs(wrap_angle(relative(relative(simulation.poses_true[k - 1],
+                                                       simulation.poses_true[k]),
+                                              results[k].increment)[2]))
+                      for k in range(1, len(results))]
+    assert np.median(heading_errors) < math.radians(0.3)
+    assert sum(r.multistart for r in results) <= 0.05 * len(results)  # common case single
+
+
+@pytest.mark.parametrize("range_noise", [False, True])
+def test_standing_still_changes_nothing(range_noise: bool) -> None:
+    simulation = simulate(standard_world("loop"), 1, steps=1, noise="none",
+                          range_noise=range_noise, quantise=range_noise)
+    scan = simulation.scans[0]
+    odometry = LaserOdometry()
+    first = None
+    for step in range(10):
+        result = odometry.step(scan.points_robot(), np.zeros(3))
+        assert not result.failed and not result.multistart
+        assert_spd(result.covariance)
+        if step == 1:
+            first = result
+        elif step > 1:  # the same scan against the same map: the same answer, to within
+            # the Gauss-Newton tolerance
+            np.testing.assert_allclose(result.increment, np.zeros(3),
+                                       atol=odometry.config.gn_tolerance)
+    assert len(odometry._keyframes) == 1  # no motion: the map did not grow
+    if range_noise:
+        # The scan's subsample against the map's subsample of the same noisy points: an
+        # estimation error, inside what the covariance says (chi-square(3) at 99.9 %).
+        error = first.increment
+        assert error @ np.linalg.solve(first.covariance, error) < 16.3
+    else:
+        np.testing.assert_allclose(odometry.pose, np.zeros(3), atol=1e-4)
+
+
+def test_without_odometry_constant_velocity_tracks() -> None:
+    simulation = simulate(standard_world("loop"), 5, steps=200, noise="default")
+    poses, results = run(simulation.scans, use_odometry=False)
+    assert {r.guess for r in results[1:]} == {"constant_velocity"}
+    assert results[0].guess == "none" and results[0].registration is None
+    assert translational_ate(poses, simulation.poses_true) < 0.25  # measured 0.12 m
+
+
+@pytest.mark.data
+def test_intel_multistart_only_when_needed_and_heading_holds(shared_data) -> None:
+    """First 100 Intel scans (0.67 m and 23 degrees per step; the wheel odometry's heading is
+    off by up to 178 degrees by then): the heading stays within a few degrees of
+    GMapping's, and the heading search runs in a minority of scans."""
+    folder = shared_data / "intel"
+    scans = list(open_log(folder / "intel-910scans-odom.clf"))[:100]
+    gmapping = np.loadtxt(folder / "intel-910scans-gmapping-poses.txt")[:100, 1:4]
+    poses, results = run(scans)
+    heading = [abs(wrap_angle(relative(gmapping[0], gmapping[k])[2] - poses[k, 2]))
+               for k in range(len(scans))]
+    assert max(heading) < math.radians(10.0)  # measured 6.1 degrees
+    assert sum(r.multistart for r in results) <= 20  # measured 7
+
+
+def test_headings_are_symmetric_and_nearest_first() -> None:
+    offsets = _headings(math.radians(12.0), math.radians(4.0))
+    np.testing.assert_allclose(np.degrees(offsets), [4, -4, 8, -8, 12, -12])
+    assert _headings(0.0, math.radians(4.0)) == []
+
+
+def test_config_forbids_the_voxel_pitfall_and_composes() -> None:
+    with pytest.raises(ValueError, match="27 voxels"):
+        LaserOdometryConfig(kiss_distance=2.0, map_voxel_size=1.0)
+    icp = LaserOdometryConfig().icp_config()
+    assert icp.voxel_size >= icp.kiss_distance
+    assert icp.voxel_size / math.sqrt(icp.max_points_per_voxel) <= 0.05 + 1e-9
+    config = Config()
+    assert isinstance(config.odometry, LaserOdometryConfig)
+    assert "[odometry]" in dump_config(config) and "[scanmatch]" in dump_config(config)
+
+
+def test_config_round_trip_through_toml(tmp_path) -> None:
+    path = tmp_path / "config.toml"
+    path.write_text("[odometry]\nmultistart_cost = 0.4\n[scanmatch]\nfine_distance = 0.05\n")
+    config = load_config(path)
+    assert config.odometry.multistart_cost == 0.4
+    assert config.scanmatch.fine_distance == 0.05
