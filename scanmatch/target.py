@@ -198,8 +198,15 @@ _LMEDS_SMALL_SAMPLE = 5.0
 
 def _masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Median over the last axis of ``values`` where ``mask`` (lower median; inf if empty)."""
-    ordered = np.sort(np.where(mask, values, np.inf), axis=-1)
-    middle = np.maximum(mask.sum(axis=-1) - 1, 0) // 2
+    masked = np.where(mask, values, np.inf)
+    count = mask.sum(axis=-1)
+    middle = np.maximum(count - 1, 0) // 2
+    full = count == values.shape[-1]
+    if np.all(full):
+        # The common case, every neighbourhood full: a partition is enough.
+        kth = int(middle.flat[0]) if middle.size else 0
+        return np.partition(masked, kth, axis=-1)[..., kth]
+    ordered = np.sort(masked, axis=-1)
     return np.take_along_axis(ordered, middle[..., None], axis=-1)[..., 0]
 
 

@@ -84,6 +84,10 @@ class LaserOdometryConfig:
             "at 10 m)")
     normal_neighbors: int = param(12, unit="points", min=3,
                                   doc="map points in one local line fit")
+    max_threads: int = param(
+        1, unit="threads", min=0,
+        doc="threads kiss-icp may use (0 = all); one is as fast for scans of a few hundred "
+            "points (examples/bench_scanmatch.py)")
     gn_max_iterations: int = param(15, unit="iterations", min=1,
                                    doc="cap of each point-to-line Gauss-Newton stage")
     gn_tolerance: float = param(1e-4, unit="m|rad", min=0.0,
@@ -183,6 +187,7 @@ class LaserOdometryConfig:
             normal_neighbors=self.normal_neighbors, min_points=self.min_points,
             min_inlier_ratio=self.min_inlier_ratio, max_line_flatness=self.max_line_flatness,
             gn_max_iterations=self.gn_max_iterations, gn_tolerance=self.gn_tolerance,
+            max_threads=self.max_threads,
             max_correction_xy=self.max_correction_xy,
             max_correction_theta=self.max_correction_theta)
 
