@@ -299,11 +299,12 @@ class SLAM:
         """Count a registration and its failure reason for summary.json."""
         stats = self.registrations[kind]
         stats["attempted"] += 1
-        reason = None if registration is None else registration.failure
-        if failed or reason is not None:
-            key = reason or "failed"
-            stats["failures"][key] = stats["failures"].get(key, 0) + 1
-        if not failed:
+        if failed:
+            reason = (registration.failure if registration is not None else None) or "failed"
+            stats["failures"][reason] = stats["failures"].get(reason, 0) + 1
+        else:
+            # A degenerate registration (a corridor) is still used for the directions it
+            # constrains: it counts as a success.
             stats["succeeded"] += 1
 
     # ------------------------------------------------------------------ 2. corners
