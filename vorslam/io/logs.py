@@ -320,34 +320,32 @@ def frozen(array: np.ndarray) -> np.ndarray:
 
 
 _ROS2_SUFFIXES = (".db3", ".mcap")
-_ROS_BAG_LATER = (
-    "ROS bags are read by a later release; for now convert the bag to a CARMEN log "
-    "(ROBOTLASER1 lines, see 'vorslam simulate' for the layout) or use the shared CARMEN logs"
-)
 _DETECT_LINES = 1000
 _MINES_DETECT_LINES = 5
 
 
 def detect_format(path: str | Path) -> str:
-    """``"carmen"`` or ``"mines"``; raises :class:`LogFormatError` for ROS bags (read by a later
-    release), missing files and files that are none of the supported formats."""
+    """``"carmen"``, ``"mines"``, ``"rosbag1"`` (a file starting ``#ROSBAG`` or ``#ROSRECORD``)
+    or ``"rosbag2"`` (a folder with ``metadata.yaml`` or ``.db3`` / ``.mcap`` files, or such a
+    file); raises :class:`LogFormatError` for missing files and files that are none of the
+    supported formats."""
     path = Path(path)
     if path.is_dir():
         if (path / "metadata.yaml").is_file() or any(
                 p.suffix in _ROS2_SUFFIXES for p in path.iterdir()):
-            raise LogFormatError(str(path), 0, f"a ROS 2 bag: {_ROS_BAG_LATER}")
+            return "rosbag2"
         raise LogFormatError(str(path), 0, "is a directory, not a log file")
     if not path.exists():
         raise LogFormatError(str(path), 0, "no such file")
     if path.suffix in _ROS2_SUFFIXES:
-        raise LogFormatError(str(path), 0, f"a ROS 2 bag: {_ROS_BAG_LATER}")
+        return "rosbag2"
     try:
         with open(path, "rb") as raw:
             head = raw.read(len(ROSRECORD_MAGIC))
     except OSError as error:
         raise LogFormatError(str(path), 0, f"cannot read the file: {error}") from None
     if head.startswith(ROSBAG1_MAGIC) or head.startswith(ROSRECORD_MAGIC):
-        raise LogFormatError(str(path), 0, f"a ROS 1 bag: {_ROS_BAG_LATER}")
+        return "rosbag1"
 
     from vorslam.io.carmen import is_carmen_keyword
     from vorslam.io.mines import looks_like_mines_line
@@ -385,18 +383,26 @@ def open_log(path: str | Path, options: LogOptions | None = None) -> LogReader:
 
     Args:
         path: a CARMEN log (``.clf``, ``.log``, ``.gfs.log``, gzip-compressed or not,
-            recognised by content, not by name) or a URG-04LX "mines" ``.dat`` log.
+            recognised by content, not by name), a URG-04LX "mines" ``.dat`` log, or a ROS
+            bag (ROS 1 ``.bag``, a ROS 2 bag folder or ``.db3`` / ``.mcap`` file; see
+            :mod:`vorslam.io.rosbag`).
         options: how to read it (strict by default; see :class:`LogOptions`).
 
     Returns:
         A :class:`LogReader`; iterate it for the scans, then look at ``stats``.
 
     Raises:
-        LogFormatError: the file is missing, not a supported log, or a ROS bag (read by a
-            later release). Malformed lines raise while iterating (strict mode).
+        LogFormatError: the file is missing or not a supported log; for a ROS bag also an
+            unreadable bag or topics that are missing or ambiguous. Malformed lines (bag
+            messages) raise while iterating (strict mode).
+        MissingDependencyError: a ROS bag without the optional package ``rosbags``.
     """
     options = options if options is not None else LogOptions()
     kind = detect_format(path)
+    if kind in ("rosbag1", "rosbag2"):
+        from vorslam.io.rosbag import RosbagReader
+
+        return RosbagReader(path, options)
     if kind == "mines":
         from vorslam.io.mines import MinesReader
 
