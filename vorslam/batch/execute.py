@@ -1,0 +1,232 @@
+"""Running a plan's jobs: on a Dask cluster (:func:`run_on_dask`), or one after the other
+in this process (:func:`run_in_process`, the reference the Dask results are compared with).
+
+Both keep the same book: jobs completed earlier (``job.json`` with status ok) are not run
+again, every job that finishes is recorded at once in ``results.csv`` / ``results.md``
+(rewritten atomically), a failing job is recorded with its error and the rest go on, and an
+interruption loses only the jobs in flight. Dask itself is imported only by
+:mod:`vorslam.batch.dask_cluster`, so this module works without the optional extra.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vorslam.batch.job import STATUS_FAILED, STATUS_NOT_RUN, STATUS_OK, base_row, completed_row
+from vorslam.batch.job import failed_row as make_failed_row
+from vorslam.batch.job import run_job as default_job_runner
+from vorslam.batch.plan import Job, Plan
+from vorslam.batch.report import results_csv_text, results_md_text
+from vorslam.io.results import atomic_write_text
+
+JobRunner = Callable[[Job], dict[str, Any]]
+"""A function running one job and returning its row (:func:`vorslam.batch.job.run_job`)."""
+
+
+@dataclass(frozen=True)
+class BatchProgress:
+    """What the progress display is told whenever a job finishes (and every second or so).
+
+    Attributes:
+        total: jobs in the plan.
+        done: jobs finished with status ok (``reused`` of them completed by an earlier run).
+        failed: jobs finished with status failed.
+        running: jobs being run by a worker now.
+        reused: jobs skipped because an earlier run completed them.
+        elapsed_s: wall time since the batch started, s.
+        eta_s: estimated time until every job has finished, s (None before a job finished).
+        finished: the row of the job that just finished, or None.
+    """
+
+    total: int
+    done: int
+    failed: int
+    running: int
+    reused: int
+    elapsed_s: float
+    eta_s: float | None
+    finished: dict[str, Any] | None = None
+
+
+@dataclass
+class BatchResult:
+    """The rows of every job in plan order, and how the batch ended."""
+
+    plan: Plan
+    rows: list[dict[str, Any]]
+    interrupted: bool = False
+    elapsed_s: float = 0.0
+
+    def count(self, status: str) -> int:
+        """Number of jobs with ``status`` (``ok``, ``failed``, ``not run``)."""
+        return sum(1 for row in self.rows if row.get("status") == status)
+
+    @property
+    def ran(self) -> int:
+        """Jobs run by this batch (not reused from an earlier one)."""
+        return sum(1 for row in self.rows
+                   if row.get("status") != STATUS_NOT_RUN and not row.get("reused"))
+
+
+@dataclass
+class Book:
+    """The rows of a batch in plan order, written out whenever one changes."""
+
+    plan: Plan
+    progress: Callable[[BatchProgress], None] | None = None
+    rows: dict[str, dict[str, Any]] = field(default_factory=dict)
+    started: float = field(default_factory=time.perf_counter)
+    finished_here: int = 0
+    running: int = 0
+
+    def __post_init__(self) -> None:
+        self.plan.out_dir.mkdir(parents=True, exist_ok=True)
+        for job in self.plan.jobs:
+            earlier = completed_row(job)
+            if earlier is not None:
+                self.rows[job.id] = {**earlier, "reused": True}
+            else:
+                self.rows[job.id] = {**base_row(job), "status": STATUS_NOT_RUN, "error": "",
+                                     "reused": False}
+
+    def todo(self) -> list[Job]:
+        """The jobs this batch has to run (not completed by an earlier one)."""
+        return [job for job in self.plan.jobs if not self.rows[job.id].get("reused")]
+
+    def record(self, row: dict[str, Any]) -> None:
+        """A job finished: keep its row, rewrite the results, tell the display."""
+        self.rows[row["job_id"]] = {**row, "reused": False}
+        self.finished_here += 1
+        self.write("running")
+        self.tell(row)
+
+    def tell(self, row: dict[str, Any] | None = None) -> None:
+        """Refresh the progress display."""
+        if self.progress is None:
+            return
+        rows = list(self.rows.values())
+        done = sum(1 for r in rows if r.get("status") == STATUS_OK)
+        failed = sum(1 for r in rows if r.get("status") == STATUS_FAILED)
+        reused = sum(1 for r in rows if r.get("reused"))
+        elapsed = time.perf_counter() - self.started
+        remaining = len(rows) - done - failed
+        eta = (elapsed / self.finished_here * remaining) if self.finished_here else None
+        self.progress(BatchProgress(len(rows), done, failed, self.running, reused, elapsed,
+                                    eta, row))
+
+    def write(self, state: str) -> None:
+        """Rewrite ``results.csv`` and ``results.md`` (atomically)."""
+        rows = [self.rows[job.id] for job in self.plan.jobs]
+        out = self.plan.out_dir
+        atomic_write_text(out / "results.csv", results_csv_text(self.plan, rows))
+        atomic_write_text(out / "results.md", results_md_text(
+            self.plan, rows, state=state, elapsed_s=time.perf_counter() - self.started))
+
+    def result(self, interrupted: bool) -> BatchResult:
+        """Write the final results and return them."""
+        self.write("interrupted" if interrupted else "finished")
+        return BatchResult(self.plan, [self.rows[job.id] for job in self.plan.jobs],
+                           interrupted, time.perf_counter() - self.started)
+
+
+def run_in_process(plan: Plan, progress: Callable[[BatchProgress], None] | None = None,
+                   job_runner: JobRunner = default_job_runner) -> BatchResult:
+    """Run the plan's jobs one after the other in this process.
+
+    Ctrl-C stops the batch after recording what finished (the job in flight is lost and
+    runs again next time); the result says ``interrupted``.
+    """
+    book = Book(plan, progress)
+    book.write("running")
+    book.tell()
+    try:
+        for job in book.todo():
+            book.running = 1
+            book.tell()
+            row = job_runner(job)
+            book.running = 0
+            book.record(row)
+    except KeyboardInterrupt:
+        return book.result(interrupted=True)
+    return book.result(interrupted=False)
+
+
+def run_on_dask(plan: Plan, client: Any,
+                progress: Callable[[BatchProgress], None] | None = None,
+                job_runner: JobRunner = default_job_runner,
+                poll_s: float = 0.2) -> BatchResult:
+    """Run the plan's jobs on the Dask cluster of ``client`` (a ``distributed.Client``).
+
+    A shared simulation is written by the first job that needs it (the others wait for
+    it). A job whose worker dies is retried by Dask on another worker (up to the
+    scheduler's ``distributed.scheduler.allowed-failures``) and then recorded as failed.
+    Ctrl-C cancels what is queued or running and records what finished.
+    """
+    from vorslam.batch.dask_cluster import submit_jobs, wait_next
+
+    book = Book(plan, progress)
+    book.write("running")
+    book.tell()
+    todo = book.todo()
+    jobs_by_key, futures, pool = submit_jobs(client, todo, job_runner)
+    last_poll = 0.0
+    try:
+        while pool.count():
+            finished = wait_next(pool, poll_s)
+            now = time.perf_counter()
+            if finished or now - last_poll > 1.0:
+                last_poll = now
+                book.running = _running(client, jobs_by_key)
+                if not finished:
+                    book.tell()
+            for future in finished:
+                book.record(_row_of(future, jobs_by_key[future.key]))
+    except KeyboardInterrupt:
+        client.cancel(futures)
+        return book.result(interrupted=True)
+    return book.result(interrupted=False)
+
+
+def run_batch(plan: Plan, *, scheduler: str | None = None, workers: int | None = None,
+              progress: Callable[[BatchProgress], None] | None = None,
+              job_runner: JobRunner = default_job_runner) -> BatchResult:
+    """Run a plan on Dask: the cluster at ``scheduler``, or a local cluster of ``workers``
+    processes (default: the machine's cores). Raises
+    :class:`vorslam.errors.MissingDependencyError` without the ``batch`` extra."""
+    from vorslam.batch.dask_cluster import open_client
+
+    with open_client(scheduler, workers) as client:
+        return run_on_dask(plan, client, progress, job_runner)
+
+
+def _row_of(future: Any, job: Job) -> dict[str, Any]:
+    """The row of a finished future: the job's own, or a failure Dask reported."""
+    try:
+        return future.result()
+    except Exception as error:  # noqa: BLE001 - e.g. KilledWorker: recorded, not lost
+        name = type(error).__name__
+        reason = (f"the worker running the job died (retried by Dask): {name}: {error}"
+                  if name == "KilledWorker" else f"{name}: {error}")
+        return make_failed_row(job, reason)
+
+
+def _running(client: Any, jobs_by_key: dict[str, Job]) -> int:
+    """Jobs being run now: the scheduler's tasks in processing per worker (which include
+    the few queued on the worker), at most the worker's threads."""
+    try:
+        processing = client.processing()
+        threads = client.nthreads()
+    except Exception:  # noqa: BLE001 - the display must never stop the batch
+        return 0
+    return sum(min(threads.get(worker, 1), sum(1 for key in keys if key in jobs_by_key))
+               for worker, keys in processing.items())
+
+
+def batch_folder_is_safe(out_dir: Path) -> bool:
+    """Whether ``out_dir`` is new, empty, or already a batch folder (holds results.csv)."""
+    return (not out_dir.exists() or not any(out_dir.iterdir())
+            or (out_dir / "results.csv").is_file())
