@@ -23,6 +23,7 @@ from vorslam.association.check import ShapeCheckConfig
 from vorslam.association.config import AssociationConfig
 from vorslam.ekf import EKFConfig
 from vorslam.errors import ConfigError
+from vorslam.fastslam.config import FastSLAMConfig
 from vorslam.io.output import OutputConfig
 from vorslam.odometry import LaserOdometryConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
@@ -44,6 +45,7 @@ class Config:
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
     scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
+    fastslam: FastSLAMConfig = dataclasses.field(default_factory=FastSLAMConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 
     def __post_init__(self) -> None:
