@@ -1,0 +1,732 @@
+"""Keyframes, place recognition and the pose-graph back end (DESIGN step 10).
+
+:class:`LoopCloser` receives every processed scan (:meth:`LoopCloser.add_scan`) with its
+filtered pose and covariance, its points and the motion since the previous scan:
+
+1. **Keyframes.** The motion is chained since the last keyframe (pose and covariance
+   composed increment by increment); after ``keyframe_distance`` or ``keyframe_angle`` the
+   scan becomes a keyframe: a node of the pose graph at the given pose, joined to the
+   previous keyframe by the chained motion (an odometry edge), its points kept in its own
+   frame. A keyframe may be *anchored* to a map feature (its pose in the feature's frame);
+   :meth:`LoopCloser.feature_poses_changed` then moves it with the feature's estimate.
+2. **Candidates** (at each new keyframe). Old keyframes — made at least
+   ``min_separation_steps`` scans and ``min_separation_distance`` metres of path ago — are
+   candidates when the robot is predicted within ``search_sigmas`` standard deviations of
+   the relative pose plus ``candidate_radius`` of them. The relative pose's covariance is
+   the smaller of two conservative bounds (``search_covariance``): propagated along the
+   least uncertain path of the pose graph (odometry and accepted loop edges), and the
+   caller's pose covariance plus the keyframe's at its creation. The nearest candidate of
+   each distinct place (``candidate_gap``) is tried, at most ``max_candidates``.
+3. **Registration.** The scan is matched against a submap: the candidate and
+   ``submap_keyframes`` chain neighbours each side, in the candidate's frame. A correlative
+   search (:mod:`vorslam.loops.search`) over the window ``prediction ± (search_sigmas·σ +
+   margin)`` (capped) finds the best pose and its best distinct competitor; ICP
+   (:mod:`scanmatch`) refines it and gives the covariance.
+4. **Acceptance** only on: a search score of at least ``min_score`` and no competitor
+   within ``max_ambiguity`` of it (look-alike places), a non-degenerate ICP with at least
+   ``min_points`` pairs, ``min_inlier_ratio`` of the scan paired and RMS at most
+   ``max_rms``, and a result consistent with the prediction (``consistency_gate``). The
+   loop's covariance is the ICP's times ``covariance_scale`` plus a floor.
+5. **Back end** (``optimize_on_loop``). The loop edge joins the graph and the graph is
+   solved (least squares, then robust, :mod:`vorslam.loops.graph`); a new loop the robust
+   solve leaves with a large residual is taken out again (``rejected_by_graph``).
+
+An accepted loop returns a :class:`LoopEvent`; failures are counted by reason in
+:attr:`LoopCloser.stats`. :meth:`LoopCloser.smoothed_poses` gives every processed scan's
+pose after the back end.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scanmatch import ICPConfig, Target, match_target
+from vorslam.geometry import (
+    compose,
+    compose_jacobians,
+    inverse,
+    inverse_jacobian,
+    relative,
+    relative_jacobians,
+    rotation,
+    transform_points,
+)
+from vorslam.loops.config import LoopConfig
+from vorslam.loops.graph import LOOP, ODOMETRY, OptimizationResult, PoseGraph
+from vorslam.loops.search import LikelihoodField, SearchWindow, correlative_search
+
+FAILURE_REASONS = ("low_score", "ambiguous", "too_few_points", "low_overlap", "high_rms",
+                   "degenerate", "registration_failed", "inconsistent", "rejected_by_graph")
+"""Why a registration attempt was not accepted (``stats["failures"]`` keys; ICP failures
+other than degenerate and too few points count as ``registration_failed``)."""
+
+
+@dataclass
+class LoopEvent:
+    """An accepted loop closure.
+
+    Attributes:
+        index: the scan (its index in the log) that closed the loop.
+        keyframe: id of the keyframe matched (the best, when several were accepted).
+        current_keyframe: id of the keyframe the scan became.
+        measured_pose: ``(3,)`` the robot pose in the world frame implied by the match,
+            ``x_keyframe ⊕ relative`` (with the keyframe's pose after the back end when it
+            ran), m and rad.
+        covariance: ``(3, 3)`` its covariance (SPD): the loop's covariance rotated into the
+            world frame; the keyframe's own uncertainty and its correlation with the robot
+            are not in it, which ``covariance_scale`` inflates for.
+        relative: ``(3,)`` the scan's pose in the keyframe's frame.
+        relative_cov: ``(3, 3)`` its covariance (ICP's × covariance_scale + floor; SPD).
+        registration_cov: ``(3, 3)`` the ICP covariance before inflation.
+        corrections: after the back end, per keyframe id the world-frame correction ``Δ``
+            with ``new = Δ ⊕ old``; None when it did not run.
+        optimized_pose: ``(3,)`` the current keyframe's pose after the back end, or None.
+        inliers: ICP point-to-line pairs; inlier_ratio: their fraction of the scan.
+        rms: RMS point-to-line residual, m.
+        score: correlative search score; ambiguity: the competitor's score ratio.
+        innovation_chi2: squared Mahalanobis distance of the match from the prediction.
+        accepted_keyframes: every keyframe matched by this scan.
+        optimization: the back end's :class:`~vorslam.loops.graph.OptimizationResult`.
+    """
+
+    index: int
+    keyframe: int
+    current_keyframe: int
+    measured_pose: np.ndarray
+    covariance: np.ndarray
+    relative: np.ndarray
+    relative_cov: np.ndarray
+    registration_cov: np.ndarray
+    inliers: int
+    inlier_ratio: float
+    rms: float
+    score: float
+    ambiguity: float
+    innovation_chi2: float
+    accepted_keyframes: tuple[int, ...] = ()
+    corrections: dict[int, np.ndarray] | None = None
+    optimized_pose: np.ndarray | None = None
+    optimization: OptimizationResult | None = None
+
+
+@dataclass
+class _Keyframe:
+    index: int                      # scan index
+    points_robot: np.ndarray        # (N, 2) its points, robot frame
+    pose_cov: np.ndarray            # (3, 3) the caller's pose covariance when it was made
+    path_length: float              # m of path from the first scan
+    anchor_id: int = -1             # feature it is anchored to (-1: none)
+    anchor_pose: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass
+class _Attempt:
+    keyframe: int
+    relative: np.ndarray
+    relative_cov: np.ndarray
+    registration_cov: np.ndarray
+    inliers: int
+    inlier_ratio: float
+    rms: float
+    score: float
+    ambiguity: float
+    innovation_chi2: float
+
+
+def _spd(matrix: np.ndarray) -> np.ndarray:
+    return 0.5 * (matrix + matrix.T)
+
+
+def voxel_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the first) per ``voxel`` × ``voxel`` cell of ``(N, 2)`` points; order kept."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if voxel <= 0.0 or len(points) == 0:
+        return points
+    cells = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def even_subsample(points: np.ndarray, count: int) -> np.ndarray:
+    """At most ``count`` rows of ``points``, evenly spread over their order."""
+    if len(points) <= count:
+        return points
+    return points[np.linspace(0, len(points) - 1, count).astype(int)]
+
+
+def relative_covariance(pose_a: np.ndarray, cov_a: np.ndarray, pose_b: np.ndarray,
+                        cov_b: np.ndarray) -> np.ndarray:
+    """Covariance ``(3, 3)`` of ``⊖a ⊕ b`` for independent world poses ``a``, ``b`` ``(3,)``
+    with covariances ``(3, 3)`` (an upper bound when they are positively correlated)."""
+    jac_a, jac_b = relative_jacobians(pose_a, pose_b)
+    return _spd(jac_a @ cov_a @ jac_a.T + jac_b @ cov_b @ jac_b.T)
+
+
+class LoopCloser:
+    """Keyframes, place recognition and the pose-graph back end (see the module docstring).
+
+    Args:
+        config: loop-closure parameters.
+        icp_config: the scan matcher's parameters for the final registration (default
+            :meth:`LoopConfig.icp_config`).
+    """
+
+    def __init__(self, config: LoopConfig | None = None,
+                 icp_config: ICPConfig | None = None) -> None:
+        self.config = config if config is not None else LoopConfig()
+        self.icp_config = icp_config if icp_config is not None else self.config.icp_config()
+        self.graph = PoseGraph(self.config.robust_kernel, self.config.kernel_scale)
+        self._keyframes: list[_Keyframe] = []
+        self._edge_cov: list[np.ndarray] = []        # covariance of every graph edge
+        self._adjacent: list[list[tuple[int, int]]] = []   # per node: (neighbour, edge)
+        # Per processed scan: its keyframe, its pose in that keyframe's frame, the motion
+        # measure since that keyframe (for interpolating corrections).
+        self._scan_index: list[int] = []
+        self._scan_keyframe: list[int] = []
+        self._scan_relative: list[np.ndarray] = []
+        self._scan_motion: list[float] = []
+        self._segment_motion: list[float] = []        # per keyframe: motion to the next
+        self._chain_pose = np.zeros(3)
+        self._chain_cov = np.zeros((3, 3))
+        self._chain_motion = 0.0
+        self._path_length = 0.0
+        self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
+                        "accepted": 0, "events": 0, "optimizations": 0}
+        self._failures = {reason: 0 for reason in FAILURE_REASONS}
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def num_keyframes(self) -> int:
+        """Keyframes made so far."""
+        return len(self._keyframes)
+
+    def keyframe_poses(self) -> np.ndarray:
+        """``(K, 3)`` keyframe poses, world frame (after the back end when it ran)."""
+        return self.graph.poses.copy()
+
+    def keyframe_scan_indices(self) -> np.ndarray:
+        """``(K,)`` the scan index each keyframe was made from."""
+        return np.array([kf.index for kf in self._keyframes], dtype=int)
+
+    @property
+    def stats(self) -> dict:
+        """Counts for ``summary.json``: ``attempted``, ``accepted`` (registrations), the
+        ``failures`` by reason, and ``scans``, ``keyframes``, ``candidates``, ``events``,
+        ``optimizations``; ``succeeded`` = ``accepted`` (the shape of the other
+        registration counts)."""
+        out = dict(self._counts)
+        out["succeeded"] = out["accepted"]
+        out["failures"] = {k: v for k, v in self._failures.items() if v}
+        return out
+
+    def add_scan(self, index: int, pose_world: np.ndarray, pose_cov: np.ndarray,
+                 points_robot: np.ndarray, increment: np.ndarray, increment_cov: np.ndarray,
+                 anchor: tuple[int, np.ndarray] | None = None,
+                 sensor_origin: np.ndarray | None = None) -> LoopEvent | None:
+        """Take one processed scan; returns a :class:`LoopEvent` when it closed a loop.
+
+        Args:
+            index: the scan's index in the log (increasing).
+            pose_world: ``(3,)`` its filtered pose, world frame (m, rad).
+            pose_cov: ``(3, 3)`` that pose's covariance.
+            points_robot: ``(N, 2)`` its points, robot frame (m).
+            increment: ``(3,)`` the motion since the previous processed scan, in that scan's
+                robot frame (ignored for the first scan).
+            increment_cov: ``(3, 3)`` its covariance (SPD).
+            anchor: ``(feature id, (3,) the scan pose in that feature's frame)`` of the
+                nearest map feature, or None; kept if the scan becomes a keyframe.
+            sensor_origin: ``(2,)`` the laser's position in the robot frame (range-noise
+                model of the registration); default the robot origin.
+        """
+        cfg = self.config
+        pose_world = np.asarray(pose_world, dtype=float).reshape(3)
+        pose_cov = _spd(np.asarray(pose_cov, dtype=float).reshape(3, 3))
+        points_robot = np.asarray(points_robot, dtype=float).reshape(-1, 2)
+        self._counts["scans"] += 1
+        if self._scan_index and index <= self._scan_index[-1]:
+            raise ValueError(f"scan index {index} after {self._scan_index[-1]}: indices must "
+                             "increase")
+        if not self._keyframes:
+            self._make_keyframe(index, pose_world, pose_cov, points_robot, anchor)
+            return None
+
+        increment = np.asarray(increment, dtype=float).reshape(3)
+        increment_cov = _spd(np.asarray(increment_cov, dtype=float).reshape(3, 3))
+        jac_chain, jac_increment = compose_jacobians(self._chain_pose, increment)
+        self._chain_cov = _spd(jac_chain @ self._chain_cov @ jac_chain.T
+                               + jac_increment @ increment_cov @ jac_increment.T)
+        self._chain_pose = compose(self._chain_pose, increment)
+        step = math.hypot(increment[0], increment[1])
+        self._path_length += step
+        self._chain_motion += step + abs(float(increment[2])) * (cfg.keyframe_distance
+                                                                 / cfg.keyframe_angle)
+        is_keyframe = (math.hypot(self._chain_pose[0], self._chain_pose[1])
+                       >= cfg.keyframe_distance
+                       or abs(self._chain_pose[2]) >= cfg.keyframe_angle)
+        if not is_keyframe:
+            self._record_scan(index, len(self._keyframes) - 1, self._chain_pose,
+                              self._chain_motion)
+            return None
+
+        previous = len(self._keyframes) - 1
+        self._segment_motion[previous] = self._chain_motion
+        current = self._make_keyframe(index, pose_world, pose_cov, points_robot, anchor)
+        self._add_edge(previous, current, self._chain_pose, self._chain_cov, ODOMETRY)
+        if not cfg.enabled:
+            return None
+        return self._close_loops(current, pose_cov, sensor_origin)
+
+    def feature_poses_changed(self, lookup: Callable[[int], np.ndarray | None]) -> None:
+        """Move the keyframes anchored to features with the features' current estimates.
+
+        Args:
+            lookup: feature id -> its ``(3,)`` world pose, or None when the feature is gone
+                (the keyframe then keeps its last pose).
+        """
+        for node, keyframe in enumerate(self._keyframes):
+            if keyframe.anchor_id < 0:
+                continue
+            feature = lookup(keyframe.anchor_id)
+            if feature is None:
+                continue
+            self.graph.set_pose(node, compose(np.asarray(feature, dtype=float),
+                                              keyframe.anchor_pose))
+
+    def smoothed_poses(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
+        """The world poses ``(K, 3)`` of processed scans ``indices`` ``(K,)`` after the back end.
+
+        A keyframe takes its graph pose; a scan between keyframes ``k`` and ``k+1`` its
+        odometry relative to ``k``, with the part of the graph's correction of the segment
+        ``k → k+1`` that its motion measure has covered (linear in the motion; a chain
+        without loops gives back exactly the odometry poses). An index that was not
+        processed takes the pose of the last processed scan before it.
+
+        Raises:
+            ValueError: an index lies before the first processed scan.
+        """
+        indices = np.asarray(indices, dtype=int).reshape(-1)
+        if not self._scan_index:
+            raise ValueError("no scan processed yet")
+        processed = np.asarray(self._scan_index)
+        rows = np.searchsorted(processed, indices, side="right") - 1
+        if np.any(rows < 0):
+            raise ValueError(f"scan index {int(indices[rows < 0][0])} precedes the first "
+                             f"processed scan {int(processed[0])}")
+        keyframe = np.asarray(self._scan_keyframe)[rows]
+        rel = np.asarray(self._scan_relative).reshape(-1, 3)[rows]
+        motion = np.asarray(self._scan_motion)[rows]
+        poses_kf = self.graph.poses
+        forward = compose(poses_kf[keyframe], rel).reshape(-1, 3)
+        out = forward.copy()
+        has_next = keyframe + 1 < len(self._keyframes)
+        if np.any(has_next):
+            k = keyframe[has_next]
+            segment = self._odometry_edge_measurements()[k]
+            total = np.asarray(self._segment_motion)[k]
+            fraction = np.where(total > 0.0, motion[has_next] / np.maximum(total, 1e-12), 0.0)
+            fraction = np.clip(fraction, 0.0, 1.0)
+            backward = compose(poses_kf[k + 1], relative(segment, rel[has_next]))
+            fwd = forward[has_next]
+            gap = relative(fwd, backward).reshape(-1, 3)
+            out[has_next] = compose(fwd, gap * fraction[:, None])
+        return out
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The whole state as plain numpy arrays (for ``--save``; :meth:`from_state_dict`)."""
+        counts = np.array([len(kf.points_robot) for kf in self._keyframes], dtype=np.int64)
+        state = self.graph.state_dict()
+        state.update({
+            "kf_index": np.array([kf.index for kf in self._keyframes], dtype=np.int64),
+            "kf_pose_cov": np.array([kf.pose_cov for kf in self._keyframes]).reshape(-1, 3, 3),
+            "kf_path_length": np.array([kf.path_length for kf in self._keyframes]),
+            "kf_anchor_id": np.array([kf.anchor_id for kf in self._keyframes], dtype=np.int64),
+            "kf_anchor_pose": np.array([kf.anchor_pose for kf in self._keyframes]
+                                       ).reshape(-1, 3),
+            "kf_points": (np.concatenate([kf.points_robot for kf in self._keyframes])
+                          if self._keyframes else np.zeros((0, 2))),
+            "kf_point_counts": counts,
+            "kf_segment_motion": np.array(self._segment_motion),
+            "edge_cov": np.array(self._edge_cov).reshape(-1, 3, 3),
+            "scan_index": np.array(self._scan_index, dtype=np.int64),
+            "scan_keyframe": np.array(self._scan_keyframe, dtype=np.int64),
+            "scan_relative": np.array(self._scan_relative).reshape(-1, 3),
+            "scan_motion": np.array(self._scan_motion),
+            "chain_pose": self._chain_pose.copy(),
+            "chain_cov": self._chain_cov.copy(),
+            "chain_motion": np.array(self._chain_motion),
+            "path_length": np.array(self._path_length),
+            "count_names": np.array(list(self._counts)),
+            "count_values": np.array(list(self._counts.values()), dtype=np.int64),
+            "failure_names": np.array(list(self._failures)),
+            "failure_values": np.array(list(self._failures.values()), dtype=np.int64),
+        })
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, np.ndarray], config: LoopConfig | None = None,
+                        icp_config: ICPConfig | None = None) -> LoopCloser:
+        """A closer that continues exactly where the saved one (:meth:`state_dict`) stopped."""
+        closer = cls(config, icp_config)
+        cfg = closer.config
+        closer.graph = PoseGraph.from_state_dict(state, cfg.robust_kernel, cfg.kernel_scale)
+        offsets = np.concatenate(([0], np.cumsum(state["kf_point_counts"])))
+        points = np.asarray(state["kf_points"], dtype=float).reshape(-1, 2)
+        for k in range(len(state["kf_index"])):
+            closer._keyframes.append(_Keyframe(
+                index=int(state["kf_index"][k]),
+                points_robot=points[offsets[k]:offsets[k + 1]].copy(),
+                pose_cov=np.array(state["kf_pose_cov"][k], dtype=float),
+                path_length=float(state["kf_path_length"][k]),
+                anchor_id=int(state["kf_anchor_id"][k]),
+                anchor_pose=np.array(state["kf_anchor_pose"][k], dtype=float)))
+            closer._adjacent.append([])
+        closer._segment_motion = [float(v) for v in state["kf_segment_motion"]]
+        closer._edge_cov = [np.array(c, dtype=float) for c in state["edge_cov"]]
+        for edge in range(closer.graph.num_edges):
+            if closer.graph.edge_active[edge]:
+                closer._link(edge)
+        closer._scan_index = [int(v) for v in state["scan_index"]]
+        closer._scan_keyframe = [int(v) for v in state["scan_keyframe"]]
+        closer._scan_relative = [np.array(v, dtype=float) for v in state["scan_relative"]]
+        closer._scan_motion = [float(v) for v in state["scan_motion"]]
+        closer._chain_pose = np.array(state["chain_pose"], dtype=float)
+        closer._chain_cov = np.array(state["chain_cov"], dtype=float)
+        closer._chain_motion = float(state["chain_motion"])
+        closer._path_length = float(state["path_length"])
+        closer._counts = {str(k): int(v) for k, v in zip(state["count_names"],
+                                                         state["count_values"], strict=True)}
+        closer._failures = {str(k): int(v) for k, v in zip(state["failure_names"],
+                                                           state["failure_values"],
+                                                           strict=True)}
+        return closer
+
+    # ------------------------------------------------------------------ keyframes
+
+    def _record_scan(self, index: int, keyframe: int, rel: np.ndarray, motion: float) -> None:
+        self._scan_index.append(int(index))
+        self._scan_keyframe.append(int(keyframe))
+        self._scan_relative.append(np.array(rel, dtype=float))
+        self._scan_motion.append(float(motion))
+
+    def _make_keyframe(self, index: int, pose_world: np.ndarray, pose_cov: np.ndarray,
+                       points_robot: np.ndarray, anchor: tuple[int, np.ndarray] | None) -> int:
+        node = self.graph.add_node(pose_world)
+        anchor_id, anchor_pose = -1, np.zeros(3)
+        if anchor is not None:
+            anchor_id = int(anchor[0])
+            anchor_pose = np.asarray(anchor[1], dtype=float).reshape(3).copy()
+        self._keyframes.append(_Keyframe(
+            index=int(index), points_robot=voxel_subsample(points_robot,
+                                                           self.config.keyframe_voxel),
+            pose_cov=pose_cov.copy(), path_length=self._path_length,
+            anchor_id=anchor_id, anchor_pose=anchor_pose))
+        self._adjacent.append([])
+        self._segment_motion.append(0.0)
+        self._record_scan(index, node, np.zeros(3), 0.0)
+        self._chain_pose = np.zeros(3)
+        self._chain_cov = np.zeros((3, 3))
+        self._chain_motion = 0.0
+        self._counts["keyframes"] += 1
+        return node
+
+    def _add_edge(self, i: int, j: int, measured: np.ndarray, covariance: np.ndarray,
+                  kind: int) -> int:
+        # A standstill keyframe chain can be exactly certain; keep the information finite.
+        covariance = _spd(covariance) + np.diag([1e-10, 1e-10, 1e-12])
+        edge = self.graph.add_edge(i, j, measured, covariance, kind)
+        self._edge_cov.append(covariance)
+        self._link(edge)
+        return edge
+
+    def _link(self, edge: int) -> None:
+        i, j = self.graph.edge_i[edge], self.graph.edge_j[edge]
+        self._adjacent[i].append((j, edge))
+        self._adjacent[j].append((i, edge))
+
+    def _unlink(self, edge: int) -> None:
+        i, j = self.graph.edge_i[edge], self.graph.edge_j[edge]
+        self._adjacent[i].remove((j, edge))
+        self._adjacent[j].remove((i, edge))
+
+    def _odometry_edge_measurements(self) -> np.ndarray:
+        """``(K, 3)`` the chained motion from each keyframe to the next (last row zero)."""
+        out = np.zeros((len(self._keyframes), 3))
+        for edge in range(self.graph.num_edges):
+            if self.graph.edge_kind[edge] == ODOMETRY:
+                out[self.graph.edge_i[edge]] = self.graph.edge_z[edge]
+        return out
+
+    # ------------------------------------------------------------------ loop search
+
+    def _graph_covariances(self, source: int, candidates: set[int]) -> dict[int, np.ndarray]:
+        """Covariance of each candidate's pose in the frame of node ``source``, propagated
+        along the least uncertain path of the graph (best-first on the position variance
+        plus the heading variance at ``candidate_radius``)."""
+        cfg = self.config
+        lever = max(cfg.candidate_radius, 1.0) ** 2
+        cap = (cfg.max_search_xy / max(cfg.search_sigmas, 1e-9)) ** 2 * 4.0
+        poses = self.graph.poses
+        settled: dict[int, np.ndarray] = {}
+        best: dict[int, float] = {source: 0.0}
+        frame_pose = {source: np.zeros(3)}
+        covariance = {source: np.zeros((3, 3))}
+        heap = [(0.0, source)]
+        remaining = set(candidates)
+        while heap and remaining:
+            priority, node = heapq.heappop(heap)
+            if node in settled or priority > best.get(node, math.inf) + 1e-15:
+                continue
+            settled[node] = covariance[node]
+            remaining.discard(node)
+            if priority > cap + lever * cfg.max_search_theta**2:
+                break  # everything left is beyond the capped window anyway
+            for neighbour, edge in self._adjacent[node]:
+                if neighbour in settled:
+                    continue
+                cov_edge = self._edge_cov[edge]
+                if self.graph.edge_i[edge] != node:  # stored as neighbour -> node: invert
+                    jac = inverse_jacobian(self.graph.edge_z[edge])
+                    cov_edge = jac @ cov_edge @ jac.T
+                step = relative(poses[node], poses[neighbour])
+                jac_frame, jac_step = compose_jacobians(frame_pose[node], step)
+                cov = _spd(jac_frame @ covariance[node] @ jac_frame.T
+                           + jac_step @ cov_edge @ jac_step.T)
+                value = cov[0, 0] + cov[1, 1] + lever * cov[2, 2]
+                if value < best.get(neighbour, math.inf):
+                    best[neighbour] = value
+                    covariance[neighbour] = cov
+                    frame_pose[neighbour] = compose(frame_pose[node], step)
+                    heapq.heappush(heap, (value, neighbour))
+        return {node: settled[node] for node in candidates if node in settled}
+
+    def _relative_covariances(self, current: int, candidates: list[int],
+                              pose_cov: np.ndarray) -> dict[int, np.ndarray | None]:
+        """Covariance of the current keyframe's pose in each candidate's frame (None: more
+        uncertain than the capped window)."""
+        cfg = self.config
+        poses = self.graph.poses
+        lever = max(cfg.candidate_radius, 1.0) ** 2
+        out: dict[int, np.ndarray | None] = {}
+        graph_cov = (self._graph_covariances(current, set(candidates))
+                     if cfg.search_covariance in ("min", "graph") else {})
+        for node in candidates:
+            options = []
+            if node in graph_cov:
+                # graph_cov: the candidate in the current frame; invert to the current pose
+                # in the candidate's frame.
+                in_current = relative(poses[current], poses[node])
+                jac = inverse_jacobian(in_current)
+                options.append(_spd(jac @ graph_cov[node] @ jac.T))
+            if cfg.search_covariance in ("min", "pose"):
+                options.append(relative_covariance(poses[node], self._keyframes[node].pose_cov,
+                                                   poses[current], pose_cov))
+            if not options:
+                out[node] = None
+                continue
+            out[node] = min(options, key=lambda c: c[0, 0] + c[1, 1] + lever * c[2, 2])
+        return out
+
+    def _candidates(self, current: int, pose_cov: np.ndarray
+                    ) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """``(keyframe, predicted relative pose, its covariance or None)`` to register."""
+        cfg = self.config
+        keyframe = self._keyframes[current]
+        poses = self.graph.poses
+        old = [k for k in range(current)
+               if keyframe.index - self._keyframes[k].index >= cfg.min_separation_steps
+               and keyframe.path_length - self._keyframes[k].path_length
+               >= cfg.min_separation_distance]
+        if not old:
+            return []
+        old_arr = np.array(old)
+        distance = np.hypot(*(poses[old_arr, :2] - poses[current, :2]).T)
+        reach = cfg.search_sigmas * 1e9 if cfg.max_search_xy <= 0.0 else cfg.max_search_xy
+        near = old_arr[distance <= reach + cfg.candidate_radius]
+        if len(near) == 0:
+            return []
+        covariances = self._relative_covariances(current, near.tolist(), pose_cov)
+        scored = []
+        for node in near.tolist():
+            rel = relative(poses[node], poses[current])
+            cov = covariances[node]
+            if cov is None:
+                sigma = math.inf
+            else:
+                sigma = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0))
+            allowance = min(cfg.search_sigmas * sigma + cfg.search_margin_xy,
+                            cfg.max_search_xy)
+            gap = math.hypot(rel[0], rel[1])
+            if gap <= allowance + cfg.candidate_radius:
+                scored.append((gap, node, rel, cov))
+        scored.sort(key=lambda item: item[0])
+        chosen: list[tuple[int, np.ndarray, np.ndarray]] = []
+        for _, node, rel, cov in scored:
+            if all(abs(node - other) >= cfg.candidate_gap for other, _, _ in chosen):
+                chosen.append((node, rel, cov))
+            if len(chosen) == cfg.max_candidates:
+                break
+        return chosen
+
+    def _submap(self, candidate: int, current: int) -> np.ndarray:
+        """Points ``(M, 2)`` of the candidate and its old chain neighbours, candidate frame."""
+        cfg = self.config
+        keyframe = self._keyframes[current]
+        poses = self.graph.poses
+        low = max(0, candidate - cfg.submap_keyframes)
+        high = min(current - 1, candidate + cfg.submap_keyframes)
+        parts = []
+        for k in range(low, high + 1):
+            other = self._keyframes[k]
+            if (k != candidate and (keyframe.index - other.index < cfg.min_separation_steps
+                                    or keyframe.path_length - other.path_length
+                                    < cfg.min_separation_distance)):
+                continue
+            parts.append(transform_points(relative(poses[candidate], poses[k]),
+                                          other.points_robot))
+        return voxel_subsample(np.concatenate(parts), cfg.submap_voxel)
+
+    def _window(self, predicted: np.ndarray, cov: np.ndarray | None) -> tuple[SearchWindow,
+                                                                             np.ndarray]:
+        """The search window and the covariance it stands for (margins included)."""
+        cfg = self.config
+        margins = np.array([cfg.search_margin_xy, cfg.search_margin_xy,
+                            cfg.search_margin_theta])
+        caps = np.array([cfg.max_search_xy, cfg.max_search_xy, cfg.max_search_theta])
+        if cov is None:
+            window_cov = np.diag((caps / max(cfg.search_sigmas, 1e-9)) ** 2)
+        else:
+            window_cov = cov + np.diag((margins / max(cfg.search_sigmas, 1e-9)) ** 2)
+        half = np.minimum(cfg.search_sigmas * np.sqrt(np.diag(window_cov)), caps)
+        half = np.maximum(half, [cfg.search_resolution, cfg.search_resolution, 0.0])
+        return SearchWindow(center=predicted, half_width=half), window_cov
+
+    def _register(self, candidate: int, current: int, predicted: np.ndarray,
+                  cov: np.ndarray | None, sensor_origin: np.ndarray | None
+                  ) -> _Attempt | str:
+        """Match the current keyframe's scan against the candidate's submap: the attempt,
+        or the failure reason."""
+        cfg = self.config
+        submap = self._submap(candidate, current)
+        scan = self._keyframes[current].points_robot
+        if len(scan) < cfg.min_points or len(submap) < cfg.min_points:
+            return "too_few_points"
+        window, window_cov = self._window(predicted, cov)
+        field = LikelihoodField(submap, cfg.search_resolution, cfg.search_sigma,
+                                cfg.search_coarse_factor,
+                                margin=float(np.max(window.half_width[:2])))
+        found = correlative_search(even_subsample(scan, cfg.search_max_points), field, window,
+                                   cfg.search_angle_step, cfg.ambiguity_distance,
+                                   cfg.ambiguity_angle, ratio_of_interest=cfg.max_ambiguity)
+        if found.score < cfg.min_score:
+            return "low_score"
+        if found.ambiguity >= cfg.max_ambiguity:
+            return "ambiguous"
+        target = Target(submap, self.icp_config)
+        result = match_target(even_subsample(scan, cfg.icp_max_points), target, found.pose,
+                              self.icp_config, source_origin=sensor_origin)
+        if result.failure == "degenerate":
+            return "degenerate"
+        if result.failure == "too_few_points" or result.correspondences < cfg.min_points:
+            return "too_few_points"
+        if result.failure is not None:
+            return "registration_failed"
+        if result.inlier_ratio < cfg.min_inlier_ratio:
+            return "low_overlap"
+        if result.rms > cfg.max_rms:
+            return "high_rms"
+        floor = np.diag([cfg.covariance_floor_xy**2, cfg.covariance_floor_xy**2,
+                         cfg.covariance_floor_theta**2])
+        relative_cov = _spd(cfg.covariance_scale * result.covariance) + floor
+        innovation = relative(predicted, result.pose)
+        # The innovation is in the predicted pose's frame; its covariance there.
+        frame = np.eye(3)
+        frame[:2, :2] = rotation(-predicted[2])
+        spread = frame @ (window_cov + relative_cov) @ frame.T
+        chi2_value = float(innovation @ np.linalg.solve(spread, innovation))
+        if chi2_value > cfg.consistency_gate:
+            return "inconsistent"
+        return _Attempt(keyframe=candidate, relative=result.pose.copy(),
+                        relative_cov=relative_cov, registration_cov=_spd(result.covariance),
+                        inliers=int(result.correspondences),
+                        inlier_ratio=float(result.inlier_ratio), rms=float(result.rms),
+                        score=found.score, ambiguity=found.ambiguity,
+                        innovation_chi2=chi2_value)
+
+    def _close_loops(self, current: int, pose_cov: np.ndarray,
+                     sensor_origin: np.ndarray | None) -> LoopEvent | None:
+        cfg = self.config
+        candidates = self._candidates(current, pose_cov)
+        self._counts["candidates"] += len(candidates)
+        accepted: list[_Attempt] = []
+        for candidate, predicted, cov in candidates:
+            self._counts["attempted"] += 1
+            outcome = self._register(candidate, current, predicted, cov, sensor_origin)
+            if isinstance(outcome, str):
+                self._failures[outcome] += 1
+                continue
+            accepted.append(outcome)
+        if not accepted:
+            return None
+        edges = [self._add_edge(a.keyframe, current, a.relative, a.relative_cov, LOOP)
+                 for a in accepted]
+        corrections = optimized_pose = optimization = None
+        if cfg.optimize_on_loop:
+            before = self.graph.poses.copy()
+            optimization = self.graph.optimize(cfg.graph_max_iterations)
+            self._counts["optimizations"] += 1
+            keep = []
+            chi2_now = self._edge_chi2(edges)
+            for attempt, edge, value in zip(accepted, edges, chi2_now, strict=True):
+                if value > cfg.outlier_chi2:
+                    self.graph.deactivate(edge)
+                    self._unlink(edge)
+                    self._failures["rejected_by_graph"] += 1
+                else:
+                    keep.append(attempt)
+            if len(keep) < len(accepted):
+                # Without the rejected loops, from where the graph stood before them.
+                for node, pose in enumerate(before):
+                    self.graph.set_pose(node, pose)
+                if keep:
+                    optimization = self.graph.optimize(cfg.graph_max_iterations)
+                    self._counts["optimizations"] += 1
+            accepted = keep
+            if not accepted:
+                return None
+            after = self.graph.poses
+            corrections = {node: compose(after[node], inverse(before[node]))
+                           for node in range(len(after))}
+            optimized_pose = after[current].copy()
+        self._counts["accepted"] += len(accepted)
+        self._counts["events"] += 1
+        best = max(accepted, key=lambda a: (a.inliers, a.score))
+        poses = self.graph.poses
+        measured = compose(poses[best.keyframe], best.relative)
+        _, jac = compose_jacobians(poses[best.keyframe], best.relative)
+        return LoopEvent(
+            index=self._keyframes[current].index, keyframe=best.keyframe,
+            current_keyframe=current, measured_pose=measured,
+            covariance=_spd(jac @ best.relative_cov @ jac.T), relative=best.relative,
+            relative_cov=best.relative_cov, registration_cov=best.registration_cov,
+            inliers=best.inliers, inlier_ratio=best.inlier_ratio, rms=best.rms,
+            score=best.score, ambiguity=best.ambiguity, innovation_chi2=best.innovation_chi2,
+            accepted_keyframes=tuple(a.keyframe for a in accepted), corrections=corrections,
+            optimized_pose=optimized_pose, optimization=optimization)
+
+    def _edge_chi2(self, edges: list[int]) -> list[float]:
+        poses = self.graph.poses
+        out = []
+        for edge in edges:
+            i, j = self.graph.edge_i[edge], self.graph.edge_j[edge]
+            residual = relative(self.graph.edge_z[edge], relative(poses[i], poses[j]))
+            out.append(float(residual @ self.graph.edge_info[edge] @ residual))
+        return out
+

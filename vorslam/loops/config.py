@@ -1,0 +1,157 @@
+"""Parameters of loop closure (one frozen dataclass, validated when built)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+from scanmatch import ICPConfig
+from vorslam.loops.graph import KERNELS
+from vorslam.params import check_section, param
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure: keyframes, place recognition by scan matching, pose-graph back end."""
+
+    enabled: bool = param(True, unit="", doc="close loops (beyond the paper, DESIGN step 10)")
+    # ---- keyframes
+    keyframe_distance: float = param(
+        1.0, unit="m", min=0.01, doc="a new keyframe after the robot moved this far ...")
+    keyframe_angle: float = param(math.radians(15.0), unit="rad", min=math.radians(0.1),
+                                  doc="... or turned this much since the last keyframe")
+    keyframe_voxel: float = param(
+        0.05, unit="m", min=0.0,
+        doc="a keyframe keeps one point per voxel of this edge (0 = all points)")
+    # ---- candidates
+    min_separation_steps: int = param(
+        50, unit="scans", min=1,
+        doc="a keyframe is a loop candidate only if made at least this many scans ago ...")
+    min_separation_distance: float = param(
+        8.0, unit="m", min=0.0,
+        doc="... and at least this much path ago (the laser odometry already matches the "
+            "recent scans; matching them again would count the same information twice)")
+    candidate_radius: float = param(
+        5.0, unit="m", min=0.0,
+        doc="a keyframe is a candidate when the robot is predicted within search_sigmas "
+            "standard deviations plus this of it (the scans must overlap)")
+    max_candidates: int = param(
+        2, unit="places", min=1,
+        doc="places (keyframes apart in the chain) registered per keyframe, nearest first")
+    candidate_gap: int = param(
+        10, unit="keyframes", min=1,
+        doc="candidates fewer keyframes apart than this in the chain are one place")
+    submap_keyframes: int = param(
+        3, unit="keyframes", min=0,
+        doc="the candidate is matched as a submap with this many chain neighbours each side "
+            "(for overlap)")
+    submap_voxel: float = param(0.05, unit="m", min=0.0,
+                                doc="the submap keeps one point per voxel of this edge")
+    # ---- search window
+    search_sigmas: float = param(
+        3.0, unit="sigma", min=0.0,
+        doc="the translation and heading search spans this many standard deviations of the "
+            "relative pose (robot in the candidate's frame) each side, plus the margins")
+    search_covariance: str = param(
+        "min", unit="", choices=("min", "graph", "pose"),
+        doc="the relative pose's covariance: along the pose graph from the candidate to the "
+            "robot ('graph': odometry and accepted loop edges, the least uncertain path), "
+            "from the pose covariances given to add_scan ('pose': the robot's now plus the "
+            "keyframe's when it was made, their correlation ignored), or the smaller ('min')")
+    search_margin_xy: float = param(0.3, unit="m", min=0.0,
+                                    doc="translation added to the search half-width")
+    search_margin_theta: float = param(math.radians(3.0), unit="rad", min=0.0,
+                                       doc="heading added to the search half-width")
+    max_search_xy: float = param(
+        4.0, unit="m", min=0.0, doc="the translation search half-width is capped at this")
+    max_search_theta: float = param(
+        math.radians(45.0), unit="rad", min=0.0, max=math.pi,
+        doc="the heading search half-width is capped at this")
+    search_resolution: float = param(
+        0.05, unit="m", min=0.005, doc="correlative search: cell of the likelihood field")
+    search_sigma: float = param(
+        0.07, unit="m", min=0.001,
+        doc="correlative search: width of the likelihood around a submap point")
+    search_angle_step: float = param(
+        math.radians(1.0), unit="rad", min=math.radians(0.05),
+        doc="correlative search: heading spacing")
+    search_coarse_factor: int = param(
+        4, unit="cells", min=1,
+        doc="correlative search: a coarse cell (branch and bound) is this many cells wide")
+    search_max_points: int = param(
+        150, unit="points", min=10,
+        doc="correlative search: the scan is scored by an even subsample of this many points")
+    min_score: float = param(
+        0.5, unit="", min=0.0, max=1.0,
+        doc="reject 'low_score': the best pose puts less than this fraction of the scan "
+            "on the submap (mean likelihood)")
+    max_ambiguity: float = param(
+        0.9, unit="", min=0.0, max=1.0,
+        doc="reject 'ambiguous': a distinct pose of the window scores at least this fraction "
+            "of the best (equal pilasters, a featureless corridor)")
+    ambiguity_distance: float = param(
+        0.5, unit="m", min=0.0, doc="a competitor is distinct when farther than this ...")
+    ambiguity_angle: float = param(math.radians(10.0), unit="rad", min=0.0,
+                                   doc="... or turned more than this from the best pose")
+    # ---- acceptance (DESIGN step 10: >= 100 points, RMS <= 0.05 m)
+    min_points: int = param(100, unit="points", min=4,
+                            doc="reject 'too_few_points': fewer scan points paired by ICP")
+    max_rms: float = param(0.05, unit="m", min=0.0,
+                           doc="reject 'high_rms': RMS point-to-line residual above this")
+    min_inlier_ratio: float = param(
+        0.5, unit="", min=0.0, max=1.0,
+        doc="reject 'low_overlap': ICP paired a smaller fraction of the scan's points")
+    consistency_gate: float = param(
+        14.16, unit="chi2(3)", min=0.0,
+        doc="reject 'inconsistent': the match's squared Mahalanobis distance from the "
+            "prediction (window plus match covariance) is above this (14.16: the 3-sigma "
+            "confidence of the window, chi2(3) at 0.9973)")
+    icp_max_points: int = param(
+        400, unit="points", min=10, doc="ICP registers an even subsample of this many points")
+    icp_fine_distance: float = param(
+        0.15, unit="m", min=0.01, doc="ICP: correspondence distance of the final stage")
+    icp_normal_radius: float = param(
+        0.5, unit="m", min=0.01, doc="ICP: submap lines are fitted within this radius")
+    # ---- loop covariance
+    covariance_scale: float = param(
+        6.0, unit="", min=1.0,
+        doc="a loop's covariance is the ICP covariance times this: for the correlation of "
+            "the keyframe with the current pose that the edge ignores and the systematic "
+            "errors of real scans (the laser odometry's scale, measured on MIT CSAIL)")
+    covariance_floor_xy: float = param(0.01, unit="m", min=0.0,
+                                       doc="std added to a loop's x and y")
+    covariance_floor_theta: float = param(math.radians(0.3), unit="rad", min=0.0,
+                                          doc="std added to a loop's heading")
+    # ---- back end
+    optimize_on_loop: bool = param(
+        True, unit="", doc="adjust the keyframe poses as a pose graph after every loop")
+    robust_kernel: str = param(
+        "dcs", unit="", choices=KERNELS,
+        doc="robust kernel of the loop edges (dynamic covariance scaling, Cauchy, Huber, "
+            "none); odometry edges are plain least squares")
+    kernel_scale: float = param(
+        5.0, unit="chi2", min=1e-6,
+        doc="kernel scale: Φ of dcs (loops with a squared Mahalanobis residual below keep "
+            "full weight), c² of cauchy and huber")
+    outlier_chi2: float = param(
+        16.27, unit="chi2(3)", min=0.0,
+        doc="after the robust solve a new loop with a squared Mahalanobis residual above this "
+            "is taken out of the graph ('rejected_by_graph'; chi2(3) at 0.999)")
+    graph_max_iterations: int = param(30, unit="iterations", min=1,
+                                      doc="Gauss-Newton iterations per solve")
+
+    # The paper has no loop closure.
+    PAPER: ClassVar[dict] = {"enabled": False, "optimize_on_loop": False}
+
+    def __post_init__(self) -> None:
+        check_section(self)
+
+    def icp_config(self) -> ICPConfig:
+        """The scan matcher's parameters for a loop: from the correlative search's pose (a
+        cell and a heading step away) to the final pose and covariance."""
+        return ICPConfig(
+            voxel_size=1.0, max_points_per_voxel=400, kiss_distance=0.5,
+            coarse_distance=max(0.3, self.icp_fine_distance), fine_distance=self.icp_fine_distance,
+            normal_radius=self.icp_normal_radius, normal_neighbors=12, min_points=4,
+            min_inlier_ratio=0.0, max_correction_xy=0.5, max_correction_theta=math.radians(10.0))
