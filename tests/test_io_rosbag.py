@@ -12,6 +12,7 @@ import math
 import re
 import struct
 import sys
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -411,6 +412,34 @@ def test_overrides_and_restamping(ros1_bag: Path) -> None:
     assert [s.timestamp for s in scans] == [0.25 * k for k in range(NUM_SCANS)]
 
 
+def test_reading_streams(tmp_path: Path) -> None:
+    """Memory while reading stays far below the bag's size: messages are read one at a time
+    (one ROS 1 chunk at a time), not all at once."""
+    def messages(ts):
+        out = []
+        for k in range(1200):
+            stamp = T0 * NS + k * NS // 10
+            out.append(("/scan", SCAN, stamp,
+                        scan_message(ts, stamp, np.full(1081, 1.0 + k % 7, np.float32))))
+        return out
+
+    ros1 = write_ros1(tmp_path / "big.bag", messages(TS1))
+    ros2 = write_ros2(tmp_path / "big", messages(TS2))
+    size = ros1.stat().st_size
+    assert size > 5_000_000
+    readers = [lambda: RosbagReader(ros1, backend="rosbags"),
+               lambda: RosbagReader(ros1, backend="records"), lambda: open_log(ros2)]
+    for make in readers:
+        tracemalloc.start()
+        try:
+            count = sum(1 for _ in make())
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert count == 1200
+        assert peak < 0.5 * size, f"peak {peak / 1e6:.1f} MB for a {size / 1e6:.1f} MB bag"
+
+
 # --------------------------------------------------------------------------- topics
 
 
@@ -523,16 +552,16 @@ def mutate(data: bytes, edits) -> bytes:
     return bytes(buf)
 
 
-def read_mutated(path: Path) -> None:
+def read_mutated(path: Path, odom_topic: str | None = "/odom") -> None:
     """Strict: a clean read or ``LogFormatError``; lenient: ``LogFormatError`` only when
     opening, else every message accounted for."""
     try:
-        for scan in open_log(path, LogOptions(odom_topic="/odom")):
+        for scan in open_log(path, LogOptions(odom_topic=odom_topic)):
             assert np.isfinite(scan.ranges).all() and np.isfinite(scan.angles).all()
     except LogFormatError:
         pass
     try:
-        reader = open_log(path, LogOptions(odom_topic="/odom", lenient=True))
+        reader = open_log(path, LogOptions(odom_topic=odom_topic, lenient=True))
     except LogFormatError:
         return
     scans = list(reader)
@@ -550,16 +579,51 @@ def small_bags(tmp_path_factory) -> dict[str, bytes]:
         "ros1": write_ros1(folder / "a.bag", messages).read_bytes(),
         "ros1-lz4": write_ros1(folder / "b.bag", messages, "lz4").read_bytes(),
     }
-    ros2 = write_ros2(folder / "c", synthetic_messages(TS2)[:24])
-    bags["ros2.db3"] = next(ros2.glob("*.db3")).read_bytes()
+    for storage in ("sqlite3", "mcap"):
+        ros2 = write_ros2(folder / storage, synthetic_messages(TS2)[:24], storage)
+        (storage_file,) = [p for p in ros2.iterdir() if p.suffix in (".db3", ".mcap")]
+        bags[f"ros2{storage_file.suffix}"] = storage_file.read_bytes()
     return bags
 
 
 @FUZZ
-@given(kind=st.sampled_from(["ros1", "ros1-lz4", "ros2.db3"]),
+@given(kind=st.sampled_from(["ros1", "ros1-lz4", "ros2.db3", "ros2.mcap"]),
        edits=st.lists(_edit, min_size=1, max_size=4))
 def test_mutated_bags_raise_only_log_format_errors(tmp_path: Path, small_bags, kind,
                                                    edits) -> None:
-    path = tmp_path / ("fuzz.db3" if kind == "ros2.db3" else "fuzz.bag")
+    suffix = kind[4:] if kind.startswith("ros2") else ".bag"
+    path = tmp_path / f"fuzz{suffix}"
     path.write_bytes(mutate(small_bags[kind], edits))
     read_mutated(path)
+
+
+@pytest.fixture(scope="module")
+def small_v12_bag(shared_data: Path) -> bytes:
+    """The first twelve records of the shared format 1.2 bag (header, definition, ten
+    messages; its index at the end is not needed)."""
+    data = (shared_data / SPARSIFIER).read_bytes()
+    pos = len(b"#ROSRECORD V1.2\n")
+    for _ in range(12):
+        (hlen,) = struct.unpack_from("<I", data, pos)
+        (dlen,) = struct.unpack_from("<I", data, pos + 4 + hlen)
+        pos += 8 + hlen + dlen
+    return data[:pos]
+
+
+@pytest.mark.data
+def test_small_format_1_2_bag(tmp_path: Path, small_v12_bag: bytes) -> None:
+    reader = open_log(_write(tmp_path / "seed.bag", small_v12_bag))
+    assert len(list(reader)) == 10 and reader.stats.bad_lines == 0
+
+
+@pytest.mark.data
+@FUZZ
+@given(edits=st.lists(_edit, min_size=1, max_size=4))
+def test_mutated_format_1_2_bags(tmp_path: Path, small_v12_bag: bytes, edits) -> None:
+    read_mutated(_write(tmp_path / "fuzz.bag", mutate(small_v12_bag, edits)),
+                 odom_topic=None)
+
+
+def _write(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path

@@ -490,7 +490,6 @@ class _Records12:
     kind = "rosbag1"
     encoding = "ros1"
     backend = "records"
-    index_problem = None
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -574,7 +573,6 @@ class _Rosbags1:
     kind = "rosbag1"
     encoding = "ros1"
     backend = "rosbags"
-    index_problem = None
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -595,7 +593,6 @@ class _Rosbags2:
     kind = "rosbag2"
     encoding = "cdr"
     backend = "rosbags"
-    index_problem = None
 
     def __init__(self, path: Path) -> None:
         self.path = path
