@@ -25,6 +25,7 @@ from vorslam.ekf import EKFConfig
 from vorslam.errors import ConfigError
 from vorslam.fastslam.config import FastSLAMConfig
 from vorslam.io.output import OutputConfig
+from vorslam.loops import LoopConfig
 from vorslam.odometry import LaserOdometryConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 from vorslam.pipeline import PipelineConfig
@@ -45,6 +46,7 @@ class Config:
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
     scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
+    loops: LoopConfig = dataclasses.field(default_factory=LoopConfig)
     fastslam: FastSLAMConfig = dataclasses.field(default_factory=FastSLAMConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 
