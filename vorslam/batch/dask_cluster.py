@@ -128,11 +128,14 @@ def submit_jobs(client: Any, jobs: list[Job],
         key = f"vorslam-job-{job.id}-{token}"
         futures.append(client.submit(_job_task, job_runner, job, key=key, priority=-rank))
         jobs_by_key[key] = job
-    return jobs_by_key, futures, as_completed(futures)
+    # Results come with their futures (one round trip per batch, not one per job);
+    # failures come as the exception.
+    return jobs_by_key, futures, as_completed(futures, with_results=True, raise_errors=False)
 
 
-def wait_next(pool: Any, poll_s: float) -> list[Any]:
-    """The job futures finished since the last call, waiting up to ``poll_s`` seconds."""
+def wait_next(pool: Any, poll_s: float) -> list[tuple[Any, Any]]:
+    """The ``(future, result or exception)`` of the jobs finished since the last call,
+    waiting up to ``poll_s`` seconds."""
     batch = pool.next_batch(block=False)
     if not batch:
         time.sleep(poll_s)

@@ -82,6 +82,9 @@ class Book:
     started: float = field(default_factory=time.perf_counter)
     finished_here: int = 0
     running: int = 0
+    write_interval_s: float = 0.5
+    _written: float = 0.0
+    _dirty: bool = False
 
     def __post_init__(self) -> None:
         self.plan.out_dir.mkdir(parents=True, exist_ok=True)
@@ -101,8 +104,17 @@ class Book:
         """A job finished: keep its row, rewrite the results, tell the display."""
         self.rows[row["job_id"]] = {**row, "reused": False}
         self.finished_here += 1
-        self.write("running")
+        self._dirty = True
+        self.flush()
         self.tell(row)
+
+    def flush(self, force: bool = False) -> None:
+        """Rewrite the results if a job finished since the last write, at most every
+        ``write_interval_s`` (each job's own ``job.json`` is already written; with many
+        short jobs, rewriting the whole table per job would cost O(jobs²))."""
+        wait = 0.0 if force else self.write_interval_s
+        if self._dirty and time.perf_counter() - self._written >= wait:
+            self.write("running")
 
     def tell(self, row: dict[str, Any] | None = None) -> None:
         """Refresh the progress display."""
@@ -120,6 +132,8 @@ class Book:
 
     def write(self, state: str) -> None:
         """Rewrite ``results.csv`` and ``results.md`` (atomically)."""
+        self._written = time.perf_counter()
+        self._dirty = False
         rows = [self.rows[job.id] for job in self.plan.jobs]
         out = self.plan.out_dir
         atomic_write_text(out / "results.csv", results_csv_text(self.plan, rows))
@@ -150,6 +164,7 @@ def run_in_process(plan: Plan, progress: Callable[[BatchProgress], None] | None 
             row = job_runner(job)
             book.running = 0
             book.record(row)
+            book.flush(force=True)
     except KeyboardInterrupt:
         return book.result(interrupted=True)
     return book.result(interrupted=False)
@@ -183,8 +198,9 @@ def run_on_dask(plan: Plan, client: Any,
                 book.running = _running(client, jobs_by_key)
                 if not finished:
                     book.tell()
-            for future in finished:
-                book.record(_row_of(future, jobs_by_key[future.key]))
+            for future, outcome in finished:
+                book.record(_row_of(future, outcome, jobs_by_key[future.key]))
+            book.flush()
     except KeyboardInterrupt:
         client.cancel(futures)
         return book.result(interrupted=True)
@@ -203,15 +219,15 @@ def run_batch(plan: Plan, *, scheduler: str | None = None, workers: int | None =
         return run_on_dask(plan, client, progress, job_runner)
 
 
-def _row_of(future: Any, job: Job) -> dict[str, Any]:
-    """The row of a finished future: the job's own, or a failure Dask reported."""
-    try:
-        return future.result()
-    except Exception as error:  # noqa: BLE001 - e.g. KilledWorker: recorded, not lost
-        name = type(error).__name__
-        reason = (f"the worker running the job died (retried by Dask): {name}: {error}"
-                  if name == "KilledWorker" else f"{name}: {error}")
-        return make_failed_row(job, reason)
+def _row_of(future: Any, outcome: Any, job: Job) -> dict[str, Any]:
+    """The row of a finished job: its own, or the failure Dask reported (e.g. KilledWorker
+    when its workers died), recorded, not lost."""
+    if future.status == "finished" and isinstance(outcome, dict):
+        return outcome
+    name = type(outcome).__name__
+    reason = (f"the worker running the job died (retried by Dask): {name}: {outcome}"
+              if name == "KilledWorker" else f"{name}: {outcome}")
+    return make_failed_row(job, reason)
 
 
 def _running(client: Any, jobs_by_key: dict[str, Job]) -> int:
