@@ -88,12 +88,14 @@ def test_info_overrides(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.data
-@pytest.mark.parametrize("name", ["laser_scan_matcher_demo.bag",  # bag v2.0
-                                  "laser_scan_sparsifier_demo.bag"])  # ROSRECORD V1.2
-def test_info_ros_bag_is_a_clear_error(shared_data: Path, capsys, name: str) -> None:
+@pytest.mark.parametrize(("name", "scans", "beams"),
+                         [("laser_scan_matcher_demo.bag", 360, 681),  # bag v2.0
+                          ("laser_scan_sparsifier_demo.bag", 123, 512)])  # ROSRECORD V1.2
+def test_info_ros_bags(shared_data: Path, capsys, name: str, scans: int, beams: int) -> None:
     bag = shared_data / "ccny-scan-tools-bags" / name
-    assert main(["info", str(bag)]) == 1
-    assert "ROS bags are read by a later release" in capsys.readouterr().err
+    assert main(["info", str(bag), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["scans"] == scans and info["beams"] == beams and info["odometry"] is False
 
 
 def test_info_missing_file(tmp_path: Path, capsys) -> None:

@@ -595,7 +595,7 @@ def test_missing_and_unknown_files(tmp_path: Path) -> None:
         open_log(write_lines(tmp_path / "text.clf", ["hello world"]))
     bag = tmp_path / "x.bag"
     bag.write_bytes(b"#ROSBAG V2.0\n\x00\x01")
-    with pytest.raises(LogFormatError, match="ROS bags are read by a later release"):
+    with pytest.raises(LogFormatError, match="x.bag: rosbags cannot read the bag"):
         open_log(bag)
     ros2 = tmp_path / "ros2"
     ros2.mkdir()
