@@ -9,6 +9,7 @@ from vorslam.io.options import LogOptions  # noqa: I001 - LogOptions first: the 
 from vorslam.io.logs import LogMeta, LogReader, LogStats, detect_format, log_info, open_log
 from vorslam.io.carmen import CarmenReader
 from vorslam.io.mines import MinesReader
+from vorslam.io.rosbag import RosbagReader
 from vorslam.io.tum import Trajectory, read_pose_file, read_tum, write_tum
 
 __all__ = [
@@ -18,6 +19,7 @@ __all__ = [
     "LogReader",
     "LogStats",
     "MinesReader",
+    "RosbagReader",
     "Trajectory",
     "detect_format",
     "log_info",

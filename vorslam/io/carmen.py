@@ -456,7 +456,7 @@ class CarmenReader(LogReader):
 
     def _emit_pending(self, pending: _Pending) -> Scan:
         if pending.needs_odometry and self._odometry:
-            pending.odometry = _interpolate(pending.timestamp, self._odometry)
+            pending.odometry = interpolate_odometry(pending.timestamp, self._odometry)
             self.stats.odometry_interpolated += 1
         return self._emit(pending)
 
@@ -480,7 +480,7 @@ def _valid(ranges: np.ndarray, max_range: float, fraction: float) -> np.ndarray:
     return (ranges > 0.0) & (ranges >= MIN_RANGE) & (ranges < fraction * max_range)
 
 
-def _interpolate(timestamp: float, odometry: deque[tuple[float, np.ndarray]]) -> np.ndarray:
+def interpolate_odometry(timestamp: float, odometry: deque[tuple[float, np.ndarray]]) -> np.ndarray:
     """Odometry pose at ``timestamp`` from the last one or two ``(time, pose)`` messages,
     linear in x, y and in the wrapped heading difference, clamped to their time span."""
     t_b, pose_b = odometry[-1]

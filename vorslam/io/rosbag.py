@@ -76,8 +76,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from vorslam.errors import LogFormatError, MissingDependencyError
-from vorslam.io.carmen import MAX_PENDING_SCANS, URG_MIN_FOV
-from vorslam.io.carmen import _interpolate as interpolate_odometry
+from vorslam.io.carmen import MAX_PENDING_SCANS, URG_MIN_FOV, interpolate_odometry
 from vorslam.io.logs import ROSBAG1_MAGIC, ROSRECORD_MAGIC, LogReader, frozen
 from vorslam.io.options import LogOptions
 from vorslam.scan import Scan
