@@ -416,7 +416,7 @@ class SLAM:
             assigned_slots, conflict = nearest_neighbour(gating)
             for j in np.flatnonzero(conflict):
                 rows[j].reason = "lost_conflict"
-        if self.method != "vorslam" and self.config.shape.score_every_method:
+        if self.method != "vorslam":
             with self.timer("shape_check"):
                 self._score_nn_pairs(rows, nearest, points_robot, observations)
         matched = {j: int(ids[s]) for j, s in enumerate(assigned_slots) if s >= 0}
@@ -424,9 +424,10 @@ class SLAM:
         return matched, unmatched
 
     # ------------------------------------------------------------------ 5. check shapes
-    def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray) -> PairScore:
+    def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray,
+               use_icp: bool | None = None) -> PairScore:
         score = self.shape_checker.score(self.local_maps, self.ekf.features(), self.ekf.ids,
-                                         int(slot), points_robot, z)
+                                         int(slot), points_robot, z, use_icp)
         self.counters[f"check_{score.verdict}"] += 1
         return score
 
@@ -438,10 +439,13 @@ class SLAM:
 
     def _score_nn_pairs(self, rows: list[AssociationRow], nearest: np.ndarray,
                         points_robot: np.ndarray, observations: Observations) -> None:
-        """Methods nn and jcbb: score the NN pair of every observation, for the record."""
+        """Methods nn and jcbb: score the NN pair of every observation, for the record
+        (VS and VB always, the ICP fitness when ``shape.icp_every_method``)."""
+        use_icp = self.config.shape.icp_every_method and self.config.shape.icp_fitness
         for j, row in enumerate(rows):
             if nearest[j] >= 0:
-                self._log_score(row, self._score(nearest[j], points_robot, observations.z[j]))
+                self._log_score(row, self._score(nearest[j], points_robot, observations.z[j],
+                                                 use_icp))
 
     def _shape_checked(self, observations: Observations, rows: list[AssociationRow],
                        gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:

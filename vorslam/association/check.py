@@ -72,10 +72,10 @@ class ShapeCheckConfig:
         doc="a side with fewer points makes the check 'unknown' (NN decides)")
     max_candidates: int = param(3, unit="candidates", min=1,
                                 doc="gated candidates checked per observation, nearest first")
-    score_every_method: bool = param(
-        True, unit="",
-        doc="also score the NN pair of methods nn and jcbb (for associations.csv and the "
-            "study; costs about a millisecond per corner)")
+    icp_every_method: bool = param(
+        False, unit="",
+        doc="methods nn and jcbb: also compute the ICP fitness of their NN pairs (VS and VB "
+            "are always computed); costs a few milliseconds per corner, so it is for studies")
     revisit_steps: int = param(
         100, unit="steps", min=1,
         doc="a pair is a revisit when its feature was last seen more than this many steps "
