@@ -29,6 +29,7 @@ from vorslam.loops import LoopConfig
 from vorslam.odometry import LaserOdometryConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 from vorslam.pipeline import PipelineConfig
+from vorslam.refinement import RefineConfig
 from vorslam.voronoi import LocalMapConfig
 
 PRESETS = ("default", "paper")
@@ -44,6 +45,7 @@ class Config:
     association: AssociationConfig = dataclasses.field(default_factory=AssociationConfig)
     shape: ShapeCheckConfig = dataclasses.field(default_factory=ShapeCheckConfig)
     local_maps: LocalMapConfig = dataclasses.field(default_factory=LocalMapConfig)
+    refine: RefineConfig = dataclasses.field(default_factory=RefineConfig)
     scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
     loops: LoopConfig = dataclasses.field(default_factory=LoopConfig)

@@ -31,6 +31,7 @@ from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import compose, compose_jacobians, inverse_transform_points, relative
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
+from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
 from vorslam.voronoi import LocalMaps, partition_scan
 
@@ -225,8 +226,13 @@ class SLAM:
         with self.timer("association"):
             assigned, unmatched = self._associate(observations, rows, labels, points_robot,
                                                   scan.index)
+        if self.config.refine.enabled and assigned:
+            with self.timer("refinement"):
+                refined = self._refine(observations, rows, assigned, parts, scan)
+        else:
+            refined = observations
         with self.timer("update"):
-            self._update(scan.index, observations, rows, assigned)
+            self._update(scan.index, refined, rows, assigned)
         with self.timer("augment"):
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
@@ -292,19 +298,22 @@ class SLAM:
             return (np.zeros(3) if wheel is None else wheel), None
         with self.timer("odometry"):
             result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
-        self._count_registration("odometry", result.registration, result.failed)
+        self._count_registration(
+            "odometry", result.failed,
+            None if result.registration is None else result.registration.failure)
         return result.increment, result.covariance
 
-    def _count_registration(self, kind: str, registration, failed: bool) -> None:
-        """Count a registration and its failure reason for summary.json."""
+    def _count_registration(self, kind: str, failed: bool, reason: str | None) -> None:
+        """Count a registration (``icp``, ``odometry``, ``loops``) and, when it failed,
+        its reason, for summary.json."""
         stats = self.registrations[kind]
         stats["attempted"] += 1
         if failed:
-            reason = (registration.failure if registration is not None else None) or "failed"
-            stats["failures"][reason] = stats["failures"].get(reason, 0) + 1
+            key = reason or "failed"
+            stats["failures"][key] = stats["failures"].get(key, 0) + 1
         else:
-            # A degenerate registration (a corridor) is still used for the directions it
-            # constrains: it counts as a success.
+            # A degenerate odometry registration (a corridor) is still used for the
+            # directions it constrains: it counts as a success.
             stats["succeeded"] += 1
 
     # ------------------------------------------------------------------ 2. corners
@@ -532,6 +541,29 @@ class SLAM:
                 matched[j] = feature
                 used.add(feature)
         return matched, np.array(unmatched, dtype=int)
+
+    # ------------------------------------------------------------------ 6. refine
+    def _refine(self, observations: Observations, rows: list[AssociationRow],
+                matched: dict[int, int], parts: list[np.ndarray], scan: Scan) -> Observations:
+        """Step 6 (paper eq. 17): each accepted corner refined by ICP of its scan part
+        against its feature's local map; the refined corner and the registration's
+        covariance replace the raw ones (failures keep the raw corner, counted)."""
+        z = observations.z.copy()
+        cov = observations.cov.copy()
+        features_world = self.ekf.features()
+        for j, fid in matched.items():
+            result = refine_observation(
+                self.local_maps, fid, self.ekf.slot(fid), features_world, parts[j],
+                observations.z[j], observations.cov[j], self.config.refine,
+                self.config.scanmatch, scan.laser_pose[:2])
+            self._count_registration("icp", not result.ok, result.failure)
+            rows[j].extra["refined"] = result.ok
+            if result.ok:
+                z[j], cov[j] = result.z, result.cov
+                rows[j].extra["refined_z"] = result.z
+                rows[j].extra["refine_shift"] = result.shift
+        return Observations(z, cov, observations.kind, observations.angle,
+                            observations.angle_var)
 
     # ------------------------------------------------------------------ 7. update
     def _update(self, step: int, observations: Observations, rows: list[AssociationRow],

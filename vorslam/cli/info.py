@@ -14,10 +14,11 @@ from vorslam.cli.common import add_log_options, log_options
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "info", help="summarise a laser log (scans, beams, field of view, duration, ...)",
-        description="Read a laser log (CARMEN, URG-04LX 'mines', ROS 1 or ROS 2 bag) and print how many scans it "
-                    "has, their beams, field of view, duration, whether they carry "
-                    "odometry, malformed lines and timestamp problems.")
-    parser.add_argument("log", metavar="LOG", help="the log file (.clf, .log, .gz, .dat)")
+        description="Read a laser log (CARMEN, URG-04LX 'mines', ROS 1 or ROS 2 bag) and "
+                    "print how many scans it has, their beams, field of view, duration, "
+                    "whether they carry odometry, malformed lines and timestamp problems.")
+    parser.add_argument("log", metavar="LOG",
+                        help="the log file (.clf, .log, .gz, .dat, .bag, ROS 2 bag folder)")
     parser.add_argument("--json", action="store_true",
                         help="print the summary as JSON (scans, beams, beam_counts, fov_deg, "
                              "duration_s, odometry, bad_lines and more)")

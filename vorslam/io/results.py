@@ -20,7 +20,7 @@ ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chose
                        "decision")
 # Columns after the eleven of the contract (DESIGN section 5 allows further columns).
 ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "refined",
-                     "reason")
+                     "rx", "ry", "rphi", "reason")
 POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")
 FEATURE_COLUMNS = ("id", "x", "y", "phi", "kind", "angle", "sx", "sy", "sphi")
 
@@ -113,6 +113,7 @@ class StepFiles:
                 number(extra.get("icp_outlier", float("nan"))),
                 number(extra.get("icp_shift", float("nan"))),
                 "" if "refined" not in extra else int(bool(extra["refined"])),
+                *(number(v) for v in extra.get("refined_z", (np.nan,) * 3)),
                 row.reason,
             ])
         self._since_flush += 1
