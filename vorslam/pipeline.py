@@ -560,8 +560,8 @@ class SLAM:
             rows[j].extra["refined"] = result.ok
             if result.ok:
                 z[j], cov[j] = result.z, result.cov
-                rows[j].extra["refined_z"] = result.z
-                rows[j].extra["refine_shift"] = result.shift
+                rows[j].extra.update(refined_z=result.z, refined_cov=result.cov,
+                                     raw_cov=observations.cov[j], refine_shift=result.shift)
         return Observations(z, cov, observations.kind, observations.angle,
                             observations.angle_var)
 
