@@ -137,3 +137,21 @@ def test_odometry_noise_needs_a_generator():
     poses = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
     with pytest.raises(ValueError, match="random generator"):
         noisy_odometry(poses, NOISE_PROFILES["default"], None)
+
+
+def test_slip_episodes_scale_the_forward_motion() -> None:
+    """Profile 'slip': runs of steps whose forward odometry is (1 + s) x the truth, with
+    s of the configured spread, about slip_rate episodes per step; the rest as 'paper'."""
+    from vorslam.sim.motion import NOISE_PROFILES, slip_factors
+
+    noise = NOISE_PROFILES["slip"]
+    factors = slip_factors(200_000, noise, np.random.default_rng(3))
+    in_slip = factors != 0
+    starts = np.flatnonzero(in_slip[1:] & ~in_slip[:-1]) + 1
+    episodes = len(starts)
+    expected = 200_000 / (1 / noise.slip_rate + noise.slip_steps)
+    assert abs(episodes / expected - 1) < 0.1
+    assert abs(in_slip.sum() / episodes / noise.slip_steps - 1) < 0.1
+    per_episode = factors[starts]
+    assert abs(per_episode.std() / noise.slip_scale - 1) < 0.1
+    assert NOISE_PROFILES["slip"].sigmas.tolist() == NOISE_PROFILES["paper"].sigmas.tolist()

@@ -37,8 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "the same log, byte for byte")
     parser.add_argument("--odometry-noise", default="default", metavar="PROFILE",
                         help="odometry noise per step: 'default' (10 mm, 10 mm, 1 deg), "
-                             "'paper' (10 mm, 10 mm, 4 deg), 'none', or SX,SY,STH_DEG "
-                             "(m, m, deg)")
+                             "'paper' (10 mm, 10 mm, 4 deg), 'slip' (paper plus wheel-slip "
+                             "episodes: the corridor as hard as the paper's), 'none', or "
+                             "SX,SY,STH_DEG (m, m, deg)")
     parser.add_argument("--laser-pose", type=pose_triplet, default=(0.0, 0.0, 0.0),
                         metavar="X,Y,THETA",
                         help="laser pose on the robot (m, m, rad; default 0,0,0)")

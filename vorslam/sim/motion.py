@@ -12,6 +12,14 @@ driven lap after lap; an open path back and forth (a 180° turn on the spot at e
 **Odometry** (DESIGN section 5): ``o_0 = x_0`` and ``o_k = o_{k-1} ⊕ (u_k + n_k)`` with
 ``u_k = ⊖x_{k-1} ⊕ x_k`` the true increment and ``n_k ~ N(0, diag(sx², sy², sth²))`` in the
 increment's own frame, drawn every step (also on the spot).
+
+**Wheel slip** (profile ``slip``, the paper's noise plus slip episodes): episodes start
+with probability ``slip_rate`` per step and last ``slip_steps`` steps on average
+(geometric); during one the odometry reports ``(1 + s)`` times the true forward motion,
+``s ~ N(0, slip_scale²)`` drawn once per episode, as a wheel that skids or spins. Over
+ten 0.18 m steps with ``s = 0.5`` that is 0.9 m along a corridor whose look-alike corners
+are 2.4 m apart: the drift the paper's NN association could not survive. Slips draw from
+their own random stream, so the other profiles' logs do not change.
 """
 
 from __future__ import annotations
@@ -41,6 +49,9 @@ class OdometryNoise:
     sigma_x: float
     sigma_y: float
     sigma_theta: float
+    slip_rate: float = 0.0
+    slip_steps: float = 10.0
+    slip_scale: float = 0.5
 
     def __post_init__(self) -> None:
         for label, value in (("sx", self.sigma_x), ("sy", self.sigma_y),
@@ -56,18 +67,24 @@ class OdometryNoise:
 
     @property
     def is_zero(self) -> bool:
-        return not np.any(self.sigmas > 0)
+        return not np.any(self.sigmas > 0) and self.slip_rate == 0
 
     def as_dict(self) -> dict:
-        return {"profile": self.name, "sigma_x_m": self.sigma_x, "sigma_y_m": self.sigma_y,
-                "sigma_theta_rad": self.sigma_theta,
-                "sigma_theta_deg": math.degrees(self.sigma_theta)}
+        out = {"profile": self.name, "sigma_x_m": self.sigma_x, "sigma_y_m": self.sigma_y,
+               "sigma_theta_rad": self.sigma_theta,
+               "sigma_theta_deg": math.degrees(self.sigma_theta)}
+        if self.slip_rate > 0:
+            out.update(slip_rate=self.slip_rate, slip_steps=self.slip_steps,
+                       slip_scale=self.slip_scale)
+        return out
 
 
 NOISE_PROFILES: dict[str, OdometryNoise] = {
     "default": OdometryNoise("default", 0.01, 0.01, math.radians(1.0)),
     "paper": OdometryNoise("paper", 0.01, 0.01, math.radians(4.0)),
     "none": OdometryNoise("none", 0.0, 0.0, 0.0),
+    "slip": OdometryNoise("slip", 0.01, 0.01, math.radians(4.0), slip_rate=0.01,
+                          slip_steps=10.0, slip_scale=0.5),
 }
 
 _CUSTOM = re.compile(r"^\s*([^,]+),([^,]+),([^,]+)\s*$")
@@ -187,6 +204,10 @@ def noisy_odometry(
     poses_true = np.asarray(poses_true, dtype=float)
     count = len(poses_true)
     increments = relative(poses_true[:-1], poses_true[1:]).reshape(-1, 3)
+    if noise.slip_rate > 0 and len(increments):
+        if rng is None:
+            raise ValueError("odometry noise needs a random generator")
+        increments[:, 0] *= 1.0 + slip_factors(len(increments), noise, rng.spawn(1)[0])
     if not noise.is_zero:
         if rng is None:
             raise ValueError("odometry noise needs a random generator")
@@ -201,6 +222,21 @@ def noisy_odometry(
     for k in range(1, count):
         odometry[k] = compose(odometry[k - 1], increments[k - 1])
     return odometry
+
+
+def slip_factors(steps: int, noise: OdometryNoise, rng: np.random.Generator) -> np.ndarray:
+    """``(steps,)`` the forward-motion scale error ``s`` of every step (0 outside slips)."""
+    factors = np.zeros(steps)
+    k = 0
+    while k < steps:
+        gap = int(rng.geometric(noise.slip_rate))  # steps until the next episode starts
+        k += gap
+        if k >= steps:
+            break
+        length = int(rng.geometric(1.0 / max(noise.slip_steps, 1.0)))
+        factors[k : k + length] = rng.normal(0.0, noise.slip_scale)
+        k += length
+    return factors
 
 
 def _heading(vector: np.ndarray) -> float:
