@@ -149,6 +149,23 @@ class StageTimer:
         return out
 
 
+def extract_observations(scan: Scan, config) -> tuple[np.ndarray, Observations]:
+    """DESIGN step 2 (package segmentation): the scan's usable points ``(N, 2)`` and its
+    corners as :class:`Observations`, both in the robot frame; ``config`` is the
+    segmentation section."""
+    extraction = segmentation.extract(scan, config)
+    corners = extraction.corners
+    if len(corners) == 0:
+        return extraction.points, Observations.empty()
+    # The opening angle is the difference of the two walls' directions: its variance is
+    # the sum of theirs (disjoint points, independent fits).
+    alpha_var = extraction.segments.cov[:, 1, 1]
+    angle_var = alpha_var[corners.segments[:, 0]] + alpha_var[corners.segments[:, 1]]
+    return extraction.points, Observations(corners.features, corners.cov,
+                                           corners.kind.astype("<U7"), corners.angle,
+                                           angle_var)
+
+
 def _fitness(score: PairScore) -> float:
     """How well a passing pair fits: the ICP outlier fraction, else VS (smaller is better)."""
     return score.icp_outlier if np.isfinite(score.icp_outlier) else score.vs
@@ -217,7 +234,7 @@ class SLAM:
             self.counters["skipped_standstill"] += 1
             return self._record(scan, skipped=True)
         with self.timer("segmentation"):
-            points_robot, observations = self._extract_corners(scan)
+            points_robot, observations = self.extract_corners(scan)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -250,7 +267,7 @@ class SLAM:
             self.laser_odometry = LaserOdometry(self.config.odometry)
         self._motion(scan)
         with self.timer("segmentation"):
-            points_robot, observations = self._extract_corners(scan)
+            points_robot, observations = self.extract_corners(scan)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -317,19 +334,12 @@ class SLAM:
             stats["succeeded"] += 1
 
     # ------------------------------------------------------------------ 2. corners
-    def _extract_corners(self, scan: Scan) -> tuple[np.ndarray, Observations]:
-        """The scan's points ``(N, 2)`` and its corners, robot frame (package segmentation)."""
-        extraction = segmentation.extract(scan, self.config.segmentation)
-        corners = extraction.corners
-        if len(corners) == 0:
-            return extraction.points, Observations.empty()
-        # The opening angle is the difference of the two walls' directions: its variance is
-        # the sum of theirs (disjoint points, independent fits).
-        alpha_var = extraction.segments.cov[:, 1, 1]
-        angle_var = alpha_var[corners.segments[:, 0]] + alpha_var[corners.segments[:, 1]]
-        return extraction.points, Observations(corners.features, corners.cov,
-                                               corners.kind.astype("<U7"), corners.angle,
-                                               angle_var)
+    def extract_corners(self, scan: Scan) -> tuple[np.ndarray, Observations]:
+        """Step 2: the scan's points ``(N, 2)`` and its corners, robot frame."""
+        return extract_observations(scan, self.config.segmentation)
+
+    # Kept while the particle filters move to :func:`extract_observations`.
+    _extract_corners = extract_corners
 
     # ------------------------------------------------------------------ 3. partition
     def _partition(self, points_robot: np.ndarray, observations: Observations
