@@ -336,6 +336,44 @@ class LaserOdometry:
                               registration=best, multistart=multistart, starts=starts,
                               failed=failed, guess=guess_kind)
 
+    # ------------------------------------------------------------------ saving
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The odometry's whole state as plain arrays (for ``--save``): its pose and motion,
+        the keyframe window and the voxel map's points (in the odometry frame)."""
+        sizes = np.array([len(k) for k in self._keyframes], dtype=np.int64)
+        keyframes = (np.concatenate(self._keyframes) if self._keyframes
+                     else np.zeros((0, 2)))
+        return {
+            "pose": self.pose.copy(), "last_increment": self._last_increment.copy(),
+            "keyframe_pose": (np.full(3, np.nan) if self._keyframe_pose is None
+                              else self._keyframe_pose.copy()),
+            "keyframes": keyframes, "keyframe_sizes": sizes,
+            "map_points": self._map.points(), "has_target": np.array(self._target is not None),
+            "counters": np.array([self.steps, self.multistart_steps, self.failed_steps]),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, np.ndarray],
+                        config: LaserOdometryConfig | None = None) -> LaserOdometry:
+        """Rebuild an odometry saved by :meth:`state_dict` (the voxel map is refilled with
+        the saved points, so registrations continue against the same map)."""
+        odometry = cls(config)
+        odometry.pose = np.asarray(state["pose"], dtype=float).copy()
+        odometry._last_increment = np.asarray(state["last_increment"], dtype=float).copy()
+        keyframe_pose = np.asarray(state["keyframe_pose"], dtype=float)
+        odometry._keyframe_pose = None if np.isnan(keyframe_pose).any() else keyframe_pose.copy()
+        sizes = np.asarray(state["keyframe_sizes"], dtype=np.int64)
+        points = np.asarray(state["keyframes"], dtype=float).reshape(-1, 2)
+        odometry._keyframes = [chunk.copy() for chunk in
+                               np.split(points, np.cumsum(sizes)[:-1])] if len(sizes) else []
+        odometry._map.add_points(np.asarray(state["map_points"], dtype=float).reshape(-1, 2))
+        if bool(state["has_target"]):
+            odometry._target = Target.from_voxel_map(odometry._map, odometry._icp)
+        odometry.steps, odometry.multistart_steps, odometry.failed_steps = (
+            int(v) for v in state["counters"])
+        return odometry
+
     # ------------------------------------------------------------------ internals
 
     def _register(self, points_robot: np.ndarray, guess: np.ndarray,
