@@ -55,6 +55,7 @@ from vorslam.fastslam.config import FastSLAMConfig
 from vorslam.fastslam.evolution import evolve
 from vorslam.fastslam.gaussian import (
     Matched,
+    Proposal,
     feature_init_ekf,
     feature_init_unscented,
     feature_update_ekf,
@@ -62,6 +63,7 @@ from vorslam.fastslam.gaussian import (
     gaussian_log_likelihood,
     linearised_prediction,
     linearised_proposal,
+    mahalanobis_small,
     sample_gaussian,
     symmetrise,
     unscented_prediction,
@@ -122,6 +124,9 @@ class _Association:
     decision: np.ndarray  # _MATCHED / _NEW / _REJECTED
     reason: np.ndarray  # index into REASONS
     landmarks: list[list[Landmark | None]]  # the associated landmark, None elsewhere
+    # ML only: the gathered candidates (ids (K,), means (N, K, 3), covs (N, K, 3, 3),
+    # valid (N, K)) for the distinctness test of new corners.
+    candidates: tuple | None = None
 
 
 class FastSLAM:
@@ -191,13 +196,22 @@ class FastSLAM:
         """Number of particles N."""
         return len(self.maps)
 
-    def step(self, scan: Scan) -> StepRecord:
+    def step(self, scan: Scan, observations: Observations | None = None) -> StepRecord:
         """Process one scan (module docstring, steps 1-7) and say what the best particle
-        did."""
-        with self.timer("step"):
-            return self._step(scan)
+        did.
 
-    def _step(self, scan: Scan) -> StepRecord:
+        ``observations`` (robot frame) replace the corners extracted from the scan, e.g.
+        corners extracted once and reused by several runs of a study; the scan then
+        gives only its odometry and times (and its points to laser odometry).
+        """
+        with self.timer("step"):
+            return self._step(scan, observations)
+
+    def extract(self, scan: Scan) -> Observations:
+        """The corners of a scan (robot frame) exactly as :meth:`step` extracts them."""
+        return self._observe(scan)
+
+    def _step(self, scan: Scan, given: Observations | None) -> StepRecord:
         if self.poses is None:
             motion = self._start(scan)
         else:
@@ -206,8 +220,11 @@ class FastSLAM:
             if motion is None:
                 self.counters["skipped_standstill"] += 1
                 return self._record_skipped(scan)
-        with self.timer("segmentation"):
-            observations = self._observe(scan)
+        if given is None:
+            with self.timer("segmentation"):
+                observations = self._observe(scan)
+        else:
+            observations = given
         labels = self._labels(scan, observations)
         with self.timer("predict"):
             increment, noise = motion
@@ -221,13 +238,11 @@ class FastSLAM:
                                           labels)
             matched = self._matched(observations, association)
         with self.timer("proposal"):
-            if self.method == "ufastslam":
-                proposal = unscented_proposal(pred_mean, pred_cov, matched,
-                                              self.sigma_weights,
-                                              self.params.proposal_iterations)
-            else:
-                proposal = linearised_proposal(pred_mean, pred_cov, matched)
+            proposal = self._proposal(pred_mean, pred_cov, matched)
             self.poses = sample_gaussian(proposal.mean, proposal.cov, self.rng)
+        with self.timer("association"):
+            self._admit_new(scan.index, observations, association, labels)
+        with self.timer("weights"):
             unmatched = len(observations) - matched.count
             self.log_weights = normalise_log_weights(
                 self.log_weights + proposal.log_likelihood
@@ -242,6 +257,13 @@ class FastSLAM:
         with self.timer("resample"):
             self._resample(scan.index, updated)
         return record
+
+    def _proposal(self, pred_mean: np.ndarray, pred_cov: np.ndarray, matched: Matched
+                  ) -> Proposal:
+        if self.method == "ufastslam":
+            return unscented_proposal(pred_mean, pred_cov, matched, self.sigma_weights,
+                                      self.params.proposal_iterations)
+        return linearised_proposal(pred_mean, pred_cov, matched)
 
     def _start(self, scan: Scan) -> tuple[np.ndarray, np.ndarray]:
         """The first scan: every particle at the first odometry pose (or the origin)."""
@@ -364,12 +386,25 @@ class FastSLAM:
             self._associate_oracle(observations, labels, assoc)
         else:
             self._associate_ml(observations, pred_mean, pred_cov, assoc)
-        for j in range(m):
+        return assoc
+
+    def _admit_new(self, index: int, observations: Observations, assoc: _Association,
+                   labels: np.ndarray | None) -> None:
+        """Would-be new features (drawn poses known): the distinctness test, then their
+        global ids."""
+        if assoc.candidates is not None and self.params.distinct_test:
+            new = assoc.decision == _NEW
+            if new.any():
+                ids, means, covs, valid = assoc.candidates
+                bad = new & self._crowded(observations, self.poses, means, covs, valid)
+                assoc.decision[bad] = _REJECTED
+                assoc.reason[bad] = _NOT_DISTINCT
+                assoc.nn[bad] = -1
+        for j in range(len(observations)):
             new = assoc.decision[:, j] == _NEW
             if new.any():
                 key = ("label", int(labels[j])) if labels is not None else ("obs", index, j)
                 assoc.chosen[new, j] = self._feature_id(key, str(observations.kind[j]))
-        return assoc
 
     def _associate_oracle(self, observations: Observations, labels: np.ndarray,
                           assoc: _Association) -> None:
@@ -399,7 +434,8 @@ class FastSLAM:
         if k == 0:
             return
         n, m = self.particles, len(observations)
-        objects = [particle_map.get(int(i)) for particle_map in self.maps for i in ids]
+        id_list = ids.tolist()
+        objects = [particle_map.get(i) for particle_map in self.maps for i in id_list]
         valid = np.fromiter((o is not None for o in objects), dtype=bool,
                             count=n * k).reshape(n, k)
         means = np.array([_ZERO3 if o is None else o.mean for o in objects]).reshape(n, k, 3)
@@ -415,7 +451,8 @@ class FastSLAM:
                   + h_f @ covs @ np.swapaxes(h_f, -1, -2))
         nu = observations.z[None, :, None, :] - z_hat[:, None, :, :]  # (N, m, K, 3)
         nu[..., 2] = wrap_angle(nu[..., 2])
-        s = symmetrise(s_base[:, None] + observations.cov[None, :, None])
+        # The closed-form likelihood reads the upper triangle only: no symmetrising.
+        s = s_base[:, None] + observations.cov[None, :, None]
         log_likelihood, d2 = gaussian_log_likelihood(nu, s)
         same_kind = observations.kind[:, None] == kinds[None, :]  # (m, K)
         tolerance = np.maximum(cfg.angle_tolerance, cfg.angle_sigmas * np.sqrt(
@@ -449,30 +486,23 @@ class FastSLAM:
         assoc.reason[rejected] = _CONFLICT
         for p, j in zip(*np.nonzero(match), strict=True):
             assoc.landmarks[p][j] = objects[p * k + best_k[p, j]]
-        if self.params.distinct_test:
-            candidates = ~match & ~rejected
-            if candidates.any():
-                crowded = self._crowded(observations, pred_mean, pred_cov, means, covs, valid)
-                bad = candidates & crowded
-                assoc.decision[bad] = _REJECTED
-                assoc.reason[bad] = _NOT_DISTINCT
-                assoc.nn[bad] = -1
+        assoc.candidates = (ids, means, covs, valid)
 
-    def _crowded(self, observations: Observations, pred_mean: np.ndarray,
-                 pred_cov: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                 valid: np.ndarray) -> np.ndarray:
-        """``(N, m)``: the new corner lies inside the position gate of one of the
-        particle's features (paper eqs. 13-14, position only, any kind; DESIGN step 8).
-        Pose and feature are independent within a particle, so ``C_D`` has no cross term."""
+    def _crowded(self, observations: Observations, poses: np.ndarray, means: np.ndarray,
+                 covs: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``(N, m)``: the new corner, seen from the particle's drawn pose ``(N, 3)``, lies
+        inside the position gate of one of the particle's features ``means (N, K, 3)``,
+        ``covs (N, K, 3, 3)`` (where ``valid (N, K)``): paper eqs. 13-14, position only,
+        any kind (DESIGN step 8). Within a particle the pose is known and the features
+        are independent of it: ``C_D = B_z R B_zᵀ + Σ_f``."""
         z = observations.z
-        jac_pose, jac_z = compose_jacobians(pred_mean[:, None, :], z[None])  # (N, m, 3, 3)
-        b_r, b_z = jac_pose[..., :2, :], jac_z[..., :2, :]
-        position = compose(pred_mean[:, None, :], z[None])[..., :2]  # (N, m, 2)
-        cov_new = (b_r @ pred_cov[:, None] @ np.swapaxes(b_r, -1, -2)
-                   + b_z @ observations.cov[None] @ np.swapaxes(b_z, -1, -2))
+        _, jac_z = compose_jacobians(poses[:, None, :], z[None])  # (N, m, 3, 3)
+        b_z = jac_z[..., :2, :]
+        position = compose(poses[:, None, :], z[None])[..., :2]  # (N, m, 2)
+        cov_new = b_z @ observations.cov[None] @ np.swapaxes(b_z, -1, -2)
         diff = position[:, :, None, :] - means[:, None, :, :2]  # (N, m, K, 2)
         cov = symmetrise(cov_new[:, :, None] + covs[:, None, :, :2, :2])
-        d2 = np.einsum("nmki,nmki->nmk", diff, np.linalg.solve(cov, diff[..., None])[..., 0])
+        d2, _ = mahalanobis_small(diff, cov)
         near = np.hypot(diff[..., 0], diff[..., 1]) <= _DISTINCT_RADIUS
         inside = valid[:, None, :] & near & (d2 < self.config.association.distinct_gate())
         return inside.any(axis=2)
@@ -503,28 +533,33 @@ class FastSLAM:
             mean, cov = (feature_update_unscented(*args, self.sigma_weights) if unscented
                          else feature_update_ekf(*args))
             new_mean[rows, cols], new_cov[rows, cols] = mean, cov
-            old = [assoc.landmarks[p][j] for p, j in zip(rows, cols, strict=True)]
+            old = [assoc.landmarks[p][j] for p, j in zip(rows.tolist(), cols.tolist(),
+                                                           strict=True)]
             angle, angle_var = _fuse_angles(
                 np.array([o.angle for o in old]), np.array([o.angle_var for o in old]),
                 observations.angle[cols], observations.angle_var[cols])
-            for t, (p, j) in enumerate(zip(rows.tolist(), cols.tolist(), strict=True)):
-                o = old[t]
-                updates[p][int(assoc.chosen[p, j])] = Landmark.make(
-                    mean[t], cov[t], o.kind, angle[t], angle_var[t], o.created, index,
-                    o.observations + 1, o.label)
-            self._approx_xy[assoc.chosen[rows, cols]] = mean[:, :2]
+            made = Landmark.batch(mean, cov, [o.kind for o in old], angle.tolist(),
+                                  angle_var.tolist(), [o.created for o in old], index,
+                                  [o.observations + 1 for o in old], [o.label for o in old])
+            chosen = assoc.chosen[rows, cols]
+            for p, fid, landmark in zip(rows.tolist(), chosen.tolist(), made, strict=True):
+                updates[p][fid] = landmark
+            self._approx_xy[chosen] = mean[:, :2]
         rows, cols = np.nonzero(assoc.decision == _NEW)
         if len(rows):
             args = (self.poses[rows], observations.z[cols], observations.cov[cols])
             mean, cov = (feature_init_unscented(*args, self.sigma_weights) if unscented
                          else feature_init_ekf(*args))
             floor = FeatureInfo.ANGLE_STD_FLOOR**2
-            for t, (p, j) in enumerate(zip(rows.tolist(), cols.tolist(), strict=True)):
-                label = int(labels[j]) if labels is not None else -1
-                updates[p][int(assoc.chosen[p, j])] = Landmark.make(
-                    mean[t], cov[t], str(observations.kind[j]), float(observations.angle[j]),
-                    max(float(observations.angle_var[j]), floor), index, index, 1, label)
-            self._approx_xy[assoc.chosen[rows, cols]] = mean[:, :2]
+            made = Landmark.batch(
+                mean, cov, observations.kind[cols].tolist(), observations.angle[cols].tolist(),
+                np.maximum(observations.angle_var[cols], floor).tolist(), [index] * len(rows),
+                index, [1] * len(rows),
+                [-1] * len(rows) if labels is None else labels[cols].tolist())
+            chosen = assoc.chosen[rows, cols]
+            for p, fid, landmark in zip(rows.tolist(), chosen.tolist(), made, strict=True):
+                updates[p][fid] = landmark
+            self._approx_xy[chosen] = mean[:, :2]
         for p, changes in enumerate(updates):
             if changes:
                 self.maps[p] = self.maps[p].set_many(changes)
@@ -539,7 +574,9 @@ class FastSLAM:
             return
         survivors = systematic_resample(self.log_weights, self.rng)
         self.counters["resamples"] += 1
-        self.best = int(np.flatnonzero(survivors == self.best)[0])
+        # The heaviest particle always survives a systematic resampling: its first copy
+        # stays the best.
+        self.best = int(np.flatnonzero(survivors == int(np.argmax(self.log_weights)))[0])
         self.poses = self.poses[survivors]
         self.maps = [self.maps[i] for i in survivors]
         self.paths = [self.paths[i] for i in survivors]
@@ -562,6 +599,18 @@ class FastSLAM:
         self.counters["es_mutation_kept"] += result.mutations_kept
 
     # ------------------------------------------------------------------ records
+    def mean_pose(self) -> np.ndarray:
+        """The weighted mean ``(3,)`` of the particle poses, world frame (heading averaged
+        through wrapped differences to the best particle's): the filter's minimum
+        mean-square-error estimate of the current pose."""
+        weights = np.exp(normalise_log_weights(self.log_weights))
+        reference = self.poses[self.best]
+        diff = self.poses - reference
+        diff[:, 2] = wrap_angle(diff[:, 2])
+        mean = reference + weights @ diff
+        mean[2] = wrap_angle(mean[2])
+        return mean
+
     def pose_spread(self) -> np.ndarray:
         """The weighted covariance ``(3, 3)`` of the particle poses about their weighted
         mean (heading deviations wrapped); zero for a single particle."""
@@ -574,26 +623,27 @@ class FastSLAM:
         return symmetrise(np.einsum("n,ni,nj->ij", weights, dev, dev))
 
     def _extend_paths(self, index: int, assoc: _Association) -> None:
-        columns = [a.tolist() for a in (assoc.nn, assoc.chosen, assoc.decision, assoc.d2,
-                                        assoc.reason)]
+        # One row (nn, chosen, decision, d2, reason) per observed corner and particle,
+        # built by a single tolist(): the decisions of the particles' own histories.
+        decisions = np.stack((assoc.nn, assoc.chosen, assoc.decision, assoc.d2,
+                              assoc.reason), axis=-1).tolist()
         poses = self.poses.tolist()
-        self.paths = [
-            PathNode(tuple(poses[p]), index, tuple(tuple(c[p]) for c in columns), self.paths[p])
-            for p in range(self.particles)]
+        self.paths = [PathNode(tuple(poses[p]), index, decisions[p], self.paths[p])
+                      for p in range(self.particles)]
 
-    def _rows(self, observations: Observations, nn, chosen, decision, d2, reason
-              ) -> list[AssociationRow]:
+    @staticmethod
+    def _rows(observations: Observations, decisions) -> list[AssociationRow]:
+        """The association rows of one particle's ``(m, 5)`` decisions."""
         return [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
-                               float(observations.angle[j]), nn=int(nn[j]),
-                               chosen=int(chosen[j]), decision=DECISIONS[int(decision[j])],
-                               d2=float(d2[j]), reason=REASONS[int(reason[j])])
-                for j in range(len(observations))]
+                               float(observations.angle[j]), nn=int(nn), chosen=int(chosen),
+                               decision=DECISIONS[int(decision)], d2=float(d2),
+                               reason=REASONS[int(reason)])
+                for j, (nn, chosen, decision, d2, reason) in enumerate(decisions)]
 
     def _record(self, scan: Scan, observations: Observations, assoc: _Association,
                 spread: np.ndarray) -> StepRecord:
         b = self.best
-        rows = self._rows(observations, assoc.nn[b], assoc.chosen[b], assoc.decision[b],
-                          assoc.d2[b], assoc.reason[b])
+        rows = self._rows(observations, self.paths[b].decisions)
         for row in rows:
             self.counters[row.decision] += 1
             if row.reason == "not_distinct":
@@ -674,9 +724,8 @@ class FastSLAM:
             found = by_index.get(entry.index)
             if not entry.skipped and found is not None:
                 pose = np.array(found.pose, dtype=float)
-                nn, chosen, decision, d2, reason = found.decisions
-                rows = self._rows(entry.observations, nn, chosen, decision, d2, reason)
-                features += sum(1 for d in decision if d == _NEW)
+                rows = self._rows(entry.observations, found.decisions)
+                features += sum(1 for row in rows if row.decision == NEW)
             records.append(StepRecord(index=entry.index, timestamp=entry.timestamp,
                                       stamp=entry.stamp, pose=pose.copy(),
                                       pose_covariance=entry.pose_covariance,

@@ -21,6 +21,7 @@ from vorslam.fastslam.unscented import (
     deviations,
     sigma_points,
     weighted_mean,
+    weighted_outer,
 )
 from vorslam.geometry import compose, compose_jacobians, relative, relative_jacobians, wrap_angle
 
@@ -41,13 +42,49 @@ def solve_and_logdet(cov: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.n
     return np.linalg.solve(cov, rhs), logdet
 
 
+def mahalanobis_small(innovation: np.ndarray, cov: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """``νᵀ S⁻¹ ν`` and ``log det S`` for many small (2×2 or 3×3) symmetric ``S (..., d, d)``
+    and ``ν (..., d)`` by the closed-form adjugate (far cheaper than a batched LAPACK call
+    on millions of tiny matrices). A matrix that is not positive definite gives
+    ``d² = inf`` and ``log det = nan``."""
+    d = innovation.shape[-1]
+    x = innovation
+    if d == 2:
+        a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+        det = a * c - b * b
+        quad = c * x[..., 0] ** 2 - 2.0 * b * x[..., 0] * x[..., 1] + a * x[..., 1] ** 2
+        positive = (det > 0) & (a > 0)
+    elif d == 3:
+        a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 0, 2]
+        e, f, i = cov[..., 1, 1], cov[..., 1, 2], cov[..., 2, 2]
+        co_a, co_b, co_c = e * i - f * f, c * f - b * i, b * f - c * e
+        co_e, co_f, co_i = a * i - c * c, b * c - a * f, a * e - b * b
+        det = a * co_a + b * co_b + c * co_c
+        u, v, w = x[..., 0], x[..., 1], x[..., 2]
+        quad = (co_a * u * u + co_e * v * v + co_i * w * w
+                + 2.0 * (co_b * u * v + co_c * u * w + co_f * v * w))
+        positive = (det > 0) & (a > 0) & (co_i > 0)
+    else:
+        raise ValueError(f"mahalanobis_small: 2 or 3 dimensions, got {d}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d2 = np.where(positive, quad / np.where(positive, det, 1.0), np.inf)
+        logdet = np.where(positive, np.log(np.where(positive, det, 1.0)), np.nan)
+    return d2, logdet
+
+
 def gaussian_log_likelihood(innovation: np.ndarray, cov: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray]:
     """``log N(ν; 0, S)`` and the squared Mahalanobis distance ``νᵀ S⁻¹ ν`` of innovations
-    ``ν (..., d)`` with covariances ``S (..., d, d)``."""
+    ``ν (..., d)`` with covariances ``S (..., d, d)`` (``-inf`` and ``inf`` where ``S`` is not
+    positive definite)."""
+    d = innovation.shape[-1]
+    if d in (2, 3):
+        d2, logdet = mahalanobis_small(innovation, cov)
+        log_likelihood = np.where(np.isfinite(d2), -0.5 * (d2 + logdet + d * LOG_2PI), -np.inf)
+        return log_likelihood, d2
     solved, logdet = solve_and_logdet(cov, innovation[..., None])
     d2 = np.einsum("...i,...i->...", innovation, solved[..., 0])
-    d = innovation.shape[-1]
     return -0.5 * (d2 + logdet + d * LOG_2PI), d2
 
 
@@ -207,8 +244,8 @@ def unscented_proposal(pose_mean: np.ndarray, pose_cov: np.ndarray, matched: Mat
         dz = np.moveaxis(deviations(np.moveaxis(images, 1, 2), z_mean, POSE_ANGLES), 2, 1)
         dz = np.where(keep[:, None], dz, 0.0).reshape(n, len(wm), 3 * m)
         dx = deviations(points, center, POSE_ANGLES)
-        p_zz = np.einsum("k,nki,nkj->nij", wc, dz, dz)
-        p_xz = np.einsum("k,nki,nkj->nij", wc, dx, dz)
+        p_zz = weighted_outer(wc, dz, dz)
+        p_xz = weighted_outer(wc, dx, dz)
         return z_mean, symmetrise(p_zz), p_xz
 
     def residual(z_mean: np.ndarray) -> np.ndarray:
@@ -261,7 +298,7 @@ def unscented_prediction(poses: np.ndarray, increment: np.ndarray, noise: np.nda
     moved = compose(poses[:, None, :], points[None])  # (N, K, 3)
     mean = weighted_mean(moved, weights.mean_weights, POSE_ANGLES)
     dx = deviations(moved, mean, POSE_ANGLES)
-    cov = np.einsum("k,nki,nkj->nij", weights.cov_weights, dx, dx)
+    cov = weighted_outer(weights.cov_weights, dx, dx)
     return mean, symmetrise(cov)
 
 
@@ -304,8 +341,8 @@ def feature_update_unscented(pose: np.ndarray, mean: np.ndarray, cov: np.ndarray
     z_mean = weighted_mean(images, wm, POSE_ANGLES)
     dz = deviations(images, z_mean, POSE_ANGLES)
     df = deviations(points, mean, POSE_ANGLES)
-    p_zz = symmetrise(np.einsum("k,pki,pkj->pij", wc, dz, dz) + noise)
-    p_fz = np.einsum("k,pki,pkj->pij", wc, df, dz)
+    p_zz = symmetrise(weighted_outer(wc, dz, dz) + noise)
+    p_fz = weighted_outer(wc, df, dz)
     gain = np.swapaxes(np.linalg.solve(p_zz, np.swapaxes(p_fz, -1, -2)), -1, -2)
     nu = z - z_mean
     nu[:, 2] = wrap_angle(nu[:, 2])
@@ -331,7 +368,7 @@ def feature_init_unscented(pose: np.ndarray, z: np.ndarray, noise: np.ndarray,
     images = compose(pose[:, None, :], points)
     mean = weighted_mean(images, weights.mean_weights, POSE_ANGLES)
     d = deviations(images, mean, POSE_ANGLES)
-    return mean, symmetrise(np.einsum("k,pki,pkj->pij", weights.cov_weights, d, d))
+    return mean, symmetrise(weighted_outer(weights.cov_weights, d, d))
 
 
 def observation_log_likelihood(pose: np.ndarray, matched: Matched) -> np.ndarray:

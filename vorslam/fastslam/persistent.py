@@ -16,7 +16,7 @@ Resampling copies particles; with these structures a copy is a pointer, never a 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,9 +32,9 @@ def _frozen(array: np.ndarray) -> np.ndarray:
     return array
 
 
-@dataclass(frozen=True, eq=False, slots=True)
-class Landmark:
-    """One particle's estimate of one corner feature (DESIGN section 2).
+class Landmark(NamedTuple):
+    """One particle's estimate of one corner feature (DESIGN section 2); immutable (an
+    update makes a new landmark) and compared by identity only.
 
     Attributes:
         mean: ``(3,)`` ``(x, y, phi)`` world frame (m, rad), read-only.
@@ -65,6 +65,22 @@ class Landmark:
         """A landmark with read-only copies of ``mean (3,)`` and ``cov (3, 3)``."""
         return cls(_frozen(mean), _frozen(cov), str(kind), float(angle), float(angle_var),
                    int(created), int(last_seen), int(observations), int(label))
+
+    @classmethod
+    def batch(cls, means: np.ndarray, covs: np.ndarray, kinds: list[str],
+              angles: list[float], angle_vars: list[float], created: list[int],
+              last_seen: int, observations: list[int], labels: list[int]) -> list[Landmark]:
+        """Landmarks from stacked ``means (P, 3)`` and ``covs (P, 3, 3)`` (each gets its own
+        read-only copy, so no landmark keeps a batch alive) and per-landmark lists."""
+        out = []
+        for t, (mean, cov) in enumerate(zip(means, covs, strict=True)):
+            mean = mean.copy()
+            cov = cov.copy()
+            mean.flags.writeable = False
+            cov.flags.writeable = False
+            out.append(cls(mean, cov, kinds[t], angles[t], angle_vars[t], created[t],
+                           last_seen, observations[t], labels[t]))
+        return out
 
 
 class PersistentMap:
@@ -131,12 +147,52 @@ class PersistentMap:
             new = parent[:index] + (new,) + parent[index + 1:]
         return PersistentMap._of(new, depth, self._size + added)
 
+    def _node(self, root: tuple, depth: int, prefix: int, level: int) -> tuple | None:
+        """The node at ``level`` (1 = leaves) holding the keys ``k >> (5 level) = prefix``."""
+        node = root
+        for lvl in range(depth, level, -1):
+            node = node[(prefix >> (_BITS * (lvl - 1 - level))) & _MASK]
+            if node is None:
+                return None
+        return node
+
     def set_many(self, items: dict[int, object]) -> PersistentMap:
-        """A new map with every ``key -> value`` of ``items``."""
-        out = self
+        """A new map with every ``key -> value`` of ``items``; each touched node is copied
+        once, however many of the keys it holds."""
+        if not items:
+            return self
+        groups: dict[int, list[int]] = {}
+        top = 0
         for key, value in items.items():
-            out = out.set(key, value)
-        return out
+            key = int(key)
+            if key < 0 or value is None:
+                raise ValueError("PersistentMap.set_many: ids are >= 0 and values not None")
+            top = max(top, key)
+            groups.setdefault(key >> _BITS, []).append(key)
+        root, depth = self._root, self._depth
+        while top >> (_BITS * depth):
+            root = (root,) + _EMPTY[1:]
+            depth += 1
+        added = 0
+        nodes: dict[int, tuple] = {}
+        for prefix, keys in groups.items():
+            slots = list(self._node(root, depth, prefix, 1) or _EMPTY)
+            for key in keys:
+                added += slots[key & _MASK] is None
+                slots[key & _MASK] = items[key]
+            nodes[prefix] = tuple(slots)
+        for level in range(2, depth + 1):
+            parents: dict[int, list[int]] = {}
+            for prefix in nodes:
+                parents.setdefault(prefix >> _BITS, []).append(prefix)
+            built: dict[int, tuple] = {}
+            for prefix, children in parents.items():
+                slots = list(self._node(root, depth, prefix, level) or _EMPTY)
+                for child in children:
+                    slots[child & _MASK] = nodes[child]
+                built[prefix] = tuple(slots)
+            nodes = built
+        return PersistentMap._of(nodes[0], depth, self._size + added)
 
     def items(self) -> Iterator[tuple[int, object]]:
         """``(key, value)`` pairs in increasing key order."""
@@ -186,14 +242,15 @@ class PathNode:
         pose: ``(x, y, theta)`` world frame (m, rad) after processing scan ``index``.
         index: the scan index (0-based, log order).
         decisions: this particle's association decisions for the scan, one
-            ``(nn, chosen, decision, d2, reason)`` tuple per observed corner.
+            ``[nn, chosen, decision code, d2, reason code]`` row per observed corner
+            (see :mod:`vorslam.fastslam.filter`).
         parent: the node of the previous processed scan (None at the first).
     """
 
     __slots__ = ("pose", "index", "decisions", "parent")
 
     def __init__(self, pose: tuple[float, float, float], index: int,
-                 decisions: tuple = (), parent: PathNode | None = None) -> None:
+                 decisions: list | tuple = (), parent: PathNode | None = None) -> None:
         self.pose = pose
         self.index = index
         self.decisions = decisions

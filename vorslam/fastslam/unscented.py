@@ -97,6 +97,12 @@ def weighted_mean(points: np.ndarray, weights: np.ndarray,
     return mean
 
 
+def weighted_outer(weights: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``Σ_k w_k a_k b_kᵀ`` ``(..., I, J)`` of ``a (..., K, I)`` and ``b (..., K, J)`` (one
+    batched matrix product; einsum is several times slower here)."""
+    return np.swapaxes(a * weights[:, None], -1, -2) @ b
+
+
 def deviations(points: np.ndarray, mean: np.ndarray, angles: Sequence[int] = ()) -> np.ndarray:
     """``points (..., K, D)`` minus ``mean (..., D)``, angle components wrapped."""
     diff = np.asarray(points, dtype=float) - np.asarray(mean, dtype=float)[..., None, :]
@@ -124,6 +130,6 @@ def unscented_transform(
     y_mean = weighted_mean(images, wm, angles_out)
     dy = deviations(images, y_mean, angles_out)
     dx = deviations(points, mean, angles_in)
-    y_cov = np.einsum("k,...ki,...kj->...ij", wc, dy, dy)
-    cross = np.einsum("k,...ki,...kj->...ij", wc, dx, dy)
+    y_cov = weighted_outer(wc, dy, dy)
+    cross = weighted_outer(wc, dx, dy)
     return y_mean, 0.5 * (y_cov + np.swapaxes(y_cov, -1, -2)), cross
