@@ -354,3 +354,40 @@ def test_a_job_whose_worker_dies_is_retried_or_reported(tmp_path, dask_client) -
         "status"] == "failed"
     rows = read_rows(out / "results.csv")
     assert len(rows) == 4 and np.all([r["status"] in ("ok", "failed") for r in rows])
+
+
+@pytest.mark.slow
+def test_the_same_plan_runs_on_an_existing_cluster(tmp_path, dask_client) -> None:
+    from vorslam.batch.execute import run_batch
+
+    plan_path = write_plan(tmp_path, SMALL_PLAN.replace('["vorslam", "nn"]', '["nn"]'))
+    result = run_batch(load_plan(plan_path, tmp_path / "out"),
+                       scheduler=dask_client.scheduler.address)
+    assert result.count("ok") == 2
+    workers = set(dask_client.scheduler_info()["workers"])
+    assert {row["worker"] for row in result.rows} <= workers
+
+
+@pytest.mark.slow
+def test_an_interrupted_dask_batch_keeps_what_finished(tmp_path, dask_client) -> None:
+    import time
+
+    from vorslam.batch.execute import run_on_dask
+
+    def stop_after_first(progress) -> None:
+        if progress.finished is not None:
+            raise KeyboardInterrupt
+
+    plan_path = write_plan(tmp_path, SMALL_PLAN)
+    out = tmp_path / "out"
+    result = run_on_dask(load_plan(plan_path, out), dask_client, progress=stop_after_first)
+    assert result.interrupted
+    statuses = [r["status"] for r in read_rows(out / "results.csv")]
+    assert statuses.count("ok") == 1 and statuses.count("not run") == 3
+    # A cancelled job already running on a worker finishes there (a local cluster's workers
+    # are stopped with the batch instead); wait for it before resuming.
+    deadline = time.monotonic() + 60
+    while any(dask_client.processing().values()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    again = run_on_dask(load_plan(plan_path, out), dask_client)
+    assert again.count("ok") == 4 and 2 <= again.ran <= 3

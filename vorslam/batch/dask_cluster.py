@@ -81,10 +81,7 @@ def open_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     n_workers = workers or default_workers()
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
     environ.update({variable: 1 for variable in BLAS_VARIABLES})
-    # A worker holds only the job it runs (worker-saturation 1, no job queued on it), so a
-    # worker that dies makes only that job suspect.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
-                          "distributed.scheduler.worker-saturation": 1.0}):
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None,
                                silence_logs=logging.ERROR)
@@ -111,33 +108,75 @@ def _job_task(job_runner: Any, job: Job) -> dict[str, Any]:
     return job_runner(job)
 
 
-def submit_jobs(client: Any, jobs: list[Job],
-                job_runner: Any) -> tuple[dict[str, Job], list[Any], Any]:
-    """Submit one task per job, earlier jobs of the plan first; returns the jobs by task
-    key, the futures and an ``as_completed`` of them.
+class JobSubmitter:
+    """Submits jobs to the cluster, never more at once than it has threads.
 
-    The tasks have no dependencies, so the scheduler keeps them queued and hands a worker
-    its next job only when it is free: a worker that dies takes one job with it (Dask
-    marks every task a dead worker held as suspect, and gives a task up after
-    ``distributed.scheduler.allowed-failures`` deaths).
+    Dask would take all the jobs at once, but it then hands a small batch's tasks to the
+    workers ahead of time (tasks of a group smaller than twice the threads are not kept in
+    the scheduler's queue), and when a worker dies, Dask counts every task that worker held
+    as a suspect, killing innocent jobs after ``distributed.scheduler.allowed-failures``
+    deaths. Submitting only as many jobs as there are threads keeps each worker holding the
+    one job it runs, so a dead worker makes only that job suspect; Dask still places,
+    retries and reports each task.
     """
-    token = uuid.uuid4().hex[:8]
-    jobs_by_key: dict[str, Job] = {}
-    futures = []
-    for rank, job in enumerate(jobs):
-        key = f"vorslam-job-{job.id}-{token}"
-        futures.append(client.submit(_job_task, job_runner, job, key=key, priority=-rank))
-        jobs_by_key[key] = job
-    # Results come with their futures (one round trip per batch, not one per job);
-    # failures come as the exception.
-    return jobs_by_key, futures, as_completed(futures, with_results=True, raise_errors=False)
+
+    def __init__(self, client: Any, job_runner: Any, refresh_s: float = 1.0) -> None:
+        self.client = client
+        self.job_runner = job_runner
+        self.token = uuid.uuid4().hex[:8]
+        # Results come with their futures (one round trip per batch of finished jobs, not
+        # one per job); failures come as the exception.
+        self.pool = as_completed(with_results=True, raise_errors=False)
+        self.futures: dict[str, Any] = {}
+        self._threads = 1
+        self._checked = -float("inf")
+        self._refresh_s = refresh_s
+
+    def capacity(self) -> int:
+        """The cluster's worker threads now (at least one; re-read every second or so)."""
+        now = time.monotonic()
+        if now - self._checked > self._refresh_s:
+            self._checked = now
+            self._threads = max(1, sum(self.client.nthreads().values()))
+        return self._threads
+
+    def submit(self, job: Job) -> str:
+        """Submit one job; returns its task key."""
+        key = f"vorslam-job-{job.id}-{self.token}"
+        future = self.client.submit(_job_task, self.job_runner, job, key=key)
+        self.futures[key] = future
+        self.pool.add(future)
+        return key
+
+    def wait(self, poll_s: float) -> list[tuple[str, Any]]:
+        """``(key, row or exception)`` of the jobs finished since the last call, waiting up
+        to ``poll_s`` seconds. Their futures are released: a job's row is kept here, and a
+        result still referenced would be recomputed if its worker died."""
+        batch = self.pool.next_batch(block=False)
+        if not batch:
+            time.sleep(poll_s)
+            batch = self.pool.next_batch(block=False)
+        out = []
+        for future, outcome in batch:
+            out.append((future.key, _outcome(future, outcome)))
+            self.futures.pop(future.key, None)
+            future.release()
+        return out
+
+    def cancel(self) -> None:
+        """Cancel every job submitted and not finished."""
+        if self.futures:
+            self.client.cancel(list(self.futures.values()))
+            self.futures.clear()
 
 
-def wait_next(pool: Any, poll_s: float) -> list[tuple[Any, Any]]:
-    """The ``(future, result or exception)`` of the jobs finished since the last call,
-    waiting up to ``poll_s`` seconds."""
-    batch = pool.next_batch(block=False)
-    if not batch:
-        time.sleep(poll_s)
-        batch = pool.next_batch(block=False)
-    return batch
+def _outcome(future: Any, outcome: Any) -> Any:
+    """A job's row, or the exception Dask reported for it."""
+    if isinstance(outcome, dict):
+        return outcome
+    if isinstance(outcome, tuple) and len(outcome) == 3 and isinstance(outcome[1],
+                                                                      BaseException):
+        return outcome[1]  # (type, exception, traceback) of an erred task
+    if isinstance(outcome, BaseException):
+        return outcome
+    return RuntimeError(f"task ended as {future.status!r} with {outcome!r}")

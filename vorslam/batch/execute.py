@@ -11,6 +11,7 @@ interruption loses only the jobs in flight. Dask itself is imported only by
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -176,33 +177,40 @@ def run_on_dask(plan: Plan, client: Any,
                 poll_s: float = 0.2) -> BatchResult:
     """Run the plan's jobs on the Dask cluster of ``client`` (a ``distributed.Client``).
 
-    A shared simulation is written by the first job that needs it (the others wait for
-    it). A job whose worker dies is retried by Dask on another worker (up to the
-    scheduler's ``distributed.scheduler.allowed-failures``) and then recorded as failed.
-    Ctrl-C cancels what is queued or running and records what finished.
+    Jobs go to the cluster in plan order, as many at once as it has worker threads
+    (:class:`vorslam.batch.dask_cluster.JobSubmitter`). A shared simulation is written by
+    the first job that needs it (the others wait for it). A job whose worker dies is
+    retried by Dask on another worker (up to the scheduler's
+    ``distributed.scheduler.allowed-failures``) and then recorded as failed. Ctrl-C
+    cancels the jobs in flight and records what finished.
     """
-    from vorslam.batch.dask_cluster import submit_jobs, wait_next
+    from vorslam.batch.dask_cluster import JobSubmitter
 
     book = Book(plan, progress)
     book.write("running")
     book.tell()
-    todo = book.todo()
-    jobs_by_key, futures, pool = submit_jobs(client, todo, job_runner)
-    last_poll = 0.0
+    waiting = deque(book.todo())
+    in_flight: dict[str, Job] = {}
+    submitter = JobSubmitter(client, job_runner)
+    last_tell = time.perf_counter()
     try:
-        while pool.count():
-            finished = wait_next(pool, poll_s)
-            now = time.perf_counter()
-            if finished or now - last_poll > 1.0:
-                last_poll = now
-                book.running = _running(client, jobs_by_key)
-                if not finished:
-                    book.tell()
-            for future, outcome in finished:
-                book.record(_row_of(future, outcome, jobs_by_key[future.key]))
+        while waiting or in_flight:
+            if waiting and len(in_flight) < submitter.capacity():
+                while waiting and len(in_flight) < submitter.capacity():
+                    job = waiting.popleft()
+                    in_flight[submitter.submit(job)] = job
+                book.running = len(in_flight)
+            for key, outcome in submitter.wait(poll_s):
+                job = in_flight.pop(key)
+                book.running = len(in_flight)
+                book.record(_row_of(outcome, job))
+                last_tell = time.perf_counter()
             book.flush()
+            if time.perf_counter() - last_tell > 1.0:
+                last_tell = time.perf_counter()
+                book.tell()
     except KeyboardInterrupt:
-        client.cancel(futures)
+        submitter.cancel()
         return book.result(interrupted=True)
     return book.result(interrupted=False)
 
@@ -219,27 +227,15 @@ def run_batch(plan: Plan, *, scheduler: str | None = None, workers: int | None =
         return run_on_dask(plan, client, progress, job_runner)
 
 
-def _row_of(future: Any, outcome: Any, job: Job) -> dict[str, Any]:
+def _row_of(outcome: Any, job: Job) -> dict[str, Any]:
     """The row of a finished job: its own, or the failure Dask reported (e.g. KilledWorker
     when its workers died), recorded, not lost."""
-    if future.status == "finished" and isinstance(outcome, dict):
+    if isinstance(outcome, dict):
         return outcome
     name = type(outcome).__name__
     reason = (f"the worker running the job died (retried by Dask): {name}: {outcome}"
               if name == "KilledWorker" else f"{name}: {outcome}")
     return make_failed_row(job, reason)
-
-
-def _running(client: Any, jobs_by_key: dict[str, Job]) -> int:
-    """Jobs being run now: the scheduler's tasks in processing per worker (which include
-    the few queued on the worker), at most the worker's threads."""
-    try:
-        processing = client.processing()
-        threads = client.nthreads()
-    except Exception:  # noqa: BLE001 - the display must never stop the batch
-        return 0
-    return sum(min(threads.get(worker, 1), sum(1 for key in keys if key in jobs_by_key))
-               for worker, keys in processing.items())
 
 
 def batch_folder_is_safe(out_dir: Path) -> bool:

@@ -111,6 +111,9 @@ def run(args: argparse.Namespace) -> int:
     if not batch_folder_is_safe(out):
         raise VorSLAMError(f"{out}: a non-empty folder that is not a batch folder (no "
                            "results.csv); give a new or empty folder")
+    if args.scheduler and (args.workers or args.in_process):
+        raise VorSLAMError("--workers and --in-process are for a local run; an existing "
+                           "cluster (--scheduler) has its own workers")
     plan = load_plan(args.plan, out)
     if args.dry_run:
         completed = sum(1 for job in plan.jobs if completed_row(job) is not None)
