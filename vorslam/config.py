@@ -138,12 +138,19 @@ def load_config(path: str | Path) -> Config:
     """Read a configuration from a TOML file (absent keys keep their preset/default values)."""
     path = Path(path)
     try:
-        table = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ConfigError("config", f"cannot read {path}: {error.strerror or error}") from error
+    return config_from_toml(text, str(path))
+
+
+def config_from_toml(text: str, source: str = "<text>") -> Config:
+    """A configuration from TOML text (e.g. the one stored in a saved state)."""
+    try:
+        table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
-        raise ConfigError("config", f"{path}: not valid TOML: {error}") from error
-    base, flat = _flatten(table, str(path))
+        raise ConfigError("config", f"{source}: not valid TOML: {error}") from error
+    base, flat = _flatten(table, source)
     return with_overrides(preset(base or "default"), flat)
 
 

@@ -8,6 +8,7 @@ above this module (``vorslam.runner``, ``vorslam.cli``).
 
 from __future__ import annotations
 
+import json
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -214,6 +215,8 @@ class SLAM:
         self._label_to_feature: dict[int, int] = {}
         self.steps_done = 0
         self.last_index = -1
+        self.localize = False
+        self._restart_robot = False
 
     def _resolve_predict_source(self) -> str:
         """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
@@ -228,6 +231,8 @@ class SLAM:
         """Process one scan (DESIGN section 3, steps 1-10) and say what happened."""
         if self.ekf is None:
             return self._first_step(scan)
+        if self._restart_robot:
+            self._restart_at(scan)
         with self.timer("predict"):
             moved = self._predict(scan)
         if not moved:
@@ -255,6 +260,17 @@ class SLAM:
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
         return self._record(scan, skipped=False, rows=rows)
+
+    def _restart_at(self, scan: Scan) -> None:
+        """Localization: put the robot at the scan's odometry pose (the map frame), with
+        no uncertainty of its own and no correlation with the map."""
+        self._restart_robot = False
+        pose = np.zeros(3) if scan.odometry is None else np.asarray(scan.odometry, dtype=float)
+        self.ekf.set_robot(pose)
+        P = self.ekf.P
+        P[0:3, :] = 0.0
+        P[:, 0:3] = 0.0
+        self._last_odometry = None
 
     def _first_step(self, scan: Scan) -> StepRecord:
         pose = np.zeros(3) if scan.odometry is None else np.asarray(scan.odometry, dtype=float)
@@ -363,6 +379,8 @@ class SLAM:
         of the feature, while one corner's bisector is off by about 1.5° (2.5 cm at 1 m),
         which would smear the map around its vertex.
         """
+        if self.localize:
+            return
         ids = self.ekf.ids
         features_world = self.ekf.features()
         robot = self.ekf.robot
@@ -597,6 +615,9 @@ class SLAM:
                       candidates: np.ndarray, labels: np.ndarray | None = None) -> None:
         for j in candidates:
             j = int(j)
+            if self.localize:
+                rows[j].reason = "localization"
+                continue
             if self.method != "oracle":
                 distinct, _ = is_distinct(self.ekf, observations.z[j], observations.cov[j],
                                           self.config.association)
@@ -632,6 +653,82 @@ class SLAM:
             pose=self.ekf.robot, pose_covariance=self.ekf.robot_covariance,
             skipped=skipped, associations=rows or [], features=self.ekf.num_features,
         )
+
+    # ------------------------------------------------------------------ saving
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The filter's whole state as plain arrays (``--save``): EKF, feature descriptors,
+        local maps, laser odometry, the motion pending over skipped scans, counters."""
+        state: dict[str, np.ndarray] = {}
+        if self.ekf is not None:
+            state.update({f"ekf/{k}": v for k, v in self.ekf.state_dict().items()})
+        ids = sorted(self.features)
+        infos = [self.features[i] for i in ids]
+        state["features/ids"] = np.asarray(ids, dtype=np.int64)
+        state["features/kind"] = np.asarray([f.kind for f in infos], dtype="<U7")
+        state["features/numbers"] = np.asarray(
+            [[f.angle, f.angle_var] for f in infos], dtype=float).reshape(-1, 2)
+        state["features/integers"] = np.asarray(
+            [[f.created, f.last_seen, f.observations, f.label] for f in infos],
+            dtype=np.int64).reshape(-1, 4)
+        state.update({f"local_maps/{k}": v for k, v in self.local_maps.state_dict().items()})
+        if self.laser_odometry is not None:
+            state.update({f"odometry/{k}": v
+                          for k, v in self.laser_odometry.state_dict().items()})
+        state["pipeline/last_odometry"] = (np.full(3, np.nan) if self._last_odometry is None
+                                           else self._last_odometry)
+        state["pipeline/pending"] = self._pending
+        state["pipeline/pending_cov"] = self._pending_cov
+        labels = sorted(self._label_to_feature.items())
+        state["pipeline/labels"] = np.asarray(labels, dtype=np.int64).reshape(-1, 2)
+        state["pipeline/steps"] = np.array([self.steps_done, self.last_index])
+        state["pipeline/predict_source"] = np.array(self.predict_source)
+        state["pipeline/counts_json"] = np.array(json.dumps(
+            {"counters": dict(self.counters), "registrations": self.registrations}))
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Continue from a state saved by :meth:`state_dict` (same configuration)."""
+        from vorslam.odometry import LaserOdometry
+
+        ekf = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("ekf/")}
+        self.ekf = (EKF.from_state_dict(ekf, capacity=self.config.ekf.initial_capacity)
+                    if ekf else None)
+        self.features = {}
+        numbers = state["features/numbers"]
+        integers = state["features/integers"]
+        for k, fid in enumerate(state["features/ids"]):
+            created, last_seen, count, label = (int(v) for v in integers[k])
+            self.features[int(fid)] = FeatureInfo(
+                str(state["features/kind"][k]), float(numbers[k, 0]), float(numbers[k, 1]),
+                created, last_seen, count, label)
+        maps = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("local_maps/")}
+        self.local_maps = LocalMaps.from_state_dict(maps, self.config.local_maps)
+        odometry = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("odometry/")}
+        self.predict_source = str(state["pipeline/predict_source"])
+        self.laser_odometry = (LaserOdometry.from_state_dict(odometry, self.config.odometry)
+                               if odometry else None)
+        last = np.asarray(state["pipeline/last_odometry"], dtype=float)
+        self._last_odometry = None if np.isnan(last).any() else last.copy()
+        self._pending = np.asarray(state["pipeline/pending"], dtype=float).copy()
+        self._pending_cov = np.asarray(state["pipeline/pending_cov"], dtype=float).copy()
+        self._label_to_feature = {int(a): int(b) for a, b in state["pipeline/labels"]}
+        self.steps_done, self.last_index = (int(v) for v in state["pipeline/steps"])
+        counts = json.loads(str(state["pipeline/counts_json"]))
+        self.counters = defaultdict(int, counts["counters"])
+        self.registrations = counts["registrations"]
+
+    def start_localization(self) -> None:
+        """Localization only on the current map: from now on no feature is added and the
+        local maps do not grow; the robot restarts at the next scan's odometry pose (the
+        map's frame is the first pose of the run that built it) and laser odometry starts
+        afresh. Features are still refined by the filter's updates."""
+        self.localize = True
+        self._restart_robot = True
+        if self.laser_odometry is not None:
+            self.laser_odometry.reset()
+        self._last_odometry = None
+        self._pending = np.zeros(3)
+        self._pending_cov = np.zeros((3, 3))
 
     # ------------------------------------------------------------------ results
     @property

@@ -17,8 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vorslam._version import __version__
-from vorslam.config import Config, config_to_dict, dump_config
+from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
 from vorslam.io.logs import open_log
 from vorslam.io.maps import (
     OccupancyGridBuilder,
@@ -31,6 +33,7 @@ from vorslam.io.options import LogOptions
 from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
+from vorslam.state import load_state, save_state
 
 
 class Interrupted(Exception):
@@ -79,6 +82,20 @@ def _peak_memory_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
+def _poses_by_stamp(trajectory_text: str) -> dict[str, np.ndarray]:
+    """The poses of a TUM text by their timestamp token."""
+    from vorslam.geometry import quaternion_to_yaw
+
+    poses = {}
+    for line in trajectory_text.splitlines():
+        tokens = line.split()
+        if len(tokens) == 8:
+            q = np.array([float(t) for t in tokens[4:8]])
+            poses[tokens[0]] = np.array([float(tokens[1]), float(tokens[2]),
+                                         float(quaternion_to_yaw(q))])
+    return poses
+
+
 def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None):
     """The filter of the configured method: :class:`SLAM` (EKF methods) or a particle
     filter (``fastslam2``, ``ufastslam``); both take scans through ``step(scan)``."""
@@ -99,19 +116,45 @@ def run_log(
     oracle: Oracle | None = None,
     progress: Callable[[Progress], None] | None = None,
     handle_sigterm: bool = True,
+    save: str | Path | None = None,
+    resume: str | Path | None = None,
+    localize: str | Path | None = None,
 ) -> RunResult:
-    """Run SLAM over a log and write every result file into ``out_dir``."""
+    """Run SLAM over a log and write every result file into ``out_dir``.
+
+    ``save`` writes the whole filter and map state at the end (before the final
+    re-partition of the local maps, so a resumed run continues exactly as an uninterrupted
+    one). ``resume`` continues from a saved state: the scans it already processed are
+    skipped, the saved configuration is used (``config`` is ignored), and the outputs cover
+    the whole log. ``localize`` runs on the map of a saved state without adding features
+    or growing local maps.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     reader = open_log(log_path, options or LogOptions())
+    saved = load_state(resume or localize) if (resume or localize) else None
+    if saved is not None:
+        config = config_from_toml(saved.config_toml, str(resume or localize))
     slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle)
+    resume_after = -1
+    if saved is not None:
+        slam.load_state_dict(saved.slam)
+        if localize:
+            slam.start_localization()
+        else:
+            resume_after = slam.last_index
     atomic_write_text(out / "config.toml", dump_config(config))
     output = config.output
     grid = (OccupancyGridBuilder(output.occupancy_resolution,
                                  max_range=output.occupancy_max_range)
             if output.occupancy else None)
-    files = StepFiles(out)
+    earlier_poses: dict[str, np.ndarray] = {}
+    if resume:
+        for name, text in saved.files.items():
+            atomic_write_text(out / name, text)
+        earlier_poses = _poses_by_stamp(saved.files["trajectory.tum"])
+    files = StepFiles(out, append=bool(resume))
     interrupted = False
     first_stamp: float | None = None
     last_stamp: float | None = None
@@ -129,6 +172,13 @@ def run_log(
         for scan in reader:
             if stop_after is not None and scan.index >= stop_after:
                 break
+            if scan.index <= resume_after:
+                # Processed before the state was saved: only the occupancy grid, which is
+                # not part of the state, still needs the scan (at its published pose).
+                pose = earlier_poses.get(scan.stamp)
+                if grid is not None and pose is not None:
+                    grid.add_scan(pose, scan.points_robot(), scan.laser_pose[:2])
+                continue
             record: StepRecord = slam.step(scan)
             files.write(record)
             if grid is not None:
@@ -146,8 +196,14 @@ def run_log(
         if handle_sigterm and previous_handler is not None:
             signal.signal(signal.SIGTERM, previous_handler)
         files.close()
+        if save is not None:
+            save_state(save, slam, dump_config(config), str(log_path), out)
         summary = _finish(out, slam, reader, started, interrupted, first_stamp, last_stamp,
                           config, grid)
+        summary.update(resumed_from=str(resume) if resume else None,
+                       localized_on=str(localize) if localize else None,
+                       saved_state=str(save) if save else None)
+        atomic_write_json(out / "summary.json", summary)
     return RunResult(out, summary, slam)
 
 

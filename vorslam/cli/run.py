@@ -30,6 +30,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="turn the ICP refinement of corner observations off")
     parser.add_argument("--stop-after", type=int, metavar="N",
                         help="stop after the first N scans of the log")
+    state = parser.add_argument_group("saved states")
+    state.add_argument("--save", metavar="STATE",
+                       help="write the whole filter and map state to STATE at the end "
+                            "(a versioned .npz, written atomically)")
+    continuing = state.add_mutually_exclusive_group()
+    continuing.add_argument("--resume", metavar="STATE",
+                            help="continue from STATE: skip the scans it processed, use its "
+                                 "configuration; the outputs cover the whole log")
+    continuing.add_argument("--localize", metavar="STATE",
+                            help="localization only on the map of STATE: no new features, "
+                                 "no local-map growth (the log must start where the mapping "
+                                 "run started)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     add_config_options(parser)
     add_log_options(parser)
@@ -64,6 +76,12 @@ def run(args: argparse.Namespace) -> int:
     from vorslam.config import with_overrides
     from vorslam.runner import run_log
 
+    from vorslam.errors import VorSLAMError
+
+    if (args.resume or args.localize) and (args.config or args.set or args.method
+                                           or args.refine is not None):
+        raise VorSLAMError("--resume/--localize use the configuration saved in the state: "
+                           "drop --config, --set, --method and --refine")
     config = config_from_args(args)
     overrides = {}
     if args.method:
@@ -78,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     progress = ProgressLine(not args.quiet)
     try:
         result = run_log(args.log, args.output, config, log_options(args),
-                         stop_after=args.stop_after, progress=progress)
+                         stop_after=args.stop_after, progress=progress, save=args.save,
+                         resume=args.resume, localize=args.localize)
     finally:
         progress.close()
     summary = result.summary
@@ -88,4 +107,6 @@ def run(args: argparse.Namespace) -> int:
           f"{summary['wall_time_s']:.1f} s"
           + (f" (real-time factor {rtf:.1f})" if rtf else ""))
     print(f"results in {result.out_dir}/")
+    if args.save:
+        print(f"state saved to {args.save}")
     return 130 if summary["interrupted"] else 0
