@@ -16,7 +16,7 @@ VS/VB also for a sweep of the radius ``R`` and the hole-filling ``gap``. Writes 
 score to ``OUT/pairs.jsonl`` and prints ROC AUCs and the thresholds at which 99 % of the
 right pairs pass, with the share of wrong pairs they let through.
 
-    python examples/association_separation.py [--seeds 3] [--out study_assoc]
+    python examples/association_separation.py [--seeds 2] [--every 4] [--out study_assoc]
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def score_pair(checker: ShapeChecker, slam: SLAM, slot: int, points, z) -> dict:
             "verdict": s.verdict}
 
 
-def study_run(world_name: str, seed: int, profile: str, handle) -> int:
+def study_run(world_name: str, seed: int, profile: str, handle, every: int = 1) -> int:
     world = load_world(REPO / "data" / "worlds" / f"{world_name}.geojson")
     sim = simulate(world, seed, noise=profile)
     corners = sim.corners
@@ -96,7 +96,7 @@ def study_run(world_name: str, seed: int, profile: str, handle) -> int:
     variants = checkers(config)
     written = 0
     for scan in sim.scans:
-        if slam.ekf is not None and slam.ekf.num_features:
+        if slam.ekf is not None and slam.ekf.num_features and scan.index % every == 0:
             points, obs = slam.extract_corners(scan)
             labels = oracle(scan.index, obs.z[:, :2]) if len(obs) else []
             features = slam.ekf.features()
@@ -184,8 +184,10 @@ def summarise(path: Path) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--out", default="study_assoc")
+    parser.add_argument("--every", type=int, default=4,
+                        help="score the pairs of every k-th step (all steps' NN proposals)")
     parser.add_argument("--summary-only", action="store_true")
     args = parser.parse_args()
     out = Path(args.out)
@@ -196,7 +198,7 @@ def main() -> None:
             for world in ("arched_corridor", "loop"):
                 for profile in ("default", "paper"):
                     for seed in range(100, 100 + args.seeds):
-                        n = study_run(world, seed, profile, handle)
+                        n = study_run(world, seed, profile, handle, args.every)
                         print(f"{world} {profile} seed {seed}: {n} pairs", flush=True)
     table = summarise(path)
     (out / "separation.md").write_text(table + "\n")

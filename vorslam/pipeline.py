@@ -436,6 +436,8 @@ class SLAM:
             row.nn = int(ids[nearest[j]]) if nearest[j] >= 0 else -1
             row.d2 = float(nearest_d2[j])
         if self.method == "oracle":
+            with self.timer("shape_check"):
+                self._score_nn_pairs(rows, nearest, points_robot, observations)
             return self._associate_oracle(rows, labels)
         if self.method == "vorslam":
             with self.timer("shape_check"):
