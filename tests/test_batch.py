@@ -391,3 +391,27 @@ def test_an_interrupted_dask_batch_keeps_what_finished(tmp_path, dask_client) ->
         time.sleep(0.2)
     again = run_on_dask(load_plan(plan_path, out), dask_client)
     assert again.count("ok") == 4 and 2 <= again.ran <= 3
+
+
+def test_job_configuration_pins_kiss_icp_to_one_thread(tmp_path) -> None:
+    from vorslam.batch.job import job_config
+
+    config_file = tmp_path / "threads.toml"
+    config_file.write_text("[scanmatch]\nmax_threads = 0\n[shape]\nvs_max = 1.25\n")
+    plan = load_plan(write_plan(tmp_path, """
+        config = "threads.toml"
+        [grid]
+        "shape.vb_max" = [1.0]
+        [[simulate]]
+        world = "square_room"
+    """), tmp_path / "out")
+    config = job_config(plan.jobs[0])
+    assert config.scanmatch.max_threads == 1
+    assert config.shape.vs_max == 1.25 and config.shape.vb_max == 1.0
+    explicit = load_plan(write_plan(tmp_path, """
+        [set]
+        "scanmatch.max_threads" = 2
+        [[simulate]]
+        world = "square_room"
+    """, "explicit.toml"), tmp_path / "out2")
+    assert job_config(explicit.jobs[0]).scanmatch.max_threads == 2

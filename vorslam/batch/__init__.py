@@ -68,8 +68,23 @@ for the same parameters and runs the others (failed, interrupted, new); an inter
 batch loses only the jobs that were running. Seeds come from the plan, so a job's metrics
 do not depend on which worker ran it.
 
-Library use: :func:`load_plan` then :func:`run_batch` (Dask) or
-:func:`~vorslam.batch.execute.run_in_process`; :func:`run_job` runs one job anywhere.
+Execution: a local Dask cluster of one single-threaded worker process per core (BLAS
+and kiss-icp on one thread each), or an existing cluster (``--scheduler ADDRESS``; its
+workers need vorslam installed and must see the batch folder and the inputs at the same
+paths). At most as many jobs are handed to the cluster as it has threads, so a worker that
+dies (out of memory, killed) takes only its own job with it, which Dask retries elsewhere
+and after repeated deaths reports (``KilledWorker``), recorded as failed.
+
+Library use: :func:`load_plan` then :func:`run_batch` (Dask) or :func:`run_in_process`;
+:func:`run_job` runs one job anywhere (the association study builds on it). A script that
+starts a local cluster must do so under ``if __name__ == "__main__":`` (the worker
+processes are spawned and import the script's main module)::
+
+    from vorslam.batch import load_plan, run_batch
+
+    if __name__ == "__main__":
+        result = run_batch(load_plan("plan.toml", "out/study"), workers=2)
+        print(result.count("ok"), "jobs ok")
 """
 
 from __future__ import annotations

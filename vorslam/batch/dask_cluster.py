@@ -31,7 +31,7 @@ from vorslam.errors import MissingDependencyError
 
 try:
     import dask
-    from distributed import Client, LocalCluster, Lock, as_completed
+    from distributed import Client, LocalCluster, Lock, wait
     from distributed.diagnostics.plugin import WorkerPlugin
 except ImportError as error:  # pragma: no cover - exercised only without the extra
     raise MissingDependencyError("dask", "batch", "vorslam batch") from error
@@ -124,9 +124,6 @@ class JobSubmitter:
         self.client = client
         self.job_runner = job_runner
         self.token = uuid.uuid4().hex[:8]
-        # Results come with their futures (one round trip per batch of finished jobs, not
-        # one per job); failures come as the exception.
-        self.pool = as_completed(with_results=True, raise_errors=False)
         self.futures: dict[str, Any] = {}
         self._threads = 1
         self._checked = -float("inf")
@@ -143,22 +140,31 @@ class JobSubmitter:
     def submit(self, job: Job) -> str:
         """Submit one job; returns its task key."""
         key = f"vorslam-job-{job.id}-{self.token}"
-        future = self.client.submit(_job_task, self.job_runner, job, key=key)
-        self.futures[key] = future
-        self.pool.add(future)
+        self.futures[key] = self.client.submit(_job_task, self.job_runner, job, key=key)
         return key
 
     def wait(self, poll_s: float) -> list[tuple[str, Any]]:
         """``(key, row or exception)`` of the jobs finished since the last call, waiting up
-        to ``poll_s`` seconds. Their futures are released: a job's row is kept here, and a
-        result still referenced would be recomputed if its worker died."""
-        batch = self.pool.next_batch(block=False)
-        if not batch:
-            time.sleep(poll_s)
-            batch = self.pool.next_batch(block=False)
-        out = []
-        for future, outcome in batch:
-            out.append((future.key, _outcome(future, outcome)))
+        to ``poll_s`` seconds (returning as soon as one finishes). Their futures are
+        released: a job's row is kept by the caller, and a result still referenced would
+        be recomputed if its worker died."""
+        if not self.futures:
+            return []
+        try:
+            done, _ = wait(list(self.futures.values()), timeout=poll_s,
+                           return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            return []
+        finished = [future for future in done if future.status == "finished"]
+        # One round trip for all the rows that are ready.
+        rows = self.client.gather(finished) if finished else []
+        out = [(future.key, row) for future, row in zip(finished, rows, strict=True)]
+        for future in done:
+            if future.status == "error":
+                out.append((future.key, future.exception()))
+            elif future.status != "finished":
+                out.append((future.key, RuntimeError(f"the task ended {future.status}")))
+        for future in done:
             self.futures.pop(future.key, None)
             future.release()
         return out
@@ -168,15 +174,3 @@ class JobSubmitter:
         if self.futures:
             self.client.cancel(list(self.futures.values()))
             self.futures.clear()
-
-
-def _outcome(future: Any, outcome: Any) -> Any:
-    """A job's row, or the exception Dask reported for it."""
-    if isinstance(outcome, dict):
-        return outcome
-    if isinstance(outcome, tuple) and len(outcome) == 3 and isinstance(outcome[1],
-                                                                      BaseException):
-        return outcome[1]  # (type, exception, traceback) of an erred task
-    if isinstance(outcome, BaseException):
-        return outcome
-    return RuntimeError(f"task ended as {future.status!r} with {outcome!r}")

@@ -2,9 +2,10 @@
 in this process (:func:`run_in_process`, the reference the Dask results are compared with).
 
 Both keep the same book: jobs completed earlier (``job.json`` with status ok) are not run
-again, every job that finishes is recorded at once in ``results.csv`` / ``results.md``
-(rewritten atomically), a failing job is recorded with its error and the rest go on, and an
-interruption loses only the jobs in flight. Dask itself is imported only by
+again, every job that finishes has its ``job.json`` written at once and its row in
+``results.csv`` / ``results.md`` (rewritten atomically, at most twice a second), a failing
+job is recorded with its error and the rest go on, and an interruption loses only the jobs
+in flight. Dask itself is imported only by
 :mod:`vorslam.batch.dask_cluster`, so this module works without the optional extra.
 """
 

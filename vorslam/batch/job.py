@@ -113,11 +113,13 @@ def simulation_oracle(sim_dir: str | Path):  # -> vorslam.pipeline.Oracle
 
 
 def job_config(job: Job):  # -> vorslam.config.Config
-    """The configuration of a job: its base configuration with its overrides."""
+    """The configuration of a job: its base configuration with its overrides, and kiss-icp
+    on one thread (workers run one job per core) unless the plan itself sets
+    ``scanmatch.max_threads``."""
     from vorslam.config import resolve_config, with_overrides
 
-    config = resolve_config(job.config)
-    return with_overrides(config, dict(job.overrides)) if job.overrides else config
+    return with_overrides(resolve_config(job.config),
+                          {"scanmatch.max_threads": 1, **dict(job.overrides)})
 
 
 def _reset_peak_memory() -> bool:

@@ -4,6 +4,7 @@ logs) on a Dask cluster, with a results table."""
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import time
@@ -33,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "(one row per job) and DIR/results.md are rewritten as jobs finish. "
                     "Re-running skips completed jobs. Needs the optional extra: "
                     "pip install \"vorslam[batch]\".",
-        epilog=vorslam.batch.__doc__)
+        epilog=_plain(vorslam.batch.__doc__ or ""))
     parser.add_argument("plan", metavar="PLAN.toml", help="the batch plan (format below)")
     parser.add_argument("-o", "--output", required=True, metavar="DIR",
                         help="the batch folder (created if missing; re-use it to resume)")
@@ -50,6 +51,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "Dask (for debugging a plan)")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     parser.set_defaults(func=run)
+
+
+def _plain(text: str) -> str:
+    """A reST docstring as plain help text (roles and literal quotes dropped)."""
+    text = re.sub(r":\w+:`~?([^`]+)`", r"\1", text)
+    return text.replace("``", "").replace("::\n", ":\n")
 
 
 class ProgressDisplay:
