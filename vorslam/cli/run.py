@@ -74,9 +74,8 @@ class ProgressLine:
 
 def run(args: argparse.Namespace) -> int:
     from vorslam.config import with_overrides
-    from vorslam.runner import run_log
-
     from vorslam.errors import VorSLAMError
+    from vorslam.runner import run_log
 
     if (args.resume or args.localize) and (args.config or args.set or args.method
                                            or args.refine is not None):
