@@ -151,6 +151,7 @@ def test_failures_are_recorded_and_a_rerun_skips_completed_jobs(tmp_path) -> Non
     ok = next(r for r in rows if r["job_id"] == "square_room-s1-default-nn")
     assert int(ok["scans"]) == 20 and float(ok["ate_rmse_m"]) >= 0
     assert float(ok["assoc_precision"]) <= 1 and float(ok["nees_mean"]) > 0
+    assert 0 < float(ok["job_cpu_s"]) <= float(ok["job_wall_s"]) + 0.01
     assert (out / "square_room-s1-default-nn" / "eval.json").is_file()
     assert "failed" in (out / "results.md").read_text()
     # The simulation is shared: written once, under sims/.

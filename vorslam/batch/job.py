@@ -256,6 +256,7 @@ def run_job(job: Job) -> dict[str, Any]:
     from vorslam.runner import run_log
 
     started = time.perf_counter()
+    started_cpu = time.thread_time()
     out = Path(job.out_dir)
     if out.exists():
         shutil.rmtree(out)  # what an interrupted attempt left: this attempt starts afresh
@@ -288,6 +289,9 @@ def run_job(job: Job) -> dict[str, Any]:
         row.update(status=STATUS_FAILED, error=f"{type(error).__name__}: {error}")
         trace = traceback.format_exc()
     row["job_wall_s"] = time.perf_counter() - started
+    # The job runs in this one thread: its CPU time beside the wall time shows how much of
+    # a core it had (on a shared machine, wall time alone does not).
+    row["job_cpu_s"] = time.thread_time() - started_cpu
     row["peak_memory_mb"] = _peak_memory_mb()
     info = worker_info()
     row["worker"] = info["worker"] or f"pid {info['pid']}"

@@ -23,7 +23,8 @@ METRIC_COLUMNS = (
     "rel_rot_mean_deg", "rel_rot_std_deg", "ref_ate_rmse_m", "ref_final_error_m",
 )
 """Columns that depend only on the job's parameters: equal whichever worker ran the job."""
-RESOURCE_COLUMNS = ("ms_per_step", "run_wall_s", "job_wall_s", "peak_memory_mb", "worker")
+RESOURCE_COLUMNS = ("ms_per_step", "run_wall_s", "job_wall_s", "job_cpu_s", "peak_memory_mb",
+                    "worker")
 """Columns that measure the machine (time, memory, where it ran)."""
 
 # What results.md averages over seeds, with its heading.
