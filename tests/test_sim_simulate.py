@@ -174,10 +174,15 @@ def test_simulate_command_errors(tmp_path, capsys):
     assert "absent.geojson: cannot read" in capsys.readouterr().err
 
 
-def test_demo_command_writes_the_figure(tmp_path, capsys):
-    assert main(["demo", "-o", str(tmp_path / "demo")]) == 0
+def test_demo_command_runs_the_whole_system(tmp_path, capsys):
+    # The README's first command; a shortened corridor keeps the suite quick.
+    assert main(["demo", "-o", str(tmp_path / "demo"), "--steps", "120"]) == 0
     png = tmp_path / "demo" / "demo.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
     for name in ("log.clf", "groundtruth.tum", "corners.csv", "simulation.json"):
         assert (tmp_path / "demo" / "sim" / name).is_file()
-    assert str(png) in capsys.readouterr().out
+    for name in ("partition.png", "vsvb.png", "run/eval.json", "run/trajectory.tum",
+                 "run/local_maps.npz", "run/cells.geojson", "run/map.pgm"):
+        assert (tmp_path / "demo" / name).is_file(), name
+    out = capsys.readouterr().out
+    assert str(png) in out and "trajectory error (ATE)" in out and "precision" in out

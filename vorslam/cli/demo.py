@@ -24,6 +24,7 @@ class DemoRun:
 
     out_dir: Path
     seed: int = SEED
+    steps: int | None = None
     results: dict[str, Any] = field(default_factory=dict)
     written: list[Path] = field(default_factory=list)
 
@@ -34,7 +35,7 @@ def simulate_stage(run: DemoRun) -> list[str]:
     from vorslam.sim.worlds import standard_world
 
     world = standard_world(WORLD)
-    simulation = simulate(world, run.seed)
+    simulation = simulate(world, run.seed, steps=run.steps)
     sim_dir = run.out_dir / "sim"
     paths = write_simulation(simulation, sim_dir)
     run.results["world"] = world
@@ -56,24 +57,76 @@ def figure_stage(run: DemoRun) -> list[str]:
     return [f"drew the world, the paths, the true corners and scan {SCAN_TO_DRAW} -> {path}"]
 
 
+def slam_stage(run: DemoRun) -> list[str]:
+    """Run the full method (vorslam: NN + shape checks + local maps) on the simulated log."""
+    from vorslam.config import preset
+    from vorslam.runner import run_log
+
+    run_dir = run.out_dir / "run"
+    result = run_log(run.results["sim_dir"] / "log.clf", run_dir, preset("default"))
+    run.results["run_dir"] = run_dir
+    summary = result.summary
+    return [f"ran vorslam over {summary['scans']} scans: {summary['features']} features, "
+            f"{summary['wall_time_s']:.1f} s -> {run_dir}/"]
+
+
+def evaluate_stage(run: DemoRun) -> list[str]:
+    """Evaluate the run against the simulation's truth (also written to eval.json)."""
+    from vorslam.evaluate.run import evaluate_truth
+    from vorslam.io.results import atomic_write_json
+
+    report = evaluate_truth(run.results["run_dir"], run.results["sim_dir"])
+    report.pop("_nees", None)
+    atomic_write_json(run.results["run_dir"] / "eval.json", {"truth": report})
+    t, a = report["trajectory"], report["association"]
+    nees = report.get("consistency", {}).get("nees_mean")
+    return [f"trajectory error (ATE) {t['ate_rmse_m']:.3f} m, final {t['final_error_m']:.3f} m"
+            + (f", robot NEES {nees:.2f} (3 expected)" if nees is not None else ""),
+            f"associations: {a['accepted']} accepted, {a['wrong_accepted']} wrong, "
+            f"precision {a['precision']:.4f}, recall {a['recall']:.4f}, "
+            f"{a['duplicate_features']} duplicate features"]
+
+
+def partition_stage(run: DemoRun) -> list[str]:
+    """Draw the Voronoi partition with the local maps, and the paper's Fig. 7."""
+    from vorslam.cli.plot import vsvb
+    from vorslam.io.maps import read_run_maps, read_sim_truth
+    from vorslam.plot.partition import partition_figure, save_figure
+
+    run_dir, sim_dir = run.results["run_dir"], run.results["sim_dir"]
+    figure = partition_figure(read_run_maps(run_dir), read_sim_truth(sim_dir))
+    written = save_figure(figure, [run.out_dir / "partition.png"])
+    written += save_figure(vsvb(run_dir, str(sim_dir)), [run.out_dir / "vsvb.png"])
+    run.written += written
+    return [f"drew the Voronoi partition -> {written[0]}",
+            f"drew VS/VB over the steps (the paper's Fig. 7) -> {written[1]}"]
+
+
 STAGES: list[tuple[str, Callable[[DemoRun], list[str]]]] = [
     ("simulate", simulate_stage),
     ("figure", figure_stage),
+    ("slam", slam_stage),
+    ("evaluate", evaluate_stage),
+    ("plots", partition_stage),
 ]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "demo", help="simulate the arched corridor and draw it (a guided tour)",
-        description="Simulate the arched corridor (seed 1), write the log and its ground "
-                    "truth to DIR/sim/, and draw DIR/demo.png.")
+        "demo", help="the whole system on the simulated arched corridor (a guided tour)",
+        description="Simulate the arched corridor (seed 1) into DIR/sim/, draw it "
+                    "(DIR/demo.png), run the full method on it (DIR/run/), evaluate it "
+                    "against the truth and draw the Voronoi partition (DIR/partition.png) and "
+                    "the VS/VB curves of the paper's Fig. 7 (DIR/vsvb.png).")
     parser.add_argument("-o", "--output", default="demo_out", metavar="DIR",
                         help="output folder (default: demo_out)")
+    parser.add_argument("--steps", type=int, metavar="N",
+                        help="simulate only N scans (default: the whole path, 516 scans)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    demo = DemoRun(out_dir=Path(args.output))
+    demo = DemoRun(out_dir=Path(args.output), steps=args.steps)
     demo.out_dir.mkdir(parents=True, exist_ok=True)
     for name, stage in STAGES:
         for line in stage(demo):
