@@ -41,7 +41,7 @@ from vorslam.pipeline import SLAM  # noqa: E402
 from vorslam.sim import load_world, simulate  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-SCORES = ("vs", "vb", "icp_outlier", "icp_shift")
+SCORES = ("vs", "vb", "icp_outlier", "icp_shift", "icp_d2")
 RADII = (2.0, 3.0, 4.0, 5.0)
 GAPS = (0.2, 0.4, 0.8)
 
@@ -75,10 +75,13 @@ def checkers(config: Config) -> dict[str, ShapeChecker]:
     return out
 
 
-def score_pair(checker: ShapeChecker, slam: SLAM, slot: int, points, z) -> dict:
-    s = checker.score(slam.local_maps, slam.ekf.features(), slam.ekf.ids, slot, points, z)
+def score_pair(checker: ShapeChecker, slam: SLAM, slot: int, points, z, z_cov) -> dict:
+    start = 3 + 3 * slot
+    feature_cov = slam.ekf.P[start : start + 3, start : start + 3]
+    s = checker.score(slam.local_maps, slam.ekf.features(), slam.ekf.ids, slot, points, z,
+                      None, z_cov, feature_cov)
     return {"vs": s.vs, "vb": s.vb, "icp_outlier": s.icp_outlier, "icp_shift": s.icp_shift,
-            "verdict": s.verdict}
+            "icp_d2": s.icp_d2, "verdict": s.verdict}
 
 
 def study_run(world_name: str, seed: int, profile: str, handle, every: int = 1) -> int:
@@ -122,7 +125,8 @@ def study_run(world_name: str, seed: int, profile: str, handle, every: int = 1) 
                            "step": scan.index, "pair": truth,
                            "distance": float(dist[slot])}
                     for name, checker in variants.items():
-                        row[name] = score_pair(checker, slam, slot, points, obs.z[j])
+                        row[name] = score_pair(checker, slam, slot, points, obs.z[j],
+                                               obs.cov[j])
                     handle.write(json.dumps(row) + "\n")
                     written += 1
         record = slam.step(scan)
@@ -138,6 +142,7 @@ def study_run(world_name: str, seed: int, profile: str, handle, every: int = 1) 
                     "default": {"vs": row.vs, "vb": row.vb,
                                 "icp_outlier": row.extra.get("icp_outlier", np.nan),
                                 "icp_shift": row.extra.get("icp_shift", np.nan),
+                                "icp_d2": row.extra.get("icp_d2", np.nan),
                                 "verdict": row.check}}) + "\n")
                 written += 1
     handle.flush()
@@ -160,14 +165,27 @@ def summarise(path: Path) -> str:
         lines.append("|---|---|---|---|---|")
         for mode in ("default", "paper"):
             for score in SCORES:
-                r = np.array([x[mode][score] for x in right], dtype=float)
-                w = np.array([x[mode][score] for x in wrong], dtype=float)
+                r = np.array([x[mode].get(score, np.nan) for x in right], dtype=float)
+                w = np.array([x[mode].get(score, np.nan) for x in wrong], dtype=float)
                 if not np.isfinite(r).any():
                     continue
                 threshold = float(np.nanpercentile(r, 99))
                 passing = float(np.mean(w[np.isfinite(w)] <= threshold)) if len(w) else np.nan
                 lines.append(f"| {mode} | {score} | {auc(r, w):.3f} | {threshold:.3f} | "
                              f"{passing:.1%} |")
+        if nn_right and nn_wrong:
+            lines.append("\nNN proposals (the pairs the filter's gate actually proposed):\n")
+            lines.append("| score | AUC | wrong NN proposals caught at the 99 % threshold |")
+            lines.append("|---|---|---|")
+            for score in SCORES:
+                r = np.array([x["default"].get(score, np.nan) for x in nn_right], dtype=float)
+                w = np.array([x["default"].get(score, np.nan) for x in nn_wrong], dtype=float)
+                if not np.isfinite(r).any():
+                    continue
+                threshold = float(np.nanpercentile(r, 99))
+                caught = float(np.mean(w[np.isfinite(w)] > threshold)) if np.isfinite(w).any() \
+                    else np.nan
+                lines.append(f"| {score} | {auc(r, w):.3f} | {caught:.1%} |")
         lines.append("\n| R m | gap m | AUC VS | AUC VB |")
         lines.append("|---|---|---|---|")
         for radius in RADII:
@@ -188,6 +206,8 @@ def main() -> None:
     parser.add_argument("--out", default="study_assoc")
     parser.add_argument("--every", type=int, default=4,
                         help="score the pairs of every k-th step (all steps' NN proposals)")
+    parser.add_argument("--profiles", default="default,paper,slip",
+                        help="odometry-noise profiles (comma-separated)")
     parser.add_argument("--summary-only", action="store_true")
     args = parser.parse_args()
     out = Path(args.out)
@@ -196,7 +216,7 @@ def main() -> None:
     if not args.summary_only:
         with path.open("w") as handle:
             for world in ("arched_corridor", "loop"):
-                for profile in ("default", "paper"):
+                for profile in args.profiles.split(","):
                     for seed in range(100, 100 + args.seeds):
                         n = study_run(world, seed, profile, handle, args.every)
                         print(f"{world} {profile} seed {seed}: {n} pairs", flush=True)

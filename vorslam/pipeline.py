@@ -463,10 +463,13 @@ class SLAM:
         return matched, unmatched
 
     # ------------------------------------------------------------------ 5. check shapes
-    def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray,
+    def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray, z_cov: np.ndarray,
                use_icp: bool | None = None) -> PairScore:
+        start = 3 + 3 * int(slot)
+        feature_cov = self.ekf.P[start : start + 3, start : start + 3]
         score = self.shape_checker.score(self.local_maps, self.ekf.features(), self.ekf.ids,
-                                         int(slot), points_robot, z, use_icp)
+                                         int(slot), points_robot, z, use_icp, z_cov,
+                                         feature_cov)
         self.counters[f"check_{score.verdict}"] += 1
         return score
 
@@ -475,6 +478,7 @@ class SLAM:
         row.vs, row.vb, row.check = score.vs, score.vb, score.verdict
         row.extra["icp_outlier"] = score.icp_outlier
         row.extra["icp_shift"] = score.icp_shift
+        row.extra["icp_d2"] = score.icp_d2
 
     def _score_nn_pairs(self, rows: list[AssociationRow], nearest: np.ndarray,
                         points_robot: np.ndarray, observations: Observations) -> None:
@@ -484,7 +488,7 @@ class SLAM:
         for j, row in enumerate(rows):
             if nearest[j] >= 0:
                 self._log_score(row, self._score(nearest[j], points_robot, observations.z[j],
-                                                 use_icp))
+                                                 observations.cov[j], use_icp))
 
     def _shape_checked(self, observations: Observations, rows: list[AssociationRow],
                        gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:
@@ -506,7 +510,8 @@ class SLAM:
             candidates = gating.candidates[j][: cfg.max_candidates]
             if len(candidates) == 0:
                 continue
-            scores = [self._score(c, points_robot, observations.z[j]) for c in candidates]
+            scores = [self._score(c, points_robot, observations.z[j], observations.cov[j])
+                      for c in candidates]
             if scores[0].verdict == UNKNOWN:
                 assigned[j], assigned_d2[j] = candidates[0], gating.d2[j][0]
                 self._log_score(rows[j], scores[0])

@@ -65,8 +65,14 @@ class ShapeCheckConfig:
             "fitness (cost bound; 0 = no thinning)")
     icp_outlier_max: float = param(0.3, unit="", min=0.0, max=1.0,
                                    doc="a pair fails when the ICP outlier fraction exceeds this")
-    icp_shift_max: float = param(0.5, unit="m", min=0.0,
-                                 doc="a pair fails when the ICP correction moves farther")
+    icp_shift_max: float = param(
+        1.5, unit="m", min=0.0,
+        doc="a pair fails when the ICP correction is larger (translation + rotation at 1 m)")
+    icp_d2_max: float = param(
+        30.0, unit="", min=0.0,
+        doc="a pair fails when the ICP correction, as a squared Mahalanobis distance under "
+            "the corner's and the feature's covariances, exceeds this (a right pair's "
+            "correction only undoes the corner's own extraction error)")
     min_side_points: int = param(
         30, unit="points", min=1,
         doc="a side with fewer points makes the check 'unknown' (NN decides)")
@@ -94,6 +100,7 @@ class PairScore:
     icp_shift: float
     verdict: str  # pass, fail, unknown
     reason: str = ""
+    icp_d2: float = float("nan")
 
     @classmethod
     def unknown(cls, reason: str) -> PairScore:
@@ -104,13 +111,14 @@ class PairScore:
 
 def icp_fitness(map_points: np.ndarray, observation_points: np.ndarray, icp_config,
                 outlier_distance: float, compared: np.ndarray | None = None
-                ) -> tuple[float, float, bool]:
+                ) -> tuple[float, float, np.ndarray | None]:
     """Register the observation side onto the map side (identity guess: both are in the
     hypothesised common frame) and measure how well it fits.
 
     Returns the fraction of the ``compared`` observation points (default all) farther
     than ``outlier_distance`` from the map side after alignment, the size of the
-    correction (m, translation plus heading at 1 m) and whether ICP gave a pose.
+    correction (m, translation plus heading at 1 m) and the correction ``(3,)`` (None when
+    ICP gave no pose).
     """
     import scanmatch
 
@@ -122,12 +130,12 @@ def icp_fitness(map_points: np.ndarray, observation_points: np.ndarray, icp_conf
     pose = result.pose if has_pose else np.zeros(3)
     points = observation_points if compared is None else observation_points[compared]
     if len(points) == 0:
-        return float("nan"), float("nan"), bool(has_pose)
+        return float("nan"), float("nan"), pose if has_pose else None
     moved = transform_points(pose, points)
     distance, _ = cKDTree(map_points).query(moved, distance_upper_bound=outlier_distance)
     outliers = float(np.mean(~np.isfinite(distance)))
     shift = float(np.hypot(pose[0], pose[1]) + abs(pose[2]))
-    return outliers, shift, bool(has_pose)
+    return outliers, shift, pose if has_pose else None
 
 
 def thin(points: np.ndarray, cell: float) -> np.ndarray:
@@ -150,9 +158,12 @@ class ShapeChecker:
 
     def score(self, local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray,
               slot: int, points_robot: np.ndarray, corner_robot: np.ndarray,
-              use_icp: bool | None = None) -> PairScore:
+              use_icp: bool | None = None, corner_cov: np.ndarray | None = None,
+              feature_cov: np.ndarray | None = None) -> PairScore:
         """Score the pair (feature in ``slot``, observed corner ``corner_robot (3,)``) with the
-        scan's points ``points_robot (N, 2)``; VS/VB always, ICP fitness if enabled."""
+        scan's points ``points_robot (N, 2)``; VS/VB always, ICP fitness if enabled (its
+        correction normalised by ``corner_cov`` (robot frame) and ``feature_cov`` (world
+        frame) when both are given)."""
         cfg = self.config
         paper = cfg.mode == "paper"
         map_points = map_side(local_maps, features_world, ids, slot, cfg.radius,
@@ -167,7 +178,7 @@ class ShapeChecker:
         profile_map = visibility_profile(map_points, cfg.bins, cfg.r_min, cfg.gap)
         profile_obs = visibility_profile(obs_points, cfg.bins, cfg.r_min, cfg.gap)
         visibility = compare_profiles(profile_map, profile_obs, self._front if paper else None)
-        outliers = shift = float("nan")
+        outliers = shift = d2 = float("nan")
         failed = []
         if visibility.vs > cfg.vs_max:
             failed.append("vs")
@@ -179,16 +190,42 @@ class ShapeChecker:
             both = profile_map.covered & profile_obs.covered
             obs_thin = thin(obs_points, cfg.icp_thinning)
             compared = both[_bins_of(obs_thin, cfg.bins)]
-            outliers, shift, _ = icp_fitness(thin(map_points, cfg.icp_thinning), obs_thin,
-                                             self.icp_config, cfg.icp_outlier_distance,
-                                             compared)
+            outliers, shift, correction = icp_fitness(
+                thin(map_points, cfg.icp_thinning), obs_thin, self.icp_config,
+                cfg.icp_outlier_distance, compared)
+            if correction is not None and corner_cov is not None and feature_cov is not None:
+                d2 = correction_d2(correction, corner_robot, corner_cov,
+                                   features_world[slot], feature_cov)
             if outliers > cfg.icp_outlier_max:
                 failed.append("icp_outlier")
             if shift > cfg.icp_shift_max:
                 failed.append("icp_shift")
+            if d2 > cfg.icp_d2_max:
+                failed.append("icp_d2")
         verdict = FAIL if failed else PASS
         return PairScore(visibility.vs, visibility.vb, outliers, shift, verdict,
-                         ",".join(failed))
+                         ",".join(failed), d2)
+
+
+def _in_own_frame(cov: np.ndarray, heading: float) -> np.ndarray:
+    """A pose covariance ``(3, 3)`` re-expressed in a frame turned by ``heading``."""
+    c, s = np.cos(heading), np.sin(heading)
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rot @ cov @ rot.T
+
+
+def correction_d2(correction: np.ndarray, corner_robot: np.ndarray, corner_cov: np.ndarray,
+                  feature_world: np.ndarray, feature_cov: np.ndarray) -> float:
+    """The squared Mahalanobis size of an ICP correction ``(3,)`` (observation side onto
+    map side, in the corner's frame): for the right pair it is the corner's extraction
+    error relative to the feature, with covariance the corner's ``(3, 3)`` (robot frame)
+    plus the feature's ``(3, 3)`` (world frame), each turned into its own corner frame."""
+    total = (_in_own_frame(corner_cov, float(corner_robot[2]))
+             + _in_own_frame(feature_cov, float(feature_world[2])))
+    try:
+        return float(correction @ np.linalg.solve(total, correction))
+    except np.linalg.LinAlgError:
+        return float("inf")
 
 
 def _bins_of(points: np.ndarray, bins: int) -> np.ndarray:

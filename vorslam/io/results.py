@@ -19,8 +19,8 @@ from vorslam.geometry import yaw_to_quaternion
 ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
                        "decision")
 # Columns after the eleven of the contract (DESIGN section 5 allows further columns).
-ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "refined",
-                     "rx", "ry", "rphi", "reason")
+ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "icp_d2",
+                     "refined", "rx", "ry", "rphi", "reason")
 POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")
 FEATURE_COLUMNS = ("id", "x", "y", "phi", "kind", "angle", "sx", "sy", "sphi")
 
@@ -112,6 +112,7 @@ class StepFiles:
                 row.decision, row.kind, number(row.angle), number(row.d2), row.check,
                 number(extra.get("icp_outlier", float("nan"))),
                 number(extra.get("icp_shift", float("nan"))),
+                number(extra.get("icp_d2", float("nan"))),
                 "" if "refined" not in extra else int(bool(extra["refined"])),
                 *(number(v) for v in extra.get("refined_z", (np.nan,) * 3)),
                 row.reason,
