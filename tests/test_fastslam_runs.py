@@ -212,6 +212,26 @@ def test_best_records_are_one_particles_consistent_history(room, method) -> None
     assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+def test_standstill_scans_are_skipped_and_get_the_pose_at_their_time(room) -> None:
+    """The room is driven at 0.18 m per scan: with min_translation 0.25 m (and no turn
+    threshold reached) about every other scan is skipped; skipped scans carry the last
+    processed pose, in the online records and in the best particle's history."""
+    sim = simulate(room, 9, steps=30)
+    slam = make_filter("fastslam2", 5, **{"pipeline.min_translation": 0.25,
+                                          "pipeline.min_rotation": 0.5})
+    online = [slam.step(scan) for scan in sim.scans]
+    skipped = [r for r in online if r.skipped]
+    assert 8 <= len(skipped) <= 22 and slam.counters["skipped_standstill"] == len(skipped)
+    assert all(record.associations == [] for record in skipped)
+    records = slam.best_records()
+    assert [r.skipped for r in records] == [r.skipped for r in online]
+    for before, record in zip(records[:-1], records[1:], strict=True):
+        if record.skipped:
+            assert np.array_equal(record.pose, before.pose)
+    indices, _ = slam.best_path()
+    assert set(indices.tolist()) == {r.index for r in online if not r.skipped}
+
+
 def test_configuration_errors(room) -> None:
     with pytest.raises(ValueError, match="oracle"):
         FastSLAM(with_overrides(Config(), {"pipeline.method": "fastslam2",

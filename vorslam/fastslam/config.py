@@ -25,7 +25,9 @@ class FastSLAMConfig:
         doc="log p0: an observation whose most likely gated feature has a lower "
             "log-likelihood becomes a new feature, and every unmatched observation "
             "multiplies the particle's weight by p0 (FastSLAM's new-feature likelihood); "
-            "the association section's gate and descriptor tests apply first")
+            "the association section's gate and descriptor tests apply first. -5 is about a "
+            "corner uniform over the sensor's view (8 m x 8 m x 2 pi: log 1/400 = -6); on "
+            "the corridor -10 and -5 gave the same runs, 0 and above more duplicates")
     distinct_test: bool = param(
         True, unit="",
         doc="a would-be new feature must also pass the position-only distinctness test of "

@@ -13,12 +13,15 @@ One step, in order (compare DESIGN section 3):
    :func:`vorslam.association.individual_compatibility`) and the squared Mahalanobis
    distance under ``H_r P̂ H_rᵀ + H_f Σ_f H_fᵀ + R`` is inside the association gate; the most
    likely candidate is taken when its log-likelihood reaches
-   ``new_feature_log_likelihood`` (``log p0``), else the corner becomes a new feature —
-   if it passes the position-only distinctness test of DESIGN step 8 (else it is
-   ``rejected``). At most one corner per feature (the more likely one wins).
+   ``new_feature_log_likelihood`` (``log p0``), else the corner is a would-be new
+   feature. At most one corner per feature (the more likely one wins, the other is
+   ``rejected``).
 4. **Proposal**: the predicted pose updated with the particle's associated corners —
    linearised once (FastSLAM 2.0) or by the iterated sigma-point update of seeds/002 —
-   and the new pose drawn from it.
+   and the new pose drawn from it. A would-be new feature must then pass, seen from the
+   drawn pose, the position-only distinctness test of DESIGN step 8 (else it is
+   ``rejected``): within a particle the pose is known, so the test is not diluted by the
+   prediction's spread (which made it reject a good share of genuinely new corners).
 5. **Weights**: ``w ← w · N(ν; 0, L)`` of the associated corners (the proposal's
    predictive density) ``· p0`` per unassociated corner, in the log domain, normalised.
 6. **Features**: an EKF (``fastslam2``) or unscented (``ufastslam``) update of every
@@ -37,7 +40,8 @@ step (largest weight): its pose, its associations; the pose covariance is the we
 spread of all particles. The best particle at the end may descend from a different
 lineage than an earlier step's best, so the trajectory written as the run goes is not
 one particle's path; :meth:`FastSLAM.best_path` and :meth:`FastSLAM.best_records` give
-the final best particle's own path and association history. The particle filters keep
+the final best particle's own path and association history; :meth:`FastSLAM.mean_pose`
+the weighted mean of the particles. The particle filters keep
 no dense local maps (``local_maps`` stays empty, so ``local_maps.npz`` holds empty
 arrays).
 """
