@@ -12,6 +12,14 @@ particle run uses its own filter seed (the simulation seed): with one filter see
 all simulations the runs share their sampling noise and the seed-to-seed spread is
 underestimated.
 
+Sensitivity rows: ``Q=sim`` runs the particle filters (40 particles) with the
+simulator's own odometry error as process noise instead of the paper's conservative
+(1 cm, 1 cm, 4°) — a particle filter injects its process noise into the samples, so the
+setting matters more than for an EKF; ``--es-seeds`` adds 10-particle rows with the
+evolution-strategy moves of seeds/004. No run writes the occupancy grid (every method
+pays it alike and no metric reads it). "ms/step" is the wall time of the whole run
+(reading, filtering, writing) over its scans.
+
 Results are appended as they come, one JSON line per run (``runs.jsonl``); a second
 invocation skips the runs already there, so an interrupted study resumes. The markdown
 table is printed and written to ``particle_study.md``.
@@ -50,8 +58,8 @@ INTEL = REPO.parent / "shared" / "data" / "intel"
 Q_SIMULATOR = {"ekf.q_xy": 0.01, "ekf.q_theta": float(np.deg2rad(1.0))}
 
 
-def variants(seeds: int, seeds_100: int, q_seeds: int) -> list[tuple[str, str, int | None, int,
-                                                                     dict]]:
+def variants(seeds: int, seeds_100: int, q_seeds: int, es_seeds: int = 0
+             ) -> list[tuple[str, str, int | None, int, dict]]:
     """``(label, method, particles, seeds, overrides)`` of every table row."""
     rows: list[tuple[str, str, int | None, int, dict]] = [
         (m, m, None, seeds, {}) for m in EKF_METHODS]
@@ -61,6 +69,9 @@ def variants(seeds: int, seeds_100: int, q_seeds: int) -> list[tuple[str, str, i
     if q_seeds:
         for method in PARTICLE_METHODS:
             rows.append((f"{method} Q=sim", method, 40, q_seeds, Q_SIMULATOR))
+    if es_seeds:
+        for method in PARTICLE_METHODS:
+            rows.append((f"{method} ES", method, 10, es_seeds, {"fastslam.evolution": True}))
     return rows
 
 
@@ -197,7 +208,8 @@ def table(rows: list[dict]) -> str:
 
 def _row_keys(rows: list[dict], dataset: str) -> list[tuple[str, int | None]]:
     keys = []
-    labels = EKF_METHODS + PARTICLE_METHODS + tuple(f"{m} Q=sim" for m in PARTICLE_METHODS)
+    labels = EKF_METHODS + PARTICLE_METHODS + tuple(
+        f"{m} {v}" for v in ("Q=sim", "ES") for m in PARTICLE_METHODS)
     for method in labels:
         for particles in (None,) + PARTICLES:
             if any(r["dataset"] == dataset and r["method"] == method
@@ -216,6 +228,9 @@ def main() -> None:
     parser.add_argument("--q-seeds", type=int, default=5,
                         help="seeds of the 40-particle rows with the simulator's odometry "
                              "noise as process noise (0: none)")
+    parser.add_argument("--es-seeds", type=int, default=0,
+                        help="seeds of the 10-particle rows with the evolution-strategy moves "
+                             "of seeds/004 (0: none)")
     parser.add_argument("--no-intel", action="store_true", help="skip the Intel log")
     parser.add_argument("--intel-seeds", type=int, default=2,
                         help="filter seeds of the particle filters on Intel")
@@ -227,8 +242,8 @@ def main() -> None:
     rows, done = load_done(jsonl)
     sims = simulations(out, args.seeds)
     plan = []
-    for label, method, particles, seeds, overrides in variants(args.seeds, args.seeds_100,
-                                                               args.q_seeds):
+    for label, method, particles, seeds, overrides in variants(
+            args.seeds, args.seeds_100, args.q_seeds, args.es_seeds):
         for world in WORLDS:
             for seed in range(1, seeds + 1):
                 plan.append((world, seed, label, method, particles, overrides))
