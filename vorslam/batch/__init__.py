@@ -29,6 +29,11 @@ Plan format (paths are relative to the plan file's folder)::
     "ekf.q_xy" = 0.003
     "ekf.q_theta" = 0.005
 
+    [[variants]]                    # a variant may also start from its own configuration
+    name = "paper"                  #   (a preset or a TOML file) and apply to some
+    config = "paper"                #   methods only
+    methods = ["vorslam"]
+
     [[simulate]]                    # a simulated input (any number of them)
     world = "arched_corridor"       # a world of data/worlds, or a .geojson file
     seeds = [1, 2, 3]               # or seeds = {start = 1000, count = 50}

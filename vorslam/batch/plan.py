@@ -298,17 +298,35 @@ def expand_plan(document: dict[str, Any], path: str | Path, out_dir: str | Path)
     points = [tuple(zip(grid, combo, strict=True))
               for combo in itertools.product(*grid.values())] if grid else [()]
 
-    variants: list[tuple[str | None, dict[str, Any]]] = []
+    # A variant: a name, optionally its own base configuration ("config", as the plan's)
+    # and the methods it applies to ("methods"; default all), and "section.key" overrides.
+    variants: list[tuple[str | None, dict[str, Any], Any, str | None, set[str] | None]] = []
     for k, entry in enumerate(document.get("variants", []) or []):
         if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
             raise PlanError(path, f"variants[{k}]", "a variant is a table with a 'name' and "
                                                     "\"section.key\" = value entries")
+        variant_spec = entry.get("config", config_spec)
+        if variant_spec is not None and variant_spec != config_spec:
+            if not isinstance(variant_spec, str):
+                raise PlanError(path, f"variants[{k}].config",
+                                "expected a preset name or a TOML file path")
+            if variant_spec not in PRESETS:
+                variant_spec = _resolve(base, variant_spec)
+                if not Path(variant_spec).is_file():
+                    raise PlanError(path, f"variants[{k}].config",
+                                    f"no configuration file {variant_spec}")
+        only = entry.get("methods")
+        if only is not None:
+            only = set(_str_list(path, f"variants[{k}].methods", only, []))
         settings = _overrides_table(path, f"variants[{k}]",
-                                    {n: v for n, v in entry.items() if n != "name"})
-        variants.append((entry["name"], settings))
-    if len({name for name, _ in variants}) != len(variants):
+                                    {n: v for n, v in entry.items()
+                                     if n not in ("name", "config", "methods")})
+        variant_config = (base_config if variant_spec == config_spec
+                          else resolve_config(variant_spec))
+        variants.append((entry["name"], settings, variant_config, variant_spec, only))
+    if len({v[0] for v in variants}) != len(variants):
         raise PlanError(path, "variants", "two variants have the same name")
-    variants = variants or [(None, {})]
+    variants = variants or [(None, {}, base_config, config_spec, None)]
 
     inputs = _inputs(document, path, base, out, plan)
     if not inputs:
@@ -322,17 +340,20 @@ def expand_plan(document: dict[str, Any], path: str | Path, out_dir: str | Path)
             if method == "oracle" and item["sim"] is None:
                 raise PlanError(path, "methods", f"method 'oracle' needs simulator truth; "
                                                  f"input {item['name']!r} is a log")
-            for variant, settings in variants:
+            for variant, settings, variant_config, variant_spec, only in variants:
+                if only is not None and method not in only:
+                    continue
                 for point in points:
                     overrides = dict(fixed)
                     overrides.update(settings)
                     overrides.update(point)
                     if method is not None:
                         overrides["pipeline.method"] = method
-                    signature = tuple((k, repr(v)) for k, v in overrides.items())
+                    signature = (str(variant_spec),
+                                 *((k, repr(v)) for k, v in overrides.items()))
                     if signature not in checked:
                         try:
-                            with_overrides(base_config, overrides)
+                            with_overrides(variant_config, overrides)
                         except ConfigError as error:
                             raise ConfigError(error.key, f"{error.reason} (in plan "
                                                          f"{path})") from error
@@ -350,7 +371,7 @@ def expand_plan(document: dict[str, Any], path: str | Path, out_dir: str | Path)
                                                         "'name's")
                     ids[job_id] = len(plan.jobs)
                     plan.jobs.append(Job(
-                        id=job_id, input=item["name"], method=method, config=config_spec,
+                        id=job_id, input=item["name"], method=method, config=variant_spec,
                         overrides=tuple(overrides.items()), params=tuple(point),
                         variant=variant, sim=item["sim"], log=item["log"],
                         log_options=item["log_options"], stop_after=stop_after,
