@@ -170,21 +170,27 @@ def table(rows: list[dict]) -> str:
     lines = []
     for world in WORLDS:
         lines += [f"### {world} (default odometry noise)", "",
-                  "| method | N | seeds | ATE m | ATE final m | precision | recall | "
-                  "wrong | dup. | ms/step | N_eff/N |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | N | seeds | ATE m | ATE final m | precision | final prec. | "
+                  "recall | final rec. | wrong final | dup. final | ms/step | N_eff/N |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for method, particles in _row_keys(rows, world):
             sel = [r for r in rows if r["dataset"] == world and r["method"] == method
                    and r["particles"] == particles]
             n = "" if particles is None else str(particles)
             neff = fmt([r["n_eff_median"] / particles for r in sel if "n_eff_median" in r], 2) \
                 if particles else "–"
+
+            def final(key: str, sel=sel) -> list:
+                # The EKF methods have one history: their final is their online result.
+                return [r.get(f"final_{key}", r[key]) for r in sel]
+
             lines.append(
                 f"| {method} | {n} | {len(sel)} | {fmt([r['ate_rmse_m'] for r in sel])} | "
-                f"{fmt([r.get('final_ate_rmse_m') for r in sel])} | "
-                f"{fmt([r['precision'] for r in sel], 4)} | {fmt([r['recall'] for r in sel], 4)} | "
-                f"{fmt([r['wrong'] for r in sel], 1)} | {fmt([r['duplicates'] for r in sel], 1)} | "
-                f"{fmt([r['ms_per_step'] for r in sel], 1)} | {neff} |")
+                f"{fmt(final('ate_rmse_m'))} | {fmt([r['precision'] for r in sel], 4)} | "
+                f"{fmt(final('precision'), 4)} | {fmt([r['recall'] for r in sel], 4)} | "
+                f"{fmt(final('recall'), 4)} | {fmt(final('wrong'), 1)} | "
+                f"{fmt(final('duplicates'), 1)} | {fmt([r['ms_per_step'] for r in sel], 1)} | "
+                f"{neff} |")
         lines.append("")
     intel = [r for r in rows if r["dataset"] == "intel"]
     if intel:
