@@ -61,7 +61,8 @@ from vorslam.loops.graph import LOOP, ODOMETRY, OptimizationResult, PoseGraph
 from vorslam.loops.search import LikelihoodField, SearchWindow, correlative_search
 
 FAILURE_REASONS = ("low_score", "ambiguous", "too_few_points", "low_overlap", "high_rms",
-                   "degenerate", "registration_failed", "inconsistent", "rejected_by_graph")
+                   "degenerate", "unstable", "registration_failed", "inconsistent",
+                   "rejected_by_graph")
 """Why a registration attempt was not accepted (``stats["failures"]`` keys; ICP failures
 other than degenerate and too few points count as ``registration_failed``)."""
 
@@ -138,6 +139,17 @@ class _Attempt:
     innovation_chi2: float
 
 
+@dataclass(frozen=True)
+class _Tree:
+    """Poses ``(M, 3)`` and covariances ``(M, 3, 3)`` of graph nodes ``(M,)`` in the frame
+    of node ``source`` (least uncertain paths)."""
+
+    source: int
+    nodes: np.ndarray
+    poses: np.ndarray
+    covariances: np.ndarray
+
+
 def _spd(matrix: np.ndarray) -> np.ndarray:
     return 0.5 * (matrix + matrix.T)
 
@@ -195,6 +207,7 @@ class LoopCloser:
         self._chain_cov = np.zeros((3, 3))
         self._chain_motion = 0.0
         self._path_length = 0.0
+        self._tree: _Tree | None = None               # cache of _tree_for
         self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
                         "accepted": 0, "events": 0, "optimizations": 0}
         self._failures = {reason: 0 for reason in FAILURE_REASONS}
@@ -276,8 +289,9 @@ class LoopCloser:
 
         previous = len(self._keyframes) - 1
         self._segment_motion[previous] = self._chain_motion
+        chained, chained_cov = self._chain_pose, self._chain_cov
         current = self._make_keyframe(index, pose_world, pose_cov, points_robot, anchor)
-        self._add_edge(previous, current, self._chain_pose, self._chain_cov, ODOMETRY)
+        self._add_edge(previous, current, chained, chained_cov, ODOMETRY)
         if not cfg.enabled:
             return None
         return self._close_loops(current, pose_cov, sensor_origin)
@@ -297,6 +311,7 @@ class LoopCloser:
                 continue
             self.graph.set_pose(node, compose(np.asarray(feature, dtype=float),
                                               keyframe.anchor_pose))
+            self._tree = None
 
     def smoothed_poses(self, indices: Sequence[int] | np.ndarray) -> np.ndarray:
         """The world poses ``(K, 3)`` of processed scans ``indices`` ``(K,)`` after the back end.
@@ -466,28 +481,37 @@ class LoopCloser:
 
     # ------------------------------------------------------------------ loop search
 
-    def _graph_covariances(self, source: int, candidates: set[int]) -> dict[int, np.ndarray]:
-        """Covariance of each candidate's pose in the frame of node ``source``, propagated
-        along the least uncertain path of the graph (best-first on the position variance
-        plus the heading variance at ``candidate_radius``)."""
+    def _uncertainty(self, cov: np.ndarray) -> np.ndarray | float:
+        """The scalar that ranks covariances ``(..., 3, 3)``: position variance plus the
+        heading variance at ``candidate_radius`` (where it displaces the scan points)."""
+        lever = max(self.config.candidate_radius, 1.0) ** 2
+        return cov[..., 0, 0] + cov[..., 1, 1] + lever * cov[..., 2, 2]
+
+    def _cap(self) -> float:
+        """:meth:`_uncertainty` of a relative covariance whose window is capped in every
+        direction (beyond it the graph's estimate no longer matters)."""
         cfg = self.config
-        lever = max(cfg.candidate_radius, 1.0) ** 2
-        cap = (cfg.max_search_xy / max(cfg.search_sigmas, 1e-9)) ** 2 * 4.0
+        sigmas = max(cfg.search_sigmas, 1e-9) * math.sqrt(max(cfg.search_covariance_scale,
+                                                             1e-12))
+        return float(self._uncertainty(np.diag([(cfg.max_search_xy / sigmas) ** 2] * 2
+                                               + [(cfg.max_search_theta / sigmas) ** 2])))
+
+    def _full_tree(self, source: int) -> _Tree:
+        """Every node's pose and covariance in the frame of node ``source``, propagated along
+        the least uncertain path of the graph (best-first on :meth:`_uncertainty`; nodes
+        beyond the capped search window are left out)."""
+        cap = self._cap()
         poses = self.graph.poses
-        settled: dict[int, np.ndarray] = {}
+        settled: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         best: dict[int, float] = {source: 0.0}
         frame_pose = {source: np.zeros(3)}
         covariance = {source: np.zeros((3, 3))}
         heap = [(0.0, source)]
-        remaining = set(candidates)
-        while heap and remaining:
+        while heap:
             priority, node = heapq.heappop(heap)
             if node in settled or priority > best.get(node, math.inf) + 1e-15:
                 continue
-            settled[node] = covariance[node]
-            remaining.discard(node)
-            if priority > cap + lever * cfg.max_search_theta**2:
-                break  # everything left is beyond the capped window anyway
+            settled[node] = (frame_pose[node], covariance[node])
             for neighbour, edge in self._adjacent[node]:
                 if neighbour in settled:
                     continue
@@ -499,13 +523,46 @@ class LoopCloser:
                 jac_frame, jac_step = compose_jacobians(frame_pose[node], step)
                 cov = _spd(jac_frame @ covariance[node] @ jac_frame.T
                            + jac_step @ cov_edge @ jac_step.T)
-                value = cov[0, 0] + cov[1, 1] + lever * cov[2, 2]
-                if value < best.get(neighbour, math.inf):
+                value = float(self._uncertainty(cov))
+                if value < best.get(neighbour, math.inf) and value <= cap:
                     best[neighbour] = value
                     covariance[neighbour] = cov
                     frame_pose[neighbour] = compose(frame_pose[node], step)
                     heapq.heappush(heap, (value, neighbour))
-        return {node: settled[node] for node in candidates if node in settled}
+        nodes = np.array(sorted(settled), dtype=np.intp)
+        return _Tree(source=source, nodes=nodes,
+                     poses=np.array([settled[n][0] for n in nodes]).reshape(-1, 3),
+                     covariances=np.array([settled[n][1] for n in nodes]).reshape(-1, 3, 3))
+
+    def _tree_for(self, current: int) -> _Tree:
+        """The propagation tree from ``current``: extended from the previous keyframe's by
+        the odometry edge when that is the current keyframe's only edge (then every best
+        path runs through it), rebuilt otherwise (after loops and moves)."""
+        tree = self._tree
+        if tree is not None and tree.source == current:
+            return tree
+        only = self._adjacent[current]
+        if (tree is not None and tree.source == current - 1 and len(only) == 1
+                and only[0][0] == current - 1):
+            edge = only[0][1]
+            step = self.graph.edge_z[edge]                  # current in previous's frame
+            jac_step, jac_node = relative_jacobians(step, tree.poses)
+            covariances = (np.einsum("nab,bc,ndc->nad", jac_step, self._edge_cov[edge],
+                                     jac_step)
+                           + np.einsum("nab,nbc,ndc->nad", jac_node, tree.covariances,
+                                       jac_node))
+            covariances = 0.5 * (covariances + np.transpose(covariances, (0, 2, 1)))
+            keep = self._uncertainty(covariances) <= self._cap()
+            tree = _Tree(source=current,
+                         nodes=np.append(tree.nodes[keep], current),
+                         poses=np.vstack((relative(step, tree.poses).reshape(-1, 3)[keep],
+                                          np.zeros((1, 3)))),
+                         covariances=np.concatenate((covariances[keep],
+                                                     np.zeros((1, 3, 3)))))
+        else:
+            tree = self._full_tree(current)
+        self._tree = tree
+        return tree
 
     def _relative_covariances(self, current: int, candidates: list[int],
                               pose_cov: np.ndarray) -> dict[int, np.ndarray | None]:
@@ -513,25 +570,26 @@ class LoopCloser:
         uncertain than the capped window)."""
         cfg = self.config
         poses = self.graph.poses
-        lever = max(cfg.candidate_radius, 1.0) ** 2
         out: dict[int, np.ndarray | None] = {}
-        graph_cov = (self._graph_covariances(current, set(candidates))
-                     if cfg.search_covariance in ("min", "graph") else {})
+        graph_cov: dict[int, np.ndarray] = {}
+        if cfg.search_covariance in ("min", "graph"):
+            tree = self._tree_for(current)
+            where = dict(zip(tree.nodes.tolist(), range(len(tree.nodes)), strict=True))
+            for node in candidates:
+                row = where.get(node)
+                if row is not None:
+                    # The tree holds the candidate in the current frame; invert to the
+                    # current pose in the candidate's frame.
+                    jac = inverse_jacobian(tree.poses[row])
+                    graph_cov[node] = _spd(jac @ tree.covariances[row] @ jac.T)
         for node in candidates:
             options = []
             if node in graph_cov:
-                # graph_cov: the candidate in the current frame; invert to the current pose
-                # in the candidate's frame.
-                in_current = relative(poses[current], poses[node])
-                jac = inverse_jacobian(in_current)
-                options.append(_spd(jac @ graph_cov[node] @ jac.T))
+                options.append(graph_cov[node])
             if cfg.search_covariance in ("min", "pose"):
                 options.append(relative_covariance(poses[node], self._keyframes[node].pose_cov,
                                                    poses[current], pose_cov))
-            if not options:
-                out[node] = None
-                continue
-            out[node] = min(options, key=lambda c: c[0, 0] + c[1, 1] + lever * c[2, 2])
+            out[node] = min(options, key=self._uncertainty) if options else None
         return out
 
     def _candidates(self, current: int, pose_cov: np.ndarray
@@ -560,7 +618,8 @@ class LoopCloser:
             if cov is None:
                 sigma = math.inf
             else:
-                sigma = math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0))
+                sigma = math.sqrt(cfg.search_covariance_scale
+                                  * max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0))
             allowance = min(cfg.search_sigmas * sigma + cfg.search_margin_xy,
                             cfg.max_search_xy)
             gap = math.hypot(rel[0], rel[1])
@@ -603,7 +662,8 @@ class LoopCloser:
         if cov is None:
             window_cov = np.diag((caps / max(cfg.search_sigmas, 1e-9)) ** 2)
         else:
-            window_cov = cov + np.diag((margins / max(cfg.search_sigmas, 1e-9)) ** 2)
+            window_cov = (cfg.search_covariance_scale * cov
+                          + np.diag((margins / max(cfg.search_sigmas, 1e-9)) ** 2))
         half = np.minimum(cfg.search_sigmas * np.sqrt(np.diag(window_cov)), caps)
         half = np.maximum(half, [cfg.search_resolution, cfg.search_resolution, 0.0])
         return SearchWindow(center=predicted, half_width=half), window_cov
@@ -619,18 +679,46 @@ class LoopCloser:
         if len(scan) < cfg.min_points or len(submap) < cfg.min_points:
             return "too_few_points"
         window, window_cov = self._window(predicted, cov)
+        source = even_subsample(scan, cfg.search_max_points)
+        at_center = transform_points(predicted, source)
+        reach = (window.half_width[:2]
+                 + float(np.max(np.hypot(source[:, 0], source[:, 1])))
+                 * 2.0 * math.sin(0.5 * min(float(window.half_width[2]), math.pi)))
+        region = (at_center.min(axis=0) - reach, at_center.max(axis=0) + reach)
+        if not np.any(np.all((submap >= region[0]) & (submap <= region[1]), axis=1)):
+            return "low_score"
+        cells = 2.0 * float(np.max(window.half_width[:2])) / cfg.search_resolution + 1.0
+        levels = max(1, math.ceil(math.log(max(cells / 4.0, 1.0))
+                                  / math.log(cfg.search_coarse_factor)))
         field = LikelihoodField(submap, cfg.search_resolution, cfg.search_sigma,
-                                cfg.search_coarse_factor,
-                                margin=float(np.max(window.half_width[:2])))
-        found = correlative_search(even_subsample(scan, cfg.search_max_points), field, window,
-                                   cfg.search_angle_step, cfg.ambiguity_distance,
-                                   cfg.ambiguity_angle, ratio_of_interest=cfg.max_ambiguity)
+                                cfg.search_coarse_factor, levels, region=region)
+        found = correlative_search(source, field, window, cfg.search_angle_step,
+                                   cfg.ambiguity_distance, cfg.ambiguity_angle,
+                                   ratio_of_interest=cfg.search_peak_ratio,
+                                   min_score=cfg.min_score, max_peaks=cfg.search_peaks)
         if found.score < cfg.min_score:
             return "low_score"
-        if found.ambiguity >= cfg.max_ambiguity:
+        # Rank the peaks by score and prior: the frame of the prediction, window covariance.
+        frame = np.eye(3)
+        frame[:2, :2] = rotation(-predicted[2])
+        spread_window = frame @ window_cov @ frame.T
+        offsets = relative(predicted, found.poses).reshape(-1, 3)
+        distance_sq = np.einsum("pa,pa->p", offsets,
+                                np.linalg.solve(spread_window, offsets.T).T)
+        ranked = found.scores * np.exp(-0.5 * cfg.prior_weight * distance_sq)
+        order = np.argsort(-ranked, kind="stable")
+        chosen = int(order[0])
+        ambiguity = float(ranked[order[1]] / ranked[chosen]) if len(order) > 1 else 0.0
+        if found.scores[chosen] < cfg.min_score:
+            return "low_score"
+        if ambiguity >= cfg.max_ambiguity:
             return "ambiguous"
+        if cfg.max_flatness < 1.0 and self._flatness(field, source, found.poses[chosen],
+                                                     found.scores[chosen]) >= cfg.max_flatness:
+            return "degenerate"
         target = Target(submap, self.icp_config)
-        result = match_target(even_subsample(scan, cfg.icp_max_points), target, found.pose,
+        result = match_target(even_subsample(scan, cfg.icp_max_points), target,
+                              found.poses[chosen],
                               self.icp_config, source_origin=sensor_origin)
         if result.failure == "degenerate":
             return "degenerate"
@@ -642,13 +730,14 @@ class LoopCloser:
             return "low_overlap"
         if result.rms > cfg.max_rms:
             return "high_rms"
+        shift = relative(found.poses[chosen], result.pose)
+        if math.hypot(shift[0], shift[1]) > cfg.max_icp_shift or abs(shift[2]) > cfg.max_icp_turn:
+            return "unstable"
         floor = np.diag([cfg.covariance_floor_xy**2, cfg.covariance_floor_xy**2,
                          cfg.covariance_floor_theta**2])
         relative_cov = _spd(cfg.covariance_scale * result.covariance) + floor
         innovation = relative(predicted, result.pose)
         # The innovation is in the predicted pose's frame; its covariance there.
-        frame = np.eye(3)
-        frame[:2, :2] = rotation(-predicted[2])
         spread = frame @ (window_cov + relative_cov) @ frame.T
         chi2_value = float(innovation @ np.linalg.solve(spread, innovation))
         if chi2_value > cfg.consistency_gate:
@@ -657,8 +746,18 @@ class LoopCloser:
                         relative_cov=relative_cov, registration_cov=_spd(result.covariance),
                         inliers=int(result.correspondences),
                         inlier_ratio=float(result.inlier_ratio), rms=float(result.rms),
-                        score=found.score, ambiguity=found.ambiguity,
+                        score=float(found.scores[chosen]), ambiguity=ambiguity,
                         innovation_chi2=chi2_value)
+
+    def _flatness(self, field: LikelihoodField, source: np.ndarray, pose: np.ndarray,
+                  score: float) -> float:
+        """The best score of the scan shifted by ``flatness_shift`` in one of 8 directions
+        from ``pose`` (target frame), over the score at ``pose``."""
+        angles = np.arange(8) * (np.pi / 4.0)
+        shifts = self.config.flatness_shift * np.column_stack((np.cos(angles), np.sin(angles)))
+        placed = transform_points(pose, source)
+        best = max(field.score(placed + shift) for shift in shifts)
+        return best / score if score > 0.0 else 1.0
 
     def _close_loops(self, current: int, pose_cov: np.ndarray,
                      sensor_origin: np.ndarray | None) -> LoopEvent | None:
@@ -675,6 +774,7 @@ class LoopCloser:
             accepted.append(outcome)
         if not accepted:
             return None
+        self._tree = None  # new paths (and new poses after the back end)
         edges = [self._add_edge(a.keyframe, current, a.relative, a.relative_cov, LOOP)
                  for a in accepted]
         corrections = optimized_pose = optimization = None

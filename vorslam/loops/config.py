@@ -59,6 +59,10 @@ class LoopConfig:
             "robot ('graph': odometry and accepted loop edges, the least uncertain path), "
             "from the pose covariances given to add_scan ('pose': the robot's now plus the "
             "keyframe's when it was made, their correlation ignored), or the smaller ('min')")
+    search_covariance_scale: float = param(
+        1.0, unit="", min=0.0,
+        doc="the relative pose's covariance is multiplied by this before it sizes the "
+            "window and the consistency gate (for odometry errors its covariance misses)")
     search_margin_xy: float = param(0.3, unit="m", min=0.0,
                                     doc="translation added to the search half-width")
     search_margin_theta: float = param(math.radians(3.0), unit="rad", min=0.0,
@@ -77,23 +81,42 @@ class LoopConfig:
         math.radians(1.0), unit="rad", min=math.radians(0.05),
         doc="correlative search: heading spacing")
     search_coarse_factor: int = param(
-        4, unit="cells", min=1,
-        doc="correlative search: a coarse cell (branch and bound) is this many cells wide")
+        4, unit="", min=2,
+        doc="correlative search: branch and bound splits a block into this many × this many")
     search_max_points: int = param(
         150, unit="points", min=10,
         doc="correlative search: the scan is scored by an even subsample of this many points")
+    search_peaks: int = param(
+        4, unit="peaks", min=1,
+        doc="correlative search: distinct peaks found (the best and its competitors)")
+    search_peak_ratio: float = param(
+        0.5, unit="", min=0.0, max=1.0,
+        doc="correlative search: competitors are sought down to this fraction of the best")
+    prior_weight: float = param(
+        1.0, unit="", min=0.0,
+        doc="a peak is ranked by score × exp(-prior_weight · d² / 2), d² its squared "
+            "Mahalanobis distance from the prediction under the window's covariance (0 = "
+            "by score alone): a look-alike place far from where the robot should be loses "
+            "to the right one even when the submap explains the scan less well there")
     min_score: float = param(
         0.5, unit="", min=0.0, max=1.0,
         doc="reject 'low_score': the best pose puts less than this fraction of the scan "
             "on the submap (mean likelihood)")
     max_ambiguity: float = param(
         0.9, unit="", min=0.0, max=1.0,
-        doc="reject 'ambiguous': a distinct pose of the window scores at least this fraction "
+        doc="reject 'ambiguous': a distinct peak of the window ranks at least this fraction "
             "of the best (equal pilasters, a featureless corridor)")
     ambiguity_distance: float = param(
         0.5, unit="m", min=0.0, doc="a competitor is distinct when farther than this ...")
     ambiguity_angle: float = param(math.radians(10.0), unit="rad", min=0.0,
                                    doc="... or turned more than this from the best pose")
+    flatness_shift: float = param(
+        0.2, unit="m", min=0.0,
+        doc="reject 'degenerate' when the scan shifted this far in some direction from the "
+            "chosen pose still scores max_flatness of it (a corridor: ICP's covariance is "
+            "over-confident along it)")
+    max_flatness: float = param(0.95, unit="", min=0.0, max=1.0,
+                                doc="... at least this fraction (1 = no test)")
     # ---- acceptance (DESIGN step 10: >= 100 points, RMS <= 0.05 m)
     min_points: int = param(100, unit="points", min=4,
                             doc="reject 'too_few_points': fewer scan points paired by ICP")
@@ -107,6 +130,12 @@ class LoopConfig:
         doc="reject 'inconsistent': the match's squared Mahalanobis distance from the "
             "prediction (window plus match covariance) is above this (14.16: the 3-sigma "
             "confidence of the window, chi2(3) at 0.9973)")
+    max_icp_shift: float = param(
+        0.15, unit="m", min=0.0,
+        doc="reject 'unstable': ICP moved farther than this from the search's peak (it slid "
+            "along a weakly constrained direction, e.g. a corridor, out of the peak's basin)")
+    max_icp_turn: float = param(math.radians(2.0), unit="rad", min=0.0,
+                                doc="... or turned more than this from it")
     icp_max_points: int = param(
         400, unit="points", min=10, doc="ICP registers an even subsample of this many points")
     icp_fine_distance: float = param(

@@ -2,30 +2,32 @@
 
 ICP converges only from within a few decimetres and degrees; at a revisit the drift is
 larger. So the scan is first placed by exhaustive search over a window of headings and
-translations (Olson 2009; Hess et al. 2016), two resolution levels with branch and bound:
+translations (Olson 2009; Hess et al. 2016), exact over the discretised window by
+branch and bound:
 
 1. the target points (a submap, target frame) are rasterised at ``resolution`` into a
    likelihood field ``L = exp(-d² / 2σ²)`` (``d``: distance to the nearest target point);
-2. a coarse field ``C`` holds the maximum of ``L`` over blocks of ``factor × factor``
-   cells, so a coarse score (mean of ``C`` over the scan points) bounds from above every
-   fine score of the translations inside that block;
-3. for every heading of the window the coarse scores of all blocks are computed at once;
-   blocks are refined in order of their bound until the bound falls below the best fine
-   score found (the result is the exact maximum over the discretised window).
+2. level ``l`` of a hierarchy holds the maximum of ``L`` over blocks of ``factor^l ×
+   factor^l`` cells, so the mean over the scan points of level ``l`` at a block's corner
+   bounds from above every score of the translations inside that block;
+3. a best-first search over (heading, block) nodes, starting from the top level for
+   every heading, splits the most promising node into its ``factor²`` children; the first
+   finest-level node taken off the queue is the best pose.
 
 The score is the mean likelihood over the scan points: the fraction of the scan that lies
-on the target, in [0, 1]. A second search outside a neighbourhood of the best pose gives
-the best *distinct* competitor, whose score ratio to the best says whether the place is
-ambiguous (a corridor of equal pilasters, a featureless corridor).
+on the target, in [0, 1]. The same search continued outside neighbourhoods of the peaks
+found so far gives the next *distinct* peaks: several of similar score mean an ambiguous
+place (a corridor of equal pilasters, a featureless corridor).
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
+from scipy.ndimage import distance_transform_edt, maximum_filter
 
 from vorslam.geometry import rotation, wrap_angle
 
@@ -40,83 +42,120 @@ class SearchWindow:
 
 @dataclass(frozen=True)
 class SearchResult:
-    """The best pose of a correlative search.
+    """The distinct peaks of a correlative search, best first.
 
     Attributes:
-        pose: ``(3,)`` pose of the source frame in the target frame (m, rad).
-        score: its mean likelihood over the source points, in [0, 1].
-        competitor_score: the best score outside ``exclusion`` of ``pose`` (0 if none
-            found above ``ratio_of_interest`` × score).
-        competitor_pose: its pose, or None.
-        headings: headings evaluated; blocks: coarse blocks refined.
+        scores: ``(P,)`` mean likelihood over the source points of each peak, in [0, 1],
+            decreasing; P = 0 when nothing reached ``min_score``.
+        poses: ``(P, 3)`` their poses (source frame in the target frame, m and rad). Peak
+            ``p`` is the best pose outside the exclusion zones of peaks ``0..p-1``; only
+            peaks of at least ``ratio_of_interest`` × the best are sought.
+        headings: headings of the window; nodes: search nodes expanded.
     """
 
-    pose: np.ndarray
-    score: float
-    competitor_score: float
-    competitor_pose: np.ndarray | None
+    scores: np.ndarray
+    poses: np.ndarray
     headings: int
-    blocks: int
+    nodes: int
+
+    @property
+    def score(self) -> float:
+        """The best score (0 when nothing reached ``min_score``)."""
+        return float(self.scores[0]) if len(self.scores) else 0.0
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """``(3,)`` the best pose, or None."""
+        return self.poses[0].copy() if len(self.scores) else None
 
     @property
     def ambiguity(self) -> float:
-        """``competitor_score / score`` (0 = unique, 1 = two equal places)."""
-        return self.competitor_score / self.score if self.score > 0.0 else 1.0
+        """Second peak's score over the best's (0 = unique, 1 = two equal places)."""
+        if len(self.scores) < 2 or self.scores[0] <= 0.0:
+            return 0.0
+        return float(self.scores[1] / self.scores[0])
 
 
 class LikelihoodField:
-    """The likelihood field of target points (target frame, m) at two resolutions.
+    """The likelihood field of target points (target frame, m) and its max hierarchy.
 
     Args:
         points: ``(M, 2)`` target points, m.
-        resolution: fine cell edge, m.
+        resolution: cell edge, m.
         sigma: width of the likelihood around a point, m.
-        factor: coarse cells are ``factor`` × ``factor`` fine cells.
-        margin: the grid extends this far beyond the points, m (a translation window
-            reaching farther scores 0 there).
+        factor: each level's blocks are ``factor`` × ``factor`` blocks of the level below.
+        levels: number of levels above the finest.
+        region: optional ``(low (2,), high (2,))`` box (target frame, m) that the source
+            points can reach; target points farther outside it are left out.
     """
 
-    def __init__(self, points: np.ndarray, resolution: float, sigma: float, factor: int,
-                 margin: float) -> None:
+    def __init__(self, points: np.ndarray, resolution: float, sigma: float, factor: int = 4,
+                 levels: int = 2, region: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> None:
         points = np.asarray(points, dtype=float).reshape(-1, 2)
+        if region is not None:
+            # Only what a source point can reach matters (plus the likelihood's tail).
+            low_r = np.asarray(region[0]) - 4.0 * sigma
+            high_r = np.asarray(region[1]) + 4.0 * sigma
+            points = points[np.all((points >= low_r) & (points <= high_r), axis=1)]
         if len(points) == 0:
             raise ValueError("likelihood field of an empty target")
         self.resolution = float(resolution)
-        self.factor = int(factor)
-        pad = int(math.ceil(margin / resolution)) + self.factor + 1
-        low = points.min(axis=0)
-        high = points.max(axis=0)
+        self.factor = max(int(factor), 2)
+        # A border of empty cells wider than the likelihood's tail: every lookup outside
+        # the grid is clipped onto it and scores zero.
+        pad = int(math.ceil(4.0 * sigma / resolution)) + 2
+        low, high = points.min(axis=0), points.max(axis=0)
+        if region is not None:
+            # Cover all the source can reach (and the top blocks' corners), so that the
+            # search's lookups need no clipping.
+            extra = max(int(factor), 2) ** int(levels) * resolution
+            low = np.minimum(low, np.asarray(region[0]) - extra)
+            high = np.maximum(high, np.asarray(region[1]) + extra)
         self.origin = low - pad * resolution
-        shape = (np.ceil((high - self.origin) / resolution).astype(int) + pad + 1)
+        shape = np.ceil((high - self.origin) / resolution).astype(int) + pad + 1
         cells = np.floor((points - self.origin) / resolution).astype(int)
         occupied = np.zeros(shape, dtype=bool)
         occupied[cells[:, 0], cells[:, 1]] = True
-        # Distance from a cell centre to the nearest occupied cell centre, m.
         distance = distance_transform_edt(~occupied) * resolution
-        self.fine = np.exp(-0.5 * (distance / sigma) ** 2)
-        # coarse[i, j] = max of fine[i:i+f, j:j+f]: an upper bound for translations in it.
-        f = self.factor
-        padded = np.pad(self.fine, ((0, f - 1), (0, f - 1)))
-        windows = np.lib.stride_tricks.sliding_window_view(padded, (f, f))
-        self.coarse = windows.max(axis=(2, 3))
-        self.shape = self.fine.shape
+        fine = np.exp(-0.5 * (distance / sigma) ** 2)
+        fine[0, :] = fine[-1, :] = fine[:, 0] = fine[:, -1] = 0.0
+        self.shape = fine.shape
+        # grids[l][i, j] = max of fine[i:i+f^l, j:j+f^l] (origin -(size // 2) puts the
+        # filter's window there; zero beyond the grid).
+        self.grids = [fine.ravel()]
+        for level in range(1, int(levels) + 1):
+            size = self.factor**level
+            block = maximum_filter(fine, size=size, origin=-(size // 2), mode="constant",
+                                   cval=0.0)
+            self.grids.append(block.ravel())
+
+    @property
+    def levels(self) -> int:
+        """Levels above the finest."""
+        return len(self.grids) - 1
 
     def cells(self, points: np.ndarray) -> np.ndarray:
         """Integer cell indices ``(N, 2)`` of points ``(N, 2)`` in the target frame."""
         return np.floor((points - self.origin) / self.resolution).astype(np.intp)
 
-    @staticmethod
-    def _lookup(grid: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
-        inside = (ix >= 0) & (ix < grid.shape[0]) & (iy >= 0) & (iy < grid.shape[1])
-        values = np.zeros(ix.shape)
-        values[inside] = grid[ix[inside], iy[inside]]
-        return values
+    def lookup(self, level: int, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        """Values of level ``level`` at cells ``(ix, iy)`` (any shape; zero outside)."""
+        ix = np.clip(ix, 0, self.shape[0] - 1)
+        iy = np.clip(iy, 0, self.shape[1] - 1)
+        return self.grids[level][ix * self.shape[1] + iy]
+
+    def score(self, points: np.ndarray) -> float:
+        """Mean fine likelihood of ``(N, 2)`` points (target frame)."""
+        cells = self.cells(points)
+        return float(self.lookup(0, cells[:, 0], cells[:, 1]).mean())
 
 
 def correlative_search(source: np.ndarray, field: LikelihoodField, window: SearchWindow,
                        angle_step: float, exclusion_xy: float = 0.5,
                        exclusion_theta: float = math.radians(10.0),
-                       ratio_of_interest: float = 0.8) -> SearchResult:
+                       ratio_of_interest: float = 0.8, min_score: float = 0.0,
+                       max_peaks: int = 2, batch: int = 64) -> SearchResult:
     """The pose in ``window`` that puts ``source`` best onto the field's target.
 
     Args:
@@ -124,10 +163,14 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
         field: the target's likelihood field.
         window: the poses searched (source frame in the target frame).
         angle_step: heading spacing, rad.
-        exclusion_xy, exclusion_theta: a competitor must lie farther than this from the
-            best pose (m, or rad in heading).
-        ratio_of_interest: the competitor search stops once no block can reach this
-            fraction of the best score.
+        exclusion_xy, exclusion_theta: a peak must lie farther than this from every
+            earlier peak in translation (m) or in heading (rad).
+        ratio_of_interest: peaks after the best are sought down to this fraction of the
+            best score.
+        min_score: poses scoring below this are not searched for (no peak then).
+        max_peaks: at most this many peaks (the best and its distinct competitors).
+        batch: nodes split together in one vectorised step (more does extra work, fewer
+            costs Python overhead; the result is the same).
 
     Returns:
         The :class:`SearchResult`.
@@ -141,90 +184,114 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
     f = field.factor
     n_theta = int(math.floor(half[2] / angle_step + 1e-9))
     thetas = center[2] + angle_step * np.arange(-n_theta, n_theta + 1)
-    # Translation offsets in fine cells, block starts every f cells.
     n_x = int(math.ceil(half[0] / res))
     n_y = int(math.ceil(half[1] / res))
-    starts_x = np.arange(-n_x, n_x + 1, f)
-    starts_y = np.arange(-n_y, n_y + 1, f)
+    # The top level: the lowest whose blocks span the window in a few per axis.
+    top = 0
+    while top < field.levels and f**top * 4 < 2 * max(n_x, n_y) + 1:
+        top += 1
+    size = np.array([f**level for level in range(top + 1)])
+    base = np.array([field.cells(source @ rotation(theta).T + center[:2]) for theta in thetas])
+    base_x, base_y = base[:, :, 0], base[:, :, 1]          # (T, N)
+    reach = n_x + n_y + int(size[top])
+    clip = (base_x.min() - reach < 0 or base_y.min() - reach < 0
+            or base_x.max() + reach >= field.shape[0] or base_y.max() + reach >= field.shape[1])
+    width = field.shape[1]
+    inverse_n = 1.0 / base_x.shape[1]
 
-    base = []            # (T, N, 2) cell indices of the points at each heading, zero offset
-    coarse = np.empty((len(thetas), len(starts_x), len(starts_y)))
-    for k, theta in enumerate(thetas):
-        moved = source @ rotation(theta).T + center[:2]
-        cells = field.cells(moved)
-        base.append(cells)
-        ix = cells[:, 0][:, None, None] + starts_x[None, :, None]
-        iy = cells[:, 1][:, None, None] + starts_y[None, None, :]
-        ix, iy = np.broadcast_arrays(ix, iy)
-        coarse[k] = LikelihoodField._lookup(field.coarse, ix, iy).mean(axis=0)
-    base = np.array(base)
-    order = np.argsort(-coarse, axis=None, kind="stable")
-    bounds = coarse.ravel()[order]
-    fine_offsets = np.stack(np.meshgrid(np.arange(f), np.arange(f), indexing="ij"),
-                            axis=-1).reshape(-1, 2)
+    def bounds(level: int, k: np.ndarray, ox: np.ndarray, oy: np.ndarray) -> np.ndarray:
+        """Scores (level 0) or bounds ``(B,)`` of nodes at headings ``k``, offsets ``ox, oy``."""
+        ix = base_x[k] + ox[:, None]
+        iy = base_y[k] + oy[:, None]
+        if clip:
+            return field.lookup(level, ix, iy).sum(axis=1) * inverse_n
+        return field.grids[level][ix * width + iy].sum(axis=1) * inverse_n
 
-    def refine(flat: np.ndarray, exclude: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """Best fine score and its pose for each coarse block ``flat`` (indices), among the
-        poses distinct from ``exclude`` if given."""
-        k, a, b = np.unravel_index(flat, coarse.shape)
-        off_x = starts_x[a][:, None] + fine_offsets[None, :, 0]      # (B, f²)
-        off_y = starts_y[b][:, None] + fine_offsets[None, :, 1]
-        ix = base[k][:, :, 0][:, None, :] + off_x[:, :, None]        # (B, f², N)
-        iy = base[k][:, :, 1][:, None, :] + off_y[:, :, None]
-        scores = LikelihoodField._lookup(field.fine, ix, iy).mean(axis=2)
-        # Offsets outside the window (the last block may overhang) do not count.
-        inside = (np.abs(off_x) <= n_x) & (np.abs(off_y) <= n_y)
-        if exclude is not None:
-            far_xy = np.hypot(center[0] + res * off_x - exclude[0],
-                              center[1] + res * off_y - exclude[1]) > exclusion_xy
-            far_theta = np.abs(wrap_angle(thetas[k] - exclude[2])) > exclusion_theta
-            inside &= far_xy | far_theta[:, None]
-        scores = np.where(inside, scores, -1.0)
-        best = np.argmax(scores, axis=1)
-        rows = np.arange(len(flat))
-        poses = np.column_stack((center[0] + res * off_x[rows, best],
-                                 center[1] + res * off_y[rows, best], thetas[k]))
-        return scores[rows, best], poses
+    # Root nodes: every heading × the top-level blocks covering [-n, n] on each axis.
+    grid_x, grid_y = np.meshgrid(np.arange(-n_x, n_x + 1, size[top]),
+                                 np.arange(-n_y, n_y + 1, size[top]), indexing="ij")
+    grid_x, grid_y = grid_x.ravel(), grid_y.ravel()
+    heap: list[tuple[float, int, int, int, int]] = []
+    for k in range(len(thetas)):
+        values = bounds(top, np.full(len(grid_x), k), grid_x, grid_y)
+        keep = values >= ratio_of_interest * min_score
+        heap += [(-value, top, k, x, y) for value, x, y
+                 in zip(values[keep].tolist(), grid_x[keep].tolist(), grid_y[keep].tolist(),
+                        strict=True)]
+    heapq.heapify(heap)
+    child_x, child_y = (a.ravel() for a in np.meshgrid(np.arange(f), np.arange(f),
+                                                       indexing="ij"))
+    expanded = 0
+    peaks: list[np.ndarray] = []
 
-    batch = 16
-    best_score, best_pose, blocks = -1.0, center.copy(), 0
-    position = 0
-    while position < len(order) and bounds[position] > best_score:
-        chunk = order[position:position + batch]
-        scores, poses = refine(chunk)
-        blocks += len(chunk)
-        top = int(np.argmax(scores))
-        if scores[top] > best_score:
-            best_score, best_pose = float(scores[top]), poses[top]
-        position += len(chunk)
+    def far_enough(level: int, k: int, ox: int, oy: int) -> bool:
+        """Whether the node may hold a pose outside the exclusion zones of all peaks."""
+        span = res * (size[level] - 1)
+        for peak in peaks:
+            if abs(wrap_angle(thetas[k] - peak[2])) > exclusion_theta:
+                continue
+            x0 = center[0] + res * ox - peak[0]
+            y0 = center[1] + res * oy - peak[1]
+            if level == 0:
+                if math.hypot(x0, y0) <= exclusion_xy:
+                    return False
+            elif math.hypot(max(abs(x0), abs(x0 + span)), max(abs(y0), abs(y0 + span))) \
+                    <= exclusion_xy:
+                return False
+        return True
 
-    # The best distinct competitor: blocks whose poses all lie near the best are skipped.
-    k_all, a_all, b_all = np.unravel_index(order, coarse.shape)
-    near_theta = np.abs(wrap_angle(thetas[k_all] - best_pose[2])) <= exclusion_theta
-    block_x = center[0] + res * (starts_x[a_all] + 0.5 * (f - 1))
-    block_y = center[1] + res * (starts_y[b_all] + 0.5 * (f - 1))
-    block_reach = math.sqrt(2.0) * 0.5 * (f - 1) * res
-    near_xy = (np.hypot(block_x - best_pose[0], block_y - best_pose[1]) + block_reach
-               <= exclusion_xy)
-    candidates = order[~(near_theta & near_xy)]
-    candidate_bounds = coarse.ravel()[candidates]
-    competitor_score, competitor_pose = 0.0, None
-    floor = ratio_of_interest * best_score
-    position = 0
-    while (position < len(candidates) and candidate_bounds[position] > floor
-           and candidate_bounds[position] > competitor_score):
-        chunk = candidates[position:position + batch]
-        scores, poses = refine(chunk, best_pose)
-        blocks += len(chunk)
-        top = int(np.argmax(scores))
-        if scores[top] > competitor_score:
-            competitor_score, competitor_pose = float(scores[top]), poses[top]
-        position += len(chunk)
-    if competitor_score < floor:
-        competitor_score, competitor_pose = 0.0, None
-    best_pose = best_pose.copy()
-    best_pose[2] = wrap_angle(best_pose[2])
-    return SearchResult(pose=best_pose, score=max(best_score, 0.0),
-                        competitor_score=competitor_score, competitor_pose=competitor_pose,
-                        headings=len(thetas), blocks=blocks)
+    # Nodes below prune can hold neither the best (>= min_score) nor a competitor worth
+    # knowing (>= ratio_of_interest × best >= ratio_of_interest × min_score).
+    prune = ratio_of_interest * min_score
+
+    def pop_best(floor: float, distinct: bool) -> tuple[float, np.ndarray] | None:
+        """The best finest-level node at or above ``floor`` (outside the peaks' zones)."""
+        nonlocal expanded
+        while heap:
+            negative, level, k, ox, oy = heap[0]
+            if -negative < floor:
+                return None
+            if level == 0:
+                heapq.heappop(heap)
+                if (abs(ox) <= n_x and abs(oy) <= n_y
+                        and (not distinct or far_enough(0, k, ox, oy))):
+                    return -negative, np.array([center[0] + res * ox, center[1] + res * oy,
+                                                thetas[k]])
+                continue
+            nodes = []
+            while heap and len(nodes) < batch and heap[0][1] > 0 and -heap[0][0] >= floor:
+                node = heapq.heappop(heap)
+                if not distinct or far_enough(*node[1:]):
+                    nodes.append(node)
+            if not nodes:
+                continue
+            expanded += len(nodes)
+            levels = np.array([n[1] for n in nodes])
+            for level in np.unique(levels).tolist():
+                rows = [n for n, lv in zip(nodes, levels.tolist(), strict=True) if lv == level]
+                span = int(size[level - 1])
+                k = np.repeat([n[2] for n in rows], len(child_x))
+                ox = (np.array([n[3] for n in rows])[:, None] + span * child_x).ravel()
+                oy = (np.array([n[4] for n in rows])[:, None] + span * child_y).ravel()
+                ok = ((ox <= n_x) & (ox + span - 1 >= -n_x)
+                      & (oy <= n_y) & (oy + span - 1 >= -n_y))
+                k, ox, oy = k[ok], ox[ok], oy[ok]
+                values = bounds(level - 1, k, ox, oy)
+                keep = values >= (floor if distinct else prune)
+                for value, kk, x, y in zip(values[keep].tolist(), k[keep].tolist(),
+                                           ox[keep].tolist(), oy[keep].tolist(), strict=True):
+                    heapq.heappush(heap, (-value, level - 1, kk, x, y))
+        return None
+
+    scores: list[float] = []
+    found = pop_best(min_score, distinct=False)
+    while found is not None:
+        scores.append(found[0])
+        peaks.append(found[1])
+        if len(peaks) >= max_peaks:
+            break
+        found = pop_best(max(ratio_of_interest * scores[0], 1e-12), distinct=True)
+    poses = np.array(peaks).reshape(-1, 3)
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    return SearchResult(scores=np.array(scores), poses=poses, headings=len(thetas),
+                        nodes=expanded)
