@@ -49,10 +49,14 @@ class ShapeCheckConfig:
                          doc="points nearer than this to the corner (its own walls) ignored")
     gap: float = param(0.4, unit="m", min=0.0,
                        doc="empty runs of bins between points closer than this are filled")
-    vs_max: float = param(3.0, unit="m^2", min=0.0,
-                          doc="a pair fails when VS exceeds this (paper: 0.2)")
-    vb_max: float = param(2.3, unit="rad", min=0.0,
-                          doc="a pair fails when VB exceeds this (paper: pi/6)")
+    # The thresholds are a loose veto set by the association study (README): about the
+    # 99.5-99.9th percentile of the right NN proposals, so the check costs ~1.3 % of them.
+    vs_max: float = param(5.8, unit="m^2", min=0.0,
+                          doc="a pair fails when VS exceeds this (paper: 0.2; study: the "
+                              "99.9th percentile of right pairs)")
+    vb_max: float = param(5.1, unit="rad", min=0.0,
+                          doc="a pair fails when VB exceeds this (paper: pi/6; study: the "
+                              "99.9th percentile of right pairs)")
     icp_fitness: bool = param(True, unit="",
                               doc="also score pairs by ICP fitness (beyond the paper)")
     icp_outlier_distance: float = param(
@@ -63,16 +67,20 @@ class ShapeCheckConfig:
         0.05, unit="m", min=0.0,
         doc="both sides are thinned to one point per square of this size before the ICP "
             "fitness (cost bound; 0 = no thinning)")
-    icp_outlier_max: float = param(0.3, unit="", min=0.0, max=1.0,
-                                   doc="a pair fails when the ICP outlier fraction exceeds this")
+    icp_outlier_max: float = param(
+        0.65, unit="", min=0.0, max=1.0,
+        doc="a pair fails when the ICP outlier fraction exceeds this (study: the 99.5th "
+            "percentile of right pairs)")
     icp_shift_max: float = param(
-        1.5, unit="m", min=0.0,
-        doc="a pair fails when the ICP correction is larger (translation + rotation at 1 m)")
+        2.4, unit="m", min=0.0,
+        doc="a pair fails when the ICP correction is larger (translation + rotation at 1 m; "
+            "study: the 99.9th percentile of right pairs)")
     icp_d2_max: float = param(
-        30.0, unit="", min=0.0,
+        1300.0, unit="", min=0.0,
         doc="a pair fails when the ICP correction, as a squared Mahalanobis distance under "
             "the corner's and the feature's covariances, exceeds this (a right pair's "
-            "correction only undoes the corner's own extraction error)")
+            "correction only undoes the corner's own extraction error; study: the 99th "
+            "percentile of right pairs, whose ICP sometimes slides along a corridor)")
     min_side_points: int = param(
         30, unit="points", min=1,
         doc="a side with fewer points makes the check 'unknown' (NN decides)")
