@@ -494,12 +494,14 @@ class SLAM:
                        gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:
         """VorSLAM's association (DESIGN step 5): NN proposes, the shapes decide.
 
-        The nearest ``max_candidates`` gated candidates of each observation are scored;
-        among those that pass, the best ICP fitness (or VS without ICP) wins. A nearest
-        candidate whose sides are too thin to compare is ``unknown``: NN decides. When
-        every candidate fails the observation is rejected: it neither updates nor creates
-        a feature. At most one observation per feature (the smaller D² wins), and a set
-        of pairs that revisits features last seen long ago must be jointly compatible.
+        With ``shape.choice = "veto"`` only NN's proposal is scored and a failed check
+        rejects the observation; with ``"nearest"`` the gated candidates are scored in D²
+        order and the first that passes wins; with ``"best"`` the passing candidate with
+        the best ICP fitness (or VS without ICP) wins. A nearest candidate whose sides are
+        too thin to compare is ``unknown``: NN decides. When every candidate checked fails
+        the observation is rejected: it neither updates nor creates a feature. At most one
+        observation per feature (the smaller D² wins), and a set of pairs that revisits
+        features last seen long ago must be jointly compatible.
         """
         cfg = self.config.shape
         m = len(observations)
@@ -507,11 +509,16 @@ class SLAM:
         assigned_d2 = np.full(m, np.inf)
         passed: list[list[int]] = [[] for _ in range(m)]
         for j in range(m):
-            candidates = gating.candidates[j][: cfg.max_candidates]
+            limit = 1 if cfg.choice == "veto" else cfg.max_candidates
+            candidates = gating.candidates[j][:limit]
             if len(candidates) == 0:
                 continue
-            scores = [self._score(c, points_robot, observations.z[j], observations.cov[j])
-                      for c in candidates]
+            scores = []
+            for c in candidates:
+                scores.append(self._score(c, points_robot, observations.z[j],
+                                          observations.cov[j]))
+                if cfg.choice == "nearest" and scores[-1].verdict == PASS:
+                    break  # the nearest candidate that passes: no need to score the rest
             if scores[0].verdict == UNKNOWN:
                 assigned[j], assigned_d2[j] = candidates[0], gating.d2[j][0]
                 self._log_score(rows[j], scores[0])
@@ -523,7 +530,8 @@ class SLAM:
                 self._log_score(rows[j], scores[0])
                 rows[j].reason = "shape_check_failed:" + scores[0].reason
                 continue
-            best = min(ok, key=lambda k: (_fitness(scores[k]), gating.d2[j][k]))
+            best = (min(ok, key=lambda k: (_fitness(scores[k]), gating.d2[j][k]))
+                    if cfg.choice == "best" else ok[0])
             assigned[j], assigned_d2[j] = candidates[best], gating.d2[j][best]
             self._log_score(rows[j], scores[best])
         for slot in np.unique(assigned[assigned >= 0]):

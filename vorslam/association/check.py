@@ -86,6 +86,12 @@ class ShapeCheckConfig:
         doc="a side with fewer points makes the check 'unknown' (NN decides)")
     max_candidates: int = param(3, unit="candidates", min=1,
                                 doc="gated candidates checked per observation, nearest first")
+    choice: str = param(
+        "veto", unit="", choices=("veto", "nearest", "best"),
+        doc="which candidate an observation gets: 'veto' = NN's proposal unless its check "
+            "fails (then none), 'nearest' = the nearest candidate (D²) that passes, "
+            "'best' = the passing candidate with the best score (DESIGN's wording); the "
+            "study measured 'best' accepting more wrong pairs than NN alone")
     icp_every_method: bool = param(
         False, unit="",
         doc="methods nn and jcbb: also compute the ICP fitness of their NN pairs (VS and VB "
@@ -95,7 +101,8 @@ class ShapeCheckConfig:
         doc="a pair is a revisit when its feature was last seen more than this many steps "
             "ago; a set of pairs with a revisit must also be jointly compatible")
 
-    PAPER = {"mode": "paper", "vs_max": 0.2, "vb_max": float(np.pi / 6), "icp_fitness": False}
+    PAPER = {"mode": "paper", "vs_max": 0.2, "vb_max": float(np.pi / 6), "icp_fitness": False,
+             "choice": "nearest"}
 
 
 @dataclass(frozen=True)
