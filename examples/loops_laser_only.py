@@ -90,10 +90,10 @@ def run_laser_loops(scans: list, odometry_config: LaserOdometryConfig,
         event = closer.add_scan(scan.index, pose, pose_cov, points, result.increment,
                                 result.covariance, sensor_origin=scan.laser_pose[:2])
         if event is not None:
-            # The robot follows the graph; it is now as certain as the map it matched.
+            # The robot follows the graph; as certain as the keyframe it matched plus the match.
             pose = event.optimized_pose if event.optimized_pose is not None \
                 else event.measured_pose
-            pose_cov = event.covariance
+            pose_cov = event.absolute_covariance
         end = time.perf_counter()
         odometry_ms.append(1e3 * (middle - start))
         loop_ms.append(1e3 * (end - middle))
@@ -119,6 +119,12 @@ def score(name: str, kind: str, reference: Path, times: np.ndarray, poses: np.nd
 
         trajectory = read_tum(reference)
         ref_times, ref_poses = trajectory.timestamps, trajectory.poses
+        if len(ref_poses) == len(poses) and not np.all(np.diff(ref_times) > 0.0):
+            # vorslam perturb writes one reference pose per scan; some logs' timestamps are
+            # constant or jump back, so pair them by order.
+            out = absolute_trajectory_error(poses, ref_poses).as_dict()
+            out["matched"] = len(poses)
+            return out
     i_ref, i_est = match_times(ref_times, times, MATCH_TOLERANCE)
     out = absolute_trajectory_error(poses[i_est], ref_poses[i_ref]).as_dict()
     out["matched"] = int(len(i_est))

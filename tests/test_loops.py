@@ -81,7 +81,7 @@ def drive(sim, config: LoopConfig, seed: int, covariance_scale: float = 1.0,
         if event is not None:
             events.append(event)
             state["pose"] = event.optimized_pose.copy()
-            state["cov"] = event.covariance
+            state["cov"] = event.absolute_covariance
     return Run(closer, events, np.array(state["odometry"]), closer.keyframe_scan_indices())
 
 

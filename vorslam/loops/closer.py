@@ -19,13 +19,20 @@ filtered pose and covariance, its points and the motion since the previous scan:
    each distinct place (``candidate_gap``) is tried, at most ``max_candidates``.
 3. **Registration.** The scan is matched against a submap: the candidate and
    ``submap_keyframes`` chain neighbours each side, in the candidate's frame. A correlative
-   search (:mod:`vorslam.loops.search`) over the window ``prediction ± (search_sigmas·σ +
-   margin)`` (capped) finds the best pose and its best distinct competitor; ICP
-   (:mod:`scanmatch`) refines it and gives the covariance.
-4. **Acceptance** only on: a search score of at least ``min_score`` and no competitor
-   within ``max_ambiguity`` of it (look-alike places), a non-degenerate ICP with at least
-   ``min_points`` pairs, ``min_inlier_ratio`` of the scan paired and RMS at most
-   ``max_rms``, and a result consistent with the prediction (``consistency_gate``). The
+   search (:mod:`vorslam.loops.search`) over the window ``prediction ± sqrt((search_sigmas
+   · σ)² + margin²)`` (capped; σ from the relative covariance times
+   ``search_covariance_scale``) finds the distinct peaks of the score; each is ranked by
+   its score times the prior ``exp(-prior_weight · d² / 2)`` (``d²``: its squared
+   Mahalanobis distance from the prediction), so a look-alike place far from where the
+   robot should be loses to the right one. ICP (:mod:`scanmatch`) refines the chosen peak
+   and gives the covariance.
+4. **Acceptance** only on: a score of at least ``min_score``; no other peak ranked within
+   ``max_ambiguity`` of it (look-alike places); a score that drops by more than
+   ``1 - max_flatness`` when the scan is shifted by ``flatness_shift`` in any direction
+   (else a corridor: ``degenerate``); an ICP that is not degenerate, pairs at least
+   ``min_points`` points and ``min_inlier_ratio`` of the scan with an RMS of at most
+   ``max_rms``, and stays within ``max_icp_shift`` / ``max_icp_turn`` of the peak
+   (``unstable``); a result consistent with the prediction (``consistency_gate``). The
    loop's covariance is the ICP's times ``covariance_scale`` plus a floor.
 5. **Back end** (``optimize_on_loop``). The loop edge joins the graph and the graph is
    solved (least squares, then robust, :mod:`vorslam.loops.graph`); a new loop the robust
@@ -81,6 +88,9 @@ class LoopEvent:
         covariance: ``(3, 3)`` its covariance (SPD): the loop's covariance rotated into the
             world frame; the keyframe's own uncertainty and its correlation with the robot
             are not in it, which ``covariance_scale`` inflates for.
+        absolute_covariance: ``(3, 3)`` ``covariance`` plus the keyframe's own uncertainty
+            (the pose covariance it was made with, carried through the match): the robot's
+            world-frame covariance after the loop for a caller without a filter of its own.
         relative: ``(3,)`` the scan's pose in the keyframe's frame.
         relative_cov: ``(3, 3)`` its covariance (ICP's × covariance_scale + floor; SPD).
         registration_cov: ``(3, 3)`` the ICP covariance before inflation.
@@ -100,6 +110,7 @@ class LoopEvent:
     current_keyframe: int
     measured_pose: np.ndarray
     covariance: np.ndarray
+    absolute_covariance: np.ndarray
     relative: np.ndarray
     relative_cov: np.ndarray
     registration_cov: np.ndarray
@@ -383,6 +394,10 @@ class LoopCloser:
             "failure_names": np.array(list(self._failures)),
             "failure_values": np.array(list(self._failures.values()), dtype=np.int64),
         })
+        if self._tree is not None:  # the cache, so that a resumed run decides identically
+            state.update({"tree_source": np.array(self._tree.source),
+                          "tree_nodes": self._tree.nodes, "tree_poses": self._tree.poses,
+                          "tree_covariances": self._tree.covariances})
         return state
 
     @classmethod
@@ -421,6 +436,11 @@ class LoopCloser:
         closer._failures = {str(k): int(v) for k, v in zip(state["failure_names"],
                                                            state["failure_values"],
                                                            strict=True)}
+        if "tree_source" in state:
+            closer._tree = _Tree(source=int(state["tree_source"]),
+                                 nodes=np.array(state["tree_nodes"], dtype=np.intp),
+                                 poses=np.array(state["tree_poses"], dtype=float),
+                                 covariances=np.array(state["tree_covariances"], dtype=float))
         return closer
 
     # ------------------------------------------------------------------ keyframes
@@ -810,11 +830,14 @@ class LoopCloser:
         best = max(accepted, key=lambda a: (a.inliers, a.score))
         poses = self.graph.poses
         measured = compose(poses[best.keyframe], best.relative)
-        _, jac = compose_jacobians(poses[best.keyframe], best.relative)
+        jac_keyframe, jac = compose_jacobians(poses[best.keyframe], best.relative)
+        covariance = _spd(jac @ best.relative_cov @ jac.T)
+        keyframe_cov = self._keyframes[best.keyframe].pose_cov
         return LoopEvent(
             index=self._keyframes[current].index, keyframe=best.keyframe,
-            current_keyframe=current, measured_pose=measured,
-            covariance=_spd(jac @ best.relative_cov @ jac.T), relative=best.relative,
+            current_keyframe=current, measured_pose=measured, covariance=covariance,
+            absolute_covariance=_spd(covariance + jac_keyframe @ keyframe_cov @ jac_keyframe.T),
+            relative=best.relative,
             relative_cov=best.relative_cov, registration_cov=best.registration_cov,
             inliers=best.inliers, inlier_ratio=best.inlier_ratio, rms=best.rms,
             score=best.score, ambiguity=best.ambiguity, innovation_chi2=best.innovation_chi2,
