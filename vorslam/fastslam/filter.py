@@ -86,12 +86,12 @@ from vorslam.pipeline import (
     MATCHED,
     NEW,
     REJECTED,
-    SLAM,
     AssociationRow,
     FeatureInfo,
     Oracle,
     StageTimer,
     StepRecord,
+    extract_observations,
 )
 from vorslam.scan import Scan
 from vorslam.voronoi import LocalMaps
@@ -330,9 +330,9 @@ class FastSLAM:
     # ------------------------------------------------------------------ 2. corners
     def _observe(self, scan: Scan) -> Observations:
         """The scan's corners, robot frame, as the EKF pipeline extracts them."""
-        # SLAM._extract_corners reads only the segmentation configuration: the particle
-        # filters see exactly the corners (and covariances) the EKF methods see.
-        _, observations = SLAM._extract_corners(self, scan)
+        # The EKF pipeline's own extraction: the particle filters see exactly the corners
+        # (and covariances) the EKF methods see.
+        _, observations = extract_observations(scan, self.config.segmentation)
         scale = self.params.observation_noise_scale
         if scale != 1.0 and len(observations):
             observations = Observations(observations.z, observations.cov * scale**2,
