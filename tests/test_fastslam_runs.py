@@ -80,16 +80,25 @@ def test_one_noiseless_particle_reproduces_the_true_trajectory(room, method) -> 
     assert slam.counters["rejected"] == 0
 
 
-def test_more_particles_give_a_smaller_mean_pose_error(room_runs) -> None:
+# (method, margin 1 -> 10 particles, margin 10 -> 50 particles), from measurements over
+# three sets of filter seeds (k, k + 100, k + 200): fastslam2 5.1-5.7 mm, 3.3-3.4 mm,
+# 2.9-3.2 mm (ratios 1.47-1.76 and 1.08-1.14); ufastslam 4.9-5.6 mm, 3.2-3.4 mm,
+# 2.8-3.1 mm (ratios 1.50-1.77 and 1.045-1.22). The iterated proposal already does well
+# with 10 particles, so 50 gain it less: its second margin is smaller.
+TREND_MARGINS = (("fastslam2", 1.3, 1.04), ("ufastslam", 1.3, 1.02))
+
+
+@pytest.mark.parametrize("method,margin_10,margin_50", TREND_MARGINS)
+def test_more_particles_give_a_smaller_mean_pose_error(room_runs, method, margin_10,
+                                                       margin_50) -> None:
     """Oracle association, twenty seeds of the square room: the error of the weighted
-    particle mean shrinks from 1 to 10 to 50 particles. Measured (three sets of filter
-    seeds): 5.1-5.7 mm, 3.3-3.4 mm, 2.9-3.2 mm, i.e. ratios 1.5-1.7 and 1.08-1.14."""
+    particle mean shrinks from 1 to 10 to 50 particles (margins above)."""
     errors = {}
     for n in (1, 10, 50):
         per_run = []
         for k, (sim, observations) in enumerate(room_runs):
-            slam = make_filter("fastslam2", n, sim, **{"fastslam.data_association": "oracle",
-                                                        "fastslam.seed": k})
+            slam = make_filter(method, n, sim, **{"fastslam.data_association": "oracle",
+                                                   "fastslam.seed": k})
             means = []
             for scan, obs in zip(sim.scans, observations, strict=True):
                 slam.step(scan, obs)
@@ -97,8 +106,8 @@ def test_more_particles_give_a_smaller_mean_pose_error(room_runs) -> None:
             means = np.array(means)
             per_run.append(np.hypot(*(means[:, :2] - sim.poses_true[:, :2]).T).mean())
         errors[n] = float(np.mean(per_run))
-    assert errors[1] > 1.3 * errors[10], errors
-    assert errors[10] > 1.04 * errors[50], errors
+    assert errors[1] > margin_10 * errors[10], errors
+    assert errors[10] > margin_50 * errors[50], errors
 
 
 def test_resampling_inside_the_filter_triggers_only_below_the_threshold(room) -> None:
@@ -117,6 +126,26 @@ def test_resampling_inside_the_filter_triggers_only_below_the_threshold(room) ->
     slam._resample(0, None)
     assert slam.counters["resamples"] == before + 1
     assert np.allclose(slam.log_weights, -np.log(10))
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.6, 1.0])
+def test_a_run_resamples_exactly_at_the_steps_below_the_threshold(room, threshold) -> None:
+    """Over a real run the filter resamples at every step whose N_eff (recorded before the
+    decision) is below threshold · N and at no other: never for 0, at every weighted step
+    for 1."""
+    sim = simulate(room, 10, steps=25)
+    slam = make_filter("fastslam2", 10, **{"fastslam.resample_threshold": threshold})
+    for scan in sim.scans:
+        slam.step(scan)
+    n_eff = np.array(slam.effective_sizes)
+    assert len(n_eff) == slam.steps_done - slam.counters["skipped_standstill"] > 20
+    below = int(np.sum(n_eff < threshold * slam.particles))
+    assert slam.counters["resamples"] == below
+    if threshold == 0.0:
+        assert below == 0
+    if threshold == 1.0:
+        # Only steps with no matched corner (the first ones) keep the weights uniform.
+        assert below >= len(n_eff) - 3
 
 
 def test_resampled_copies_share_maps_and_an_update_does_not_leak(worlds_dir) -> None:
