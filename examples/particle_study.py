@@ -26,6 +26,7 @@ table is printed and written to ``particle_study.md``.
 
     python examples/particle_study.py --out study            # the full study (~1 h)
     python examples/particle_study.py --out quick --seeds 1 --no-intel   # a smoke run
+    python examples/particle_study.py --out study --table-only   # table of runs.jsonl
 """
 
 from __future__ import annotations
@@ -138,10 +139,22 @@ def run_one(log: Path, run_dir: Path, config: Config, evaluate, keep: bool) -> d
 
 
 def load_done(path: Path) -> tuple[list[dict], set[tuple]]:
-    rows = []
+    """The runs already in ``runs.jsonl`` and their keys (dataset, seed, label, particles).
+    A line that is not a JSON object (e.g. cut by a kill) raises ``ValueError`` naming
+    the file and line: delete it and the run is redone."""
+    rows: list[dict] = []
+    keys: set[tuple] = set()
     if path.is_file():
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return rows, {(r["dataset"], r["seed"], r["method"], r["particles"]) for r in rows}
+        for number, line in enumerate(path.read_text().splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                keys.add((row["dataset"], row["seed"], row["method"], row["particles"]))
+            except (json.JSONDecodeError, KeyError, TypeError) as error:
+                raise ValueError(f"{path}:{number}: not a run record ({error})") from None
+            rows.append(row)
+    return rows, keys
 
 
 def simulations(out: Path, seeds: int) -> dict[tuple[str, int], Path]:
@@ -241,10 +254,18 @@ def main() -> None:
     parser.add_argument("--intel-seeds", type=int, default=2,
                         help="filter seeds of the particle filters on Intel")
     parser.add_argument("--keep-runs", action="store_true", help="keep every run folder")
+    parser.add_argument("--table-only", action="store_true",
+                        help="run nothing: make the table from OUT/runs.jsonl as it is")
     args = parser.parse_args()
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "runs.jsonl"
+    if args.table_only:
+        if not jsonl.is_file():
+            parser.error(f"--table-only: {jsonl} does not exist")
+        rows, _ = load_done(jsonl)
+        write_table(rows, out)
+        return
+    out.mkdir(parents=True, exist_ok=True)
     rows, done = load_done(jsonl)
     sims = simulations(out, args.seeds)
     plan = []
@@ -289,6 +310,11 @@ def main() -> None:
                                   "ate_rmse_m", "final_ate_rmse_m", "precision", "recall",
                                   "rel_all_m", "final_rel_all_m", "ms_per_step")),
                   flush=True)
+    write_table(rows, out)
+
+
+def write_table(rows: list[dict], out: Path) -> None:
+    """Print the markdown table of ``rows`` and write it to ``out/particle_study.md``."""
     text = table(rows)
     (out / "particle_study.md").write_text(text + "\n", encoding="utf-8")
     print(text)
