@@ -205,6 +205,7 @@ def table(rows: list[dict]) -> str:
                 f"{fmt(final('duplicates'), 1)} | {fmt([r['ms_per_step'] for r in sel], 1)} | "
                 f"{neff} |")
         lines.append("")
+    lines += paired(rows)
     intel = [r for r in rows if r["dataset"] == "intel"]
     if intel:
         lines += ["### Intel (910 scans, raw odometry; relations with both ends matched)", "",
@@ -223,6 +224,42 @@ def table(rows: list[dict]) -> str:
                 f"{fmt([r['ms_per_step'] for r in sel], 1)} |")
         lines.append("")
     return "\n".join(lines)
+
+
+# The paper's claim (seeds/002): 10 iterated-unscented particles do as well as 40 plain
+# FastSLAM ones. Compared seed by seed (the same simulation), since the spread between
+# seeds is far larger than between the methods; the plain filter's own 10 against 40 and
+# the two filters at 10 say whether the claim is about the unscented proposal at all.
+PAIRS = ((("ufastslam", 10), ("fastslam2", 40)), (("fastslam2", 10), ("fastslam2", 40)),
+         (("ufastslam", 10), ("fastslam2", 10)), (("ufastslam", 10), ("ufastslam", 40)))
+PAIR_METRICS = (("ate_rmse_m", "ATE m", 3), ("final_ate_rmse_m", "ATE final m", 3),
+                ("precision", "precision", 4), ("recall", "recall", 4))
+
+
+def paired(rows: list[dict]) -> list[str]:
+    """Markdown lines: per world and pair ``A - B`` of :data:`PAIRS`, the seed-by-seed
+    difference (mean ± std over the seeds both have) and on how many seeds A did better
+    (smaller ATE, larger precision or recall)."""
+    lines = ["### Seed by seed: A minus B (on how many seeds A is better)", "",
+             "| world | A | B | seeds | " + " | ".join(f"Δ {name}" for _, name, _ in PAIR_METRICS)
+             + " |", "|---|---|---|---|" + "---|" * len(PAIR_METRICS)]
+    found = False
+    for world in WORLDS:
+        for pair in PAIRS:
+            by_seed = [{r["seed"]: r for r in rows if r["dataset"] == world
+                        and r["method"] == method and r["particles"] == n} for method, n in pair]
+            seeds = sorted(set(by_seed[0]) & set(by_seed[1]))
+            if not seeds:
+                continue
+            found = True
+            cells = []
+            for key, _, digits in PAIR_METRICS:
+                diff = [by_seed[0][s][key] - by_seed[1][s][key] for s in seeds]
+                better = sum(d < 0 if "ate" in key else d > 0 for d in diff)
+                cells.append(f"{fmt(diff, digits)} ({better})")
+            lines.append(f"| {world} | {pair[0][0]} {pair[0][1]} | {pair[1][0]} {pair[1][1]} | "
+                         f"{len(seeds)} | " + " | ".join(cells) + " |")
+    return lines + [""] if found else []
 
 
 def _row_keys(rows: list[dict], dataset: str) -> list[tuple[str, int | None]]:
