@@ -160,7 +160,7 @@ def test_search_window_follows_the_covariance(corridor):
     tight = np.diag([0.05**2, 0.02**2, 0.01**2])
     window, window_cov = closer._window(predicted, tight)
     cfg = closer.config
-    expected = np.sqrt(cfg.search_sigmas**2 * np.diag(tight)
+    expected = np.sqrt(cfg.search_sigmas**2 * cfg.search_covariance_scale * np.diag(tight)
                        + np.array([cfg.search_margin_xy, cfg.search_margin_xy,
                                    cfg.search_margin_theta]) ** 2)
     np.testing.assert_allclose(window.half_width, expected)

@@ -29,7 +29,15 @@ from vorslam.association import (
 )
 from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
 from vorslam.ekf import EKF, motion_noise
-from vorslam.geometry import compose, compose_jacobians, inverse_transform_points, relative
+from vorslam.geometry import (
+    compose,
+    compose_jacobians,
+    inverse,
+    inverse_jacobian,
+    inverse_transform_points,
+    relative,
+    wrap_angle,
+)
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
 from vorslam.refinement import refine_observation
@@ -217,6 +225,21 @@ class SLAM:
         self.last_index = -1
         self.localize = False
         self._restart_robot = False
+        self.loops = None
+        if config.loops.enabled:
+            from vorslam.loops import LoopCloser
+
+            self.loops = LoopCloser(config.loops)
+        # Every scan stepped (processed or skipped): (log index, timestamp text), for the
+        # smoothed trajectory written at the end.
+        self.scan_indices: list[int] = []
+        self.scan_stamps: list[str] = []
+        # The motion and its covariance the last prediction used: the loop closer chains
+        # them into its odometry edges.
+        self._last_increment = np.zeros(3)
+        self._last_increment_cov = np.zeros((3, 3))
+        self._graph_pose: np.ndarray | None = None  # the robot in the loop closer's frame
+        self._graph_cov = np.zeros((3, 3))
 
     def _resolve_predict_source(self) -> str:
         """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
@@ -259,6 +282,9 @@ class SLAM:
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        if self.loops is not None and not self.localize:
+            with self.timer("loops"):
+                self._close_loops(scan, points_robot)
         return self._record(scan, skipped=False, rows=rows)
 
     def _restart_at(self, scan: Scan) -> None:
@@ -294,6 +320,9 @@ class SLAM:
                                labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        if self.loops is not None and not self.localize:
+            with self.timer("loops"):
+                self._close_loops(scan, points_robot)
         return self._record(scan, skipped=False, rows=rows)
 
     # ------------------------------------------------------------------ 1. predict
@@ -315,6 +344,8 @@ class SLAM:
         else:
             noise = motion_noise(self.config.ekf, self._pending, self.simulated)
         self.ekf.predict(self._pending, noise)
+        self._last_increment = self._pending
+        self._last_increment_cov = noise
         self._pending = np.zeros(3)
         self._pending_cov = np.zeros((3, 3))
         return True
@@ -395,11 +426,92 @@ class SLAM:
         if self.steps_done > 0 and self.steps_done % self.config.local_maps.repartition_every == 0:
             self.local_maps.repartition(features_world, ids)
 
+    # ------------------------------------------------------------------ 10. loops
+    def _close_loops(self, scan: Scan, points_robot: np.ndarray) -> None:
+        """Step 10: hand the scan to the loop closer; a loop it accepts updates the filter.
+
+        The closer keeps its own estimate, the pose graph of keyframes (laser odometry plus
+        loops); the pose it is given follows that graph (``_graph_pose``), so its
+        predictions and windows are in one frame. Each keyframe is stored in the frame of
+        the feature nearest the filter's robot when it was made (its anchor). A loop then
+        says where the anchor feature is seen from the robot now, ``⊖(a ⊕ r)`` with ``a``
+        the keyframe in the feature's frame and ``r`` the scan in the keyframe's frame:
+        a corner observation of an old feature with the registration's covariance, so the
+        filter updates with its usual correlations and the correction spreads to the map.
+        A loop whose squared Mahalanobis distance from the filter's prediction exceeds
+        ``loops.filter_gate`` is not applied to the filter (``inconsistent_with_filter``).
+        """
+        ekf = self.ekf
+        anchor = None
+        if ekf.num_features:
+            features_world = ekf.features()
+            nearest = int(np.argmin(np.hypot(features_world[:, 0] - ekf.robot[0],
+                                              features_world[:, 1] - ekf.robot[1])))
+            anchor = (int(ekf.ids[nearest]), relative(features_world[nearest], ekf.robot))
+        if self._graph_pose is None:
+            self._graph_pose, self._graph_cov = ekf.robot.copy(), ekf.robot_covariance.copy()
+        else:
+            jac_pose, jac_increment = compose_jacobians(self._graph_pose, self._last_increment)
+            self._graph_pose = compose(self._graph_pose, self._last_increment)
+            self._graph_cov = (jac_pose @ self._graph_cov @ jac_pose.T
+                               + jac_increment @ self._last_increment_cov @ jac_increment.T)
+        event = self.loops.add_scan(scan.index, self._graph_pose, self._graph_cov,
+                                    points_robot, self._last_increment,
+                                    self._last_increment_cov, anchor=anchor,
+                                    sensor_origin=scan.laser_pose[:2])
+        if event is None:
+            return
+        self._graph_pose = (event.optimized_pose if event.optimized_pose is not None
+                            else event.measured_pose).copy()
+        self._graph_cov = event.absolute_covariance.copy()
+        if not self.config.loops.update_filter:
+            return
+        feature_id, anchor_pose = self.loops.keyframe_anchor(event.keyframe)
+        if feature_id < 0 or feature_id not in self.features:
+            self.counters["loops_without_anchor"] += 1
+            return
+        robot_in_feature = compose(anchor_pose, event.relative)
+        _, jac_relative = compose_jacobians(anchor_pose, event.relative)
+        jac = inverse_jacobian(robot_in_feature) @ jac_relative
+        z = inverse(robot_in_feature)
+        z_cov = jac @ event.relative_cov @ jac.T
+        z_cov = 0.5 * (z_cov + z_cov.T)
+        slot = ekf.slot(feature_id)
+        z_hat, hph = ekf.predict_observations(np.array([slot]))
+        innovation = z - z_hat[0]
+        innovation[2] = wrap_angle(innovation[2])
+        d2 = float(innovation @ np.linalg.solve(hph[0] + z_cov, innovation))
+        gate = self.config.loops.filter_gate
+        if gate > 0.0 and d2 > gate:
+            self.counters["loops_ekf_inconsistent"] += 1
+            return
+        ekf.update(np.array([feature_id]), z[None], z_cov[None])
+        self.features[feature_id].last_seen = scan.index
+        self.counters["loops_applied"] += 1
+
+    def smoothed_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """The back end's pose ``(K, 3)`` (world frame) of every scan stepped, with the
+        scans' timestamp texts, or None when no loop was closed or the back end is off
+        (the filtered trajectory is then the answer)."""
+        if (self.loops is None or not self.config.loops.optimize_on_loop
+                or self.loops.stats.get("events", 0) == 0 or not self.scan_indices):
+            return None
+        return self.scan_stamps, self.loops.smoothed_poses(np.asarray(self.scan_indices))
+
     def finish(self) -> None:
         """End-of-run work: re-partition every local map with the final feature estimates
         (DESIGN step 9: when results are written)."""
         if self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
+        if self.loops is not None:
+            stats = self.loops.stats
+            self.registrations["loops"] = {
+                "attempted": stats["attempted"], "succeeded": stats["succeeded"],
+                "failures": stats["failures"], "keyframes": stats["keyframes"],
+                "candidates": stats["candidates"], "events": stats["events"],
+                "optimizations": stats["optimizations"],
+                "applied_to_filter": self.counters.get("loops_applied", 0),
+                "inconsistent_with_filter": self.counters.get("loops_ekf_inconsistent", 0)}
 
     # ------------------------------------------------------------------ 4. propose
     def _descriptor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -660,6 +772,8 @@ class SLAM:
                 ) -> StepRecord:
         self.steps_done += 1
         self.last_index = scan.index
+        self.scan_indices.append(int(scan.index))
+        self.scan_stamps.append(str(scan.stamp))
         for row in rows or []:
             if row.decision == REJECTED:
                 self.counters["rejected"] += 1
@@ -689,6 +803,15 @@ class SLAM:
         if self.laser_odometry is not None:
             state.update({f"odometry/{k}": v
                           for k, v in self.laser_odometry.state_dict().items()})
+        if self.loops is not None:
+            state.update({f"loops/{k}": v for k, v in self.loops.state_dict().items()})
+        state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
+        state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
+        state["pipeline/last_increment"] = np.concatenate(
+            (self._last_increment, self._last_increment_cov.ravel()))
+        if self._graph_pose is not None:
+            state["pipeline/graph_pose"] = np.concatenate(
+                (self._graph_pose, self._graph_cov.ravel()))
         state["pipeline/last_odometry"] = (np.full(3, np.nan) if self._last_odometry is None
                                            else self._last_odometry)
         state["pipeline/pending"] = self._pending
@@ -722,6 +845,22 @@ class SLAM:
         self.predict_source = str(state["pipeline/predict_source"])
         self.laser_odometry = (LaserOdometry.from_state_dict(odometry, self.config.odometry)
                                if odometry else None)
+        loops = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("loops/")}
+        if loops and self.config.loops.enabled:
+            from vorslam.loops import LoopCloser
+
+            self.loops = LoopCloser.from_state_dict(loops, self.config.loops)
+        if "pipeline/scan_indices" in state:
+            self.scan_indices = [int(v) for v in state["pipeline/scan_indices"]]
+            self.scan_stamps = [str(v) for v in state["pipeline/scan_stamps"]]
+        if "pipeline/last_increment" in state:
+            packed = np.asarray(state["pipeline/last_increment"], dtype=float)
+            self._last_increment = packed[:3].copy()
+            self._last_increment_cov = packed[3:].reshape(3, 3).copy()
+        if "pipeline/graph_pose" in state:
+            packed = np.asarray(state["pipeline/graph_pose"], dtype=float)
+            self._graph_pose = packed[:3].copy()
+            self._graph_cov = packed[3:].reshape(3, 3).copy()
         last = np.asarray(state["pipeline/last_odometry"], dtype=float)
         self._last_odometry = None if np.isnan(last).any() else last.copy()
         self._pending = np.asarray(state["pipeline/pending"], dtype=float).copy()

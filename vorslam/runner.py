@@ -31,6 +31,7 @@ from vorslam.io.maps import (
 )
 from vorslam.io.options import LogOptions
 from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.io.tum import write_tum
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
 from vorslam.state import load_state, save_state
@@ -188,8 +189,10 @@ def run_log(
             first_stamp = scan.timestamp if first_stamp is None else first_stamp
             last_stamp = scan.timestamp
             if progress is not None:
+                loops = getattr(slam, "loops", None)
                 progress(Progress(slam.steps_done, record.features,
-                                  time.perf_counter() - started))
+                                  time.perf_counter() - started,
+                                  0 if loops is None else loops.stats["events"]))
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
     finally:
@@ -212,6 +215,11 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
             grid: OccupancyGridBuilder | None) -> dict:
     """Write the end-of-run files and the summary; returns the summary."""
     slam.finish()
+    smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
+    if smoothed is not None:
+        # trajectory.tum holds the filtered poses as they were produced; the pose graph's
+        # answer for every scan, loops included, can only be known at the end.
+        write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
     table = slam.feature_table()
     write_features_csv(out / "features.csv", table)
     write_local_maps_npz(out / "local_maps.npz", slam.local_maps, table["ids"])

@@ -61,7 +61,12 @@ def _print_reference(result: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vorslam.errors import VorSLAMError
-    from vorslam.evaluate.run import evaluate_reference, evaluate_relations, evaluate_truth
+    from vorslam.evaluate.run import (
+        SMOOTHED,
+        evaluate_reference,
+        evaluate_relations,
+        evaluate_truth,
+    )
     from vorslam.io.results import atomic_write_json
 
     run_dir = Path(args.run_dir)
@@ -81,19 +86,37 @@ def run(args: argparse.Namespace) -> int:
         truth.pop("_nees", None)
         truth["truth_dir"] = str(args.truth)
         report["truth"] = truth
+    smoothed = (run_dir / SMOOTHED).is_file()
+    if not smoothed:  # an earlier eval of a run since re-made without loops
+        report.pop("relations_smoothed", None)
+        report.pop("reference_smoothed", None)
     if args.relations:
         report["relations"] = evaluate_relations(run_dir, args.relations, args.max_dt)
+        if smoothed:
+            report["relations_smoothed"] = evaluate_relations(run_dir, args.relations,
+                                                              args.max_dt, SMOOTHED)
     if args.reference:
         report["reference"] = evaluate_reference(run_dir, args.reference, args.max_dt)
+        if smoothed:
+            report["reference_smoothed"] = evaluate_reference(run_dir, args.reference,
+                                                              args.max_dt, SMOOTHED)
     atomic_write_json(eval_path, report)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
     if args.truth:
         _print_truth(report["truth"])
-    if args.relations:
-        _print_relations(report["relations"])
-    if args.reference:
-        _print_reference(report["reference"])
+    for key, label in (("relations", "filtered (trajectory.tum)"),
+                       ("relations_smoothed", f"smoothed ({SMOOTHED})")):
+        if args.relations and key in report and (smoothed or key == "relations"):
+            if smoothed:
+                print(label)
+            _print_relations(report[key])
+    for key, label in (("reference", "filtered (trajectory.tum)"),
+                       ("reference_smoothed", f"smoothed ({SMOOTHED})")):
+        if args.reference and key in report and (smoothed or key == "reference"):
+            if smoothed:
+                print(label)
+            _print_reference(report[key])
     print(f"written to {eval_path}")
     return 0

@@ -85,10 +85,16 @@ def evaluate_truth(run_dir: str | Path, sim_dir: str | Path) -> dict[str, Any]:
     return out
 
 
+SMOOTHED = "trajectory_smoothed.tum"
+"""The loop closer's back-end trajectory, written at the end of a run that closed loops."""
+
+
 def evaluate_relations(run_dir: str | Path, relations_path: str | Path,
-                       max_dt: float = 0.001) -> dict[str, Any]:
-    """The Kümmerle et al. (2009) relative error of a run against a relations file."""
-    stamps, poses = read_trajectory(_require(Path(run_dir) / "trajectory.tum", "run trajectory"))
+                       max_dt: float = 0.001, trajectory: str = "trajectory.tum"
+                       ) -> dict[str, Any]:
+    """The Kümmerle et al. (2009) relative error of a run (its ``trajectory`` file)
+    against a relations file."""
+    stamps, poses = read_trajectory(_require(Path(run_dir) / trajectory, "run trajectory"))
     times = np.array([float(s) for s in stamps])
     relations = read_relations(str(relations_path))
     result = relations_error(times, poses, relations, max_dt)
@@ -111,9 +117,11 @@ def read_reference(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate_reference(run_dir: str | Path, reference_path: str | Path,
-                       max_dt: float = 0.001) -> dict[str, Any]:
-    """ATE of a run against a reference trajectory matched by timestamp."""
-    stamps, poses = read_trajectory(_require(Path(run_dir) / "trajectory.tum", "run trajectory"))
+                       max_dt: float = 0.001, trajectory: str = "trajectory.tum"
+                       ) -> dict[str, Any]:
+    """ATE of a run (its ``trajectory`` file) against a reference trajectory matched by
+    timestamp."""
+    stamps, poses = read_trajectory(_require(Path(run_dir) / trajectory, "run trajectory"))
     times = np.array([float(s) for s in stamps])
     ref_times, ref_poses = read_reference(reference_path)
     i_est, i_ref = match_times(times, ref_times, max_dt)

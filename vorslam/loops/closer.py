@@ -234,6 +234,12 @@ class LoopCloser:
         """``(K, 3)`` keyframe poses, world frame (after the back end when it ran)."""
         return self.graph.poses.copy()
 
+    def keyframe_anchor(self, keyframe: int) -> tuple[int, np.ndarray]:
+        """The feature id keyframe ``keyframe`` is anchored to (-1: none) and its pose
+        ``(3,)`` in that feature's frame."""
+        kf = self._keyframes[keyframe]
+        return kf.anchor_id, kf.anchor_pose.copy()
+
     def keyframe_scan_indices(self) -> np.ndarray:
         """``(K,)`` the scan index each keyframe was made from."""
         return np.array([kf.index for kf in self._keyframes], dtype=int)

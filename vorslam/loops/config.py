@@ -60,9 +60,11 @@ class LoopConfig:
             "from the pose covariances given to add_scan ('pose': the robot's now plus the "
             "keyframe's when it was made, their correlation ignored), or the smaller ('min')")
     search_covariance_scale: float = param(
-        1.0, unit="", min=0.0,
+        4.0, unit="", min=0.0,
         doc="the relative pose's covariance is multiplied by this before it sizes the "
-            "window and the consistency gate (for odometry errors its covariance misses)")
+            "window and the consistency gate (for odometry errors its covariance misses: "
+            "on real logs laser odometry drifts by more than its per-step covariance says, "
+            "from biases no per-step model sees; 4 = twice the std)")
     search_margin_xy: float = param(0.3, unit="m", min=0.0,
                                     doc="translation added to the search half-width")
     search_margin_theta: float = param(math.radians(3.0), unit="rad", min=0.0,
@@ -169,6 +171,17 @@ class LoopConfig:
             "is taken out of the graph ('rejected_by_graph'; chi2(3) at 0.999)")
     graph_max_iterations: int = param(30, unit="iterations", min=1,
                                       doc="Gauss-Newton iterations per solve")
+    # ---- the filter
+    update_filter: bool = param(
+        True, unit="",
+        doc="a loop also updates the EKF, as a re-observation of the feature its keyframe "
+            "is anchored to (SLAM runs; the pose graph answers trajectory_smoothed.tum)")
+    filter_gate: float = param(
+        0.0, unit="chi2(3)", min=0.0,
+        doc="a loop is applied to the EKF only when its squared Mahalanobis distance from "
+            "the filter's prediction of the anchor feature is below this; 0 = every loop "
+            "the closer accepted (after a long drift the filter is overconfident and a "
+            "chi2 gate turns the right loops away: loop world, 23 of 24)")
 
     # The paper has no loop closure.
     PAPER: ClassVar[dict] = {"enabled": False, "optimize_on_loop": False}

@@ -1,0 +1,95 @@
+"""Loop closure inside the SLAM pipeline (DESIGN step 10) on the loop world's two laps.
+
+With laser odometry as the prediction (as on real logs) the filtered trajectory drifts
+by about a metre over the first lap; the loop closer's pose graph must close the second
+lap against the first and its smoothed trajectory (``trajectory_smoothed.tum``) must be
+far closer to the truth than the filtered one. The paper's configuration has no loops.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vorslam.config import preset, with_overrides
+from vorslam.evaluate.trajectory import absolute_trajectory_error
+from vorslam.pipeline import SLAM
+from vorslam.sim import load_world, simulate
+
+
+@pytest.fixture(scope="module")
+def loop_slam(worlds_dir):
+    sim = simulate(load_world(worlds_dir / "loop.geojson"), np.random.default_rng(7),
+                   noise="paper")
+    config = with_overrides(preset("default"), {"pipeline.method": "nn",
+                                                "pipeline.predict_source": "scanmatch"})
+    slam = SLAM(config, simulated=True)
+    poses = np.array([slam.step(scan).pose for scan in sim.scans])
+    slam.finish()
+    return sim, slam, poses
+
+
+def test_smoothed_trajectory_closes_the_loop(loop_slam):
+    sim, slam, filtered = loop_slam
+    stats = slam.registrations["loops"]
+    assert stats["events"] >= 5, stats
+    stamps, smoothed = slam.smoothed_trajectory()
+    assert len(stamps) == len(sim.scans) == len(smoothed)
+    assert stamps == [str(scan.stamp) for scan in sim.scans]
+    before = absolute_trajectory_error(filtered, sim.poses_true).rmse
+    after = absolute_trajectory_error(smoothed, sim.poses_true).rmse
+    assert after < 0.3 * before, (before, after)
+    assert after < 0.2, after
+
+
+def test_loops_reach_the_filter_and_keep_it_consistent(loop_slam):
+    _, slam, _ = loop_slam
+    stats = slam.registrations["loops"]
+    assert stats["applied_to_filter"] + stats["inconsistent_with_filter"] \
+        + slam.counters.get("loops_without_anchor", 0) == stats["events"]
+    assert stats["applied_to_filter"] >= 1
+    covariance = slam.ekf.P
+    np.testing.assert_allclose(covariance, covariance.T, atol=1e-12)
+    assert np.linalg.eigvalsh(covariance).min() > -1e-9
+
+
+def test_paper_configuration_has_no_loop_closer(worlds_dir):
+    slam = SLAM(preset("paper"), simulated=True)
+    assert slam.loops is None
+    sim = simulate(load_world(worlds_dir / "loop.geojson"), np.random.default_rng(3),
+                   noise="default", steps=20)
+    for scan in sim.scans:
+        slam.step(scan)
+    slam.finish()
+    assert slam.smoothed_trajectory() is None
+    assert slam.registrations["loops"]["attempted"] == 0
+
+
+def test_eval_scores_the_smoothed_trajectory_beside_the_filtered(tmp_path, capsys):
+    import argparse
+
+    from vorslam.cli.eval import run as eval_run
+    from vorslam.io.tum import write_tum
+
+    rng = np.random.default_rng(1)
+    stamps = [f"{0.2 * k:.6f}" for k in range(50)]
+    truth = np.column_stack((np.linspace(0, 5, 50), np.zeros(50), np.zeros(50)))
+    filtered = truth + rng.normal(0.0, 0.3, truth.shape) * [1, 1, 0]
+    smoothed = truth + rng.normal(0.0, 0.01, truth.shape) * [1, 1, 0]
+    write_tum(tmp_path / "reference.tum", stamps, truth)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    write_tum(run_dir / "trajectory.tum", stamps, filtered)
+    write_tum(run_dir / "trajectory_smoothed.tum", stamps, smoothed)
+    args = argparse.Namespace(run_dir=str(run_dir), truth=None, relations=None,
+                              reference=str(tmp_path / "reference.tum"), max_dt=1e-3,
+                              json=False)
+    assert eval_run(args) == 0
+    import json
+
+    report = json.loads((run_dir / "eval.json").read_text())
+    expect_filtered = absolute_trajectory_error(filtered, truth).rmse
+    expect_smoothed = absolute_trajectory_error(smoothed, truth).rmse
+    assert report["reference"]["ate_rmse_m"] == pytest.approx(expect_filtered)
+    assert report["reference_smoothed"]["ate_rmse_m"] == pytest.approx(expect_smoothed)
+    assert "smoothed (trajectory_smoothed.tum)" in capsys.readouterr().out
