@@ -385,9 +385,6 @@ class SLAM:
         """Step 2: the scan's points ``(N, 2)`` and its corners, robot frame."""
         return extract_observations(scan, self.config.segmentation)
 
-    # Kept while the particle filters move to :func:`extract_observations`.
-    _extract_corners = extract_corners
-
     # ------------------------------------------------------------------ 3. partition
     def _partition(self, points_robot: np.ndarray, observations: Observations
                    ) -> list[np.ndarray]:
