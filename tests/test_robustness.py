@@ -366,11 +366,6 @@ def test_sigterm_inside_a_step_keeps_whole_steps(tmp_path: Path, room: Simulatio
     assert 0 < summary["scans"] < ROOM_STEPS
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "runner.run_log's SIGTERM handler raises Interrupted wherever the signal lands, also "
-    "inside SLAM.step: the features that step already added are written to features.csv, "
-    "local_maps.npz and the summary, while its associations.csv rows (which would say "
-    "'new') and its trajectory row are not"))
 def test_sigterm_inside_a_step_no_feature_without_its_row(tmp_path: Path, room: Simulation,
                                                           monkeypatch) -> None:
     """Every feature of features.csv was created by a 'new' row of associations.csv (the
@@ -420,6 +415,9 @@ def test_garbage_strict_names_file_and_line(tmp_path: Path, room: Simulation, ca
         run_log(log, tmp_path / "api", Config())
     assert caught.value.line == first and caught.value.path == str(log)
     assert bad[first] in str(caught.value)
+    # The partial results say why the run stopped (not a finished run's summary).
+    summary = json.loads((tmp_path / "api" / "summary.json").read_text())
+    assert summary["error"] == str(caught.value) and not summary["interrupted"]
     assert main(["run", str(log), "-o", str(tmp_path / "cli"), "--quiet"]) == 1
     err = capsys.readouterr().err
     assert f"{log}:{first}: " in err and bad[first] in err

@@ -161,16 +161,26 @@ def run_log(
     last_stamp: float | None = None
     previous_handler = None
 
-    def on_sigterm(signum: int, frame: Any) -> None:
-        raise Interrupted()
+    stop_requested = False
+    previous_int_handler = None
+
+    def on_signal(signum: int, frame: Any) -> None:
+        # Only a flag: raising here could land inside SLAM.step and leave a half-done
+        # step (a feature added, its association rows and trajectory line not written).
+        nonlocal stop_requested
+        stop_requested = True
 
     if handle_sigterm:
         try:
-            previous_handler = signal.signal(signal.SIGTERM, on_sigterm)
+            previous_handler = signal.signal(signal.SIGTERM, on_signal)
+            previous_int_handler = signal.signal(signal.SIGINT, on_signal)
         except ValueError:  # not in the main thread: nothing to install
             handle_sigterm = False
+    error: str | None = None
     try:
         for scan in reader:
+            if stop_requested:  # SIGTERM or Ctrl-C: only whole steps are written
+                raise Interrupted()
             if stop_after is not None and scan.index >= stop_after:
                 break
             if scan.index <= resume_after:
@@ -195,15 +205,23 @@ def run_log(
                                   0 if loops is None else loops.stats["events"]))
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
+    except Exception as exc:
+        error = str(exc)
+        raise
     finally:
+        if stop_requested:
+            interrupted = True
         if handle_sigterm and previous_handler is not None:
             signal.signal(signal.SIGTERM, previous_handler)
+        if handle_sigterm and previous_int_handler is not None:
+            signal.signal(signal.SIGINT, previous_int_handler)
         files.close()
         if save is not None:
             save_state(save, slam, dump_config(config), str(log_path), out)
         summary = _finish(out, slam, reader, started, interrupted, first_stamp, last_stamp,
                           config, grid)
-        summary.update(resumed_from=str(resume) if resume else None,
+        summary.update(error=error,
+                       resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
                        saved_state=str(save) if save else None)
         atomic_write_json(out / "summary.json", summary)

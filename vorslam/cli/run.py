@@ -105,6 +105,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"{state} {summary['scans']} scans, {summary['features']} features, "
           f"{summary['wall_time_s']:.1f} s"
           + (f" (real-time factor {rtf:.1f})" if rtf else ""))
+    loops = summary.get("loops") or {}
+    if loops.get("events"):
+        print(f"{loops['events']} loop closures; the pose graph's trajectory is in "
+              "trajectory_smoothed.tum")
+    bad = (summary.get("log_stats") or {}).get("bad_lines", 0)
+    if bad:
+        print(f"--lenient: {bad} bad lines skipped (each with its line in summary.json, "
+              "log_stats)")
     print(f"results in {result.out_dir}/")
     if args.save:
         print(f"state saved to {args.save}")
