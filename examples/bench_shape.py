@@ -17,7 +17,9 @@ At each timed call, ``--repeat`` times each:
 (a) and (b) are timed on the pairs whose sides are both thick enough to compare (the
 others are ``unknown`` and skip both scores). A pair's time is the median of its
 repetitions; the table gives the median, p95 and mean of those over the pairs, and the
-sides' point counts. One BLAS thread, kiss-icp on one thread (as ``vorslam`` runs).
+sides' point counts; the CPU-time column is this process's own CPU time (less
+sensitive than wall time to other jobs on a shared machine). One BLAS thread, kiss-icp
+on one thread (as ``vorslam`` runs).
 
     python examples/bench_shape.py
     python examples/bench_shape.py --pairs 300 --repeat 5 --steps 150
@@ -58,14 +60,15 @@ WORLD = REPO / "data" / "worlds" / "arched_corridor.geojson"
 VSVB_TARGET_MS = 0.2  # issue 7
 
 
-def repeated_ms(function, repeat: int) -> float:
-    """Median wall time of ``repeat`` calls, ms."""
-    times = []
+def repeated_ms(function, repeat: int) -> tuple[float, float]:
+    """Median wall time and median CPU time (this process) of ``repeat`` calls, ms."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         function()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 class PairTimer:
@@ -77,7 +80,7 @@ class PairTimer:
         self.chosen = chosen
         self.repeat = repeat
         self.calls = 0
-        self.times: dict[str, list[float]] = defaultdict(list)
+        self.times: dict[str, list[tuple[float, float]]] = defaultdict(list)
         self.counts: dict[str, list[int]] = defaultdict(list)
         self.verdicts: dict[str, int] = defaultdict(int)
         slam._score = self
@@ -176,27 +179,28 @@ def main() -> None:
           f"{calls} _score calls; timed {len(chosen)} pairs x {args.repeat} repetitions "
           f"({verdicts})")
     print()
-    print("| per candidate pair | pairs | median (ms) | p95 (ms) | mean (ms) |")
-    print("|---|---|---|---|---|")
+    print("| per candidate pair | pairs | median (ms) | p95 (ms) | mean (ms) | CPU median (ms) |")
+    print("|---|---|---|---|---|---|")
     labels = {"vsvb": "(a) VS/VB: 2 profiles + VS + VB",
               "icp": "(b) ICP fitness score",
               "sides": "sides: map side + observation side",
               "whole_compared": "(c) whole `_score`, compared pairs",
               "whole": "(c) whole `_score`, all timed pairs (incl. unknown)"}
     for key, label in labels.items():
-        ms = np.array(timer.times.get(key, []))
-        if len(ms) == 0:
-            print(f"| {label} | 0 | - | - | - |")
+        times = np.array(timer.times.get(key, [])).reshape(-1, 2)
+        if len(times) == 0:
+            print(f"| {label} | 0 | - | - | - | - |")
             continue
+        ms = times[:, 0]
         print(f"| {label} | {len(ms)} | {np.median(ms):.3f} | {np.percentile(ms, 95):.3f} | "
-              f"{ms.mean():.3f} |")
+              f"{ms.mean():.3f} | {np.median(times[:, 1]):.3f} |")
     print()
     print("| side of a compared pair | median points | p95 | max |")
     print("|---|---|---|---|")
     for name, values in timer.counts.items():
         n = np.array(values)
         print(f"| {name} | {np.median(n):.0f} | {np.percentile(n, 95):.0f} | {n.max()} |")
-    vsvb = np.array(timer.times.get("vsvb", [np.nan]))
+    vsvb = np.array(timer.times.get("vsvb", [(np.nan, np.nan)]))[:, 0]
     print()
     print(f"VS/VB median {np.median(vsvb):.3f} ms (target under {VSVB_TARGET_MS} ms: "
           f"{'met' if np.median(vsvb) < VSVB_TARGET_MS else 'missed'})")

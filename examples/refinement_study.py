@@ -6,10 +6,16 @@ For the arched corridor and the loop world, 10 seeds each, both odometry-noise p
 method (``--method``, default nn, so the refinement is judged alone), refinement off and
 on. Per refined observation its error against the true corner (robot frame, from the
 true pose) is compared with the raw corner's error on the same observation, and both
-NEES with their own covariances. Results are appended to a JSON-lines file as runs
-finish (a re-run skips finished runs); the summary table is printed as markdown.
+NEES with their own covariances; with ``--method vorslam`` (shape checks on, issue 7)
+the association accuracy of each run against the truth too (wrong accepted, precision,
+recall; DESIGN section 5). Loop closure (added after this study) is off unless
+``--loops``: the study measures the refinement, and the loop closer's corrections would
+mix in. ``--steps``, ``--worlds`` and ``--profiles`` make a reduced study. Results are
+appended to a JSON-lines file as runs finish (a re-run skips finished runs); the summary
+tables are printed as markdown.
 
     python examples/refinement_study.py [--seeds 10] [--method nn] [--out study_refine]
+    python examples/refinement_study.py --method vorslam --seeds 2 --steps 250
 """
 
 from __future__ import annotations
@@ -27,7 +33,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vorslam.config import Config, with_overrides  # noqa: E402
-from vorslam.evaluate.association import label_observations  # noqa: E402
+from vorslam.evaluate.association import (  # noqa: E402
+    association_accuracy,
+    label_observations,
+)
 from vorslam.evaluate.trajectory import absolute_trajectory_error  # noqa: E402
 from vorslam.geometry import relative, wrap_angle  # noqa: E402
 from vorslam.pipeline import SLAM  # noqa: E402
@@ -75,10 +84,27 @@ def _nees(z: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float:
     return float(e @ np.linalg.solve(cov, e))
 
 
-def run_one(world_name: str, seed: int, profile: str, refine: bool, method: str) -> dict:
+def association_counts(records, sim) -> dict:
+    """Association accuracy of a run against the simulator's truth (DESIGN section 5)."""
+    rows = [(record.index, row) for record in records for row in record.associations]
+    if not rows:
+        return association_accuracy(*[np.zeros(0, dtype=int)] * 4, np.zeros(0, str)).as_dict()
+    steps = np.array([step for step, _ in rows])
+    xy = np.array([row.z[:2] for _, row in rows])
+    labels = label_observations(steps, xy, sim.poses_true, sim.corners.xy, sim.corners.ids)
+    accuracy = association_accuracy(
+        steps, labels, np.array([row.nn for _, row in rows]),
+        np.array([row.chosen for _, row in rows]), np.array([row.decision for _, row in rows]),
+        np.array([row.check for _, row in rows]))
+    return accuracy.as_dict()
+
+
+def run_one(world_name: str, seed: int, profile: str, refine: bool, method: str,
+            steps: int = 0, loops: bool = False) -> dict:
     world = load_world(REPO / "data" / "worlds" / f"{world_name}.geojson")
-    sim = simulate(world, seed, noise=profile)
-    config = with_overrides(Config(), {"pipeline.method": method, "refine.enabled": refine})
+    sim = simulate(world, seed, steps=steps or None, noise=profile)
+    config = with_overrides(Config(), {"pipeline.method": method, "refine.enabled": refine,
+                                       "loops.enabled": loops})
     slam = SLAM(config, simulated=True)
     started = time.perf_counter()
     records = [slam.step(scan) for scan in sim.scans]
@@ -86,9 +112,43 @@ def run_one(world_name: str, seed: int, profile: str, refine: bool, method: str)
     poses = np.array([r.pose for r in records])
     ate = absolute_trajectory_error(poses, sim.poses_true)
     return {"world": world_name, "seed": seed, "profile": profile, "refine": refine,
-            "method": method, "ate": ate.rmse, "final": ate.final,
-            "ms_per_step": 1e3 * wall / len(records), "icp": slam.registrations["icp"],
+            "method": method, "steps": steps, "loops": loops, "ate": ate.rmse,
+            "final": ate.final, "ms_per_step": 1e3 * wall / len(records),
+            "icp": slam.registrations["icp"],
+            "association": association_counts(records, sim),
             "observations": observation_errors(records, sim) if refine else []}
+
+
+def key_of(r: dict) -> tuple:
+    """A run's identity; results written before ``steps`` and ``loops`` existed were full
+    runs without a loop closer."""
+    return (r["world"], r["seed"], r["profile"], r["refine"], r["method"], r.get("steps", 0),
+            r.get("loops", False))
+
+
+def association_table(results: list[dict]) -> str:
+    """Refinement off vs on: ATE and association accuracy, mean and worst seed."""
+    lines = ["| world | odometry noise | refine | seeds | ATE m mean / worst | wrong accepted "
+             "total / worst | precision | recall | rejected | right but rejected |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for world in WORLDS:
+        for profile in PROFILES:
+            for refine in (False, True):
+                runs = [r for r in results if r["world"] == world and r["profile"] == profile
+                        and r["refine"] == refine and "association" in r]
+                if not runs:
+                    continue
+                acc = [r["association"] for r in runs]
+                ate = [r["ate"] for r in runs]
+                wrong = [a["wrong_accepted"] for a in acc]
+                lines.append(
+                    f"| {world} | {profile} | {'on' if refine else 'off'} | {len(runs)} | "
+                    f"{np.mean(ate):.3f} / {np.max(ate):.3f} | {sum(wrong)} / {max(wrong)} | "
+                    f"{np.mean([a['precision'] for a in acc]):.4f} | "
+                    f"{np.mean([a['recall'] for a in acc]):.4f} | "
+                    f"{sum(a['rejected'] for a in acc)} | "
+                    f"{sum(a['right_but_rejected'] for a in acc)} |")
+    return "\n".join(lines)
 
 
 def summarise(results: list[dict]) -> str:
@@ -136,6 +196,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--method", default="nn")
     parser.add_argument("--out", default="study_refine")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="scans per run (0 = the world's whole path)")
+    parser.add_argument("--worlds", nargs="+", default=list(WORLDS), choices=WORLDS)
+    parser.add_argument("--profiles", nargs="+", default=list(PROFILES), choices=PROFILES)
+    parser.add_argument("--loops", action="store_true",
+                        help="loop closure on (off: the study measures the refinement)")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -144,22 +210,27 @@ def main() -> None:
     if path.exists():
         for line in path.read_text().splitlines():
             r = json.loads(line)
-            done[(r["world"], r["seed"], r["profile"], r["refine"], r["method"])] = r
+            done[key_of(r)] = r
     with path.open("a") as handle:
-        for world in WORLDS:
-            for profile in PROFILES:
+        for world in args.worlds:
+            for profile in args.profiles:
                 for seed in range(args.seeds):
                     for refine in (False, True):
-                        key = (world, seed, profile, refine, args.method)
+                        key = (world, seed, profile, refine, args.method, args.steps,
+                               args.loops)
                         if key in done:
                             continue
-                        result = run_one(world, seed, profile, refine, args.method)
+                        result = run_one(world, seed, profile, refine, args.method,
+                                         args.steps, args.loops)
                         handle.write(json.dumps(result) + "\n")
                         handle.flush()
                         done[key] = result
                         print(f"{world} {profile} seed {seed} refine={refine}: "
-                              f"ATE {result['ate']:.3f} m", flush=True)
-    table = summarise([r for r in done.values() if r["method"] == args.method])
+                              f"ATE {result['ate']:.3f} m, wrong accepted "
+                              f"{result['association']['wrong_accepted']}", flush=True)
+    chosen = [r for k, r in done.items() if k[4:] == (args.method, args.steps, args.loops)
+              and k[0] in args.worlds and k[2] in args.profiles and k[1] < args.seeds]
+    table = summarise(chosen) + "\n\n" + association_table(chosen)
     (out / "table.md").write_text(table + "\n")
     print(table)
 
