@@ -1,0 +1,275 @@
+"""The real-log benchmark of the README: nn, jcbb, vorslam and vorslam --config paper on the
+public logs of ``../shared/data``, scored against their references.
+
+- Intel ``intel-910scans-odom.clf`` (raw odometry) against ``intel.relations`` (Kümmerle
+  et al. 2009; relations with both ends within 1 ms of a scan; target below 0.036 m);
+- MIT CSAIL ``mit-csail.clf.gz`` (raw) against the corrected poses of
+  ``csail-course-robotlaser1.log`` (ATE after SE(2) alignment; target 0.10 m);
+- ACES, Freiburg 079, the MIT infinite corridor and the Freiburg campus: their corrected
+  logs made SLAM inputs by ``vorslam perturb`` (seeds 1, 2, 3 by default), ATE against
+  the corrected poses (target 0.15 m). The campus and corridor logs have constant
+  timestamps: they run with ``--time-from-index 0.1`` and are paired with their reference
+  by scan order.
+
+Every run goes through :func:`vorslam.runner.run_log` (the files of ``vorslam run``, one
+folder per run under ``OUT/runs``) and is scored twice: the filtered trajectory
+(``trajectory.tum``, written as the run goes) and, when the loop closer closed loops, the
+pose graph's ``trajectory_smoothed.tum``. Each run's row is appended to
+``OUT/results.jsonl`` as soon as it is scored (a re-run skips the rows already there); the
+markdown table is written to ``OUT/benchmark_real.md`` and printed. ``--figures DIR``
+draws the occupancy grid of the vorslam run of each log with its trajectory (PNG).
+
+    python examples/benchmark_real.py --out out/real                      # everything
+    python examples/benchmark_real.py --out out/real --logs intel csail --figures examples/figures
+    python examples/benchmark_real.py --out out/real --logs aces --seeds 1 --methods vorslam
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vorslam.config import preset, with_overrides
+from vorslam.evaluate.trajectory import (
+    absolute_trajectory_error,
+    match_times,
+    read_relations,
+    relations_error,
+)
+from vorslam.io.logs import open_log
+from vorslam.io.options import LogOptions
+from vorslam.io.tum import read_tum, write_tum
+from vorslam.runner import run_log
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+MATCH_TOLERANCE = 1e-3  # s
+
+# name: (raw log or None, kind of reference, reference or the corrected log to perturb,
+#        seconds per scan when the log's timestamps are unusable)
+LOGS = {
+    "intel": ("intel/intel-910scans-odom.clf", "relations", "intel/intel.relations", None),
+    "csail": ("mit-csail/mit-csail.clf.gz", "carmen",
+              "mit-csail/csail-course-robotlaser1.log", None),
+    "aces": (None, "perturb", "aces/aces-corrected.log.gz", None),
+    "fr079": (None, "perturb", "fr079/freiburg-079-corrected.log.gz", None),
+    "corridor": (None, "perturb", "mit-infinite-corridor/infinite-corridor-corrected.log.gz",
+                 0.1),
+    "campus": (None, "perturb", "freiburg-campus/freiburg-campus-corrected.log.gz", 0.1),
+}
+
+# method label: (preset, overrides)
+METHODS = {
+    "nn": ("default", {"pipeline.method": "nn"}),
+    "jcbb": ("default", {"pipeline.method": "jcbb"}),
+    "vorslam": ("default", {"pipeline.method": "vorslam"}),
+    "vorslam-paper": ("paper", {"pipeline.method": "vorslam",
+                                "pipeline.predict_source": "scanmatch"}),
+}
+"""``vorslam-paper`` is the paper's configuration (no loops, no standstill skip, the
+literal shape checks) with laser odometry as the prediction: the paper's constant process
+noise on raw wheel odometry is not a configuration anyone would run on these logs, and
+the issue asks for the method, not its odometry."""
+
+
+def prepare(name: str, seed: int, work: Path) -> tuple[Path, str, Path, float | None] | None:
+    """The input log, the kind and file of its reference, and the time per scan to stamp
+    it with (None: its own timestamps); None when the data are absent."""
+    log, kind, reference, time_step = LOGS[name]
+    if kind == "carmen":
+        log_path, source = DATA / log, DATA / reference
+        if not (log_path.exists() and source.exists()):
+            return None
+        ref_path = work / f"{name}.reference.tum"
+        if not ref_path.exists():
+            scans = list(open_log(source))
+            write_tum(ref_path, [s.stamp for s in scans], np.array([s.odometry for s in scans]))
+        return log_path, "tum", ref_path, time_step
+    if kind == "relations":
+        log_path, ref_path = DATA / log, DATA / reference
+        return (log_path, kind, ref_path, time_step) \
+            if log_path.exists() and ref_path.exists() else None
+    source = DATA / reference
+    if not source.exists():
+        return None
+    from vorslam.sim.perturb import perturb_log
+
+    work.mkdir(parents=True, exist_ok=True)
+    log_path = work / f"{name}-s{seed}.log.gz"
+    ref_path = work / f"{name}-s{seed}.reference.tum"
+    if not (log_path.exists() and ref_path.exists()):
+        perturb_log(source, log_path, np.random.default_rng(seed))
+    return log_path, "tum", ref_path, time_step
+
+
+def score(kind: str, reference: Path, trajectory: Path, by_order: bool) -> dict:
+    """The error of a run's trajectory file against the log's reference."""
+    run = read_tum(trajectory)
+    if kind == "relations":
+        error = relations_error(run.timestamps, run.poses, read_relations(str(reference)),
+                                MATCH_TOLERANCE).as_dict()
+        return {"error_m": error["all"]["translational_m"]["mean"],
+                "error_std_m": error["all"]["translational_m"]["std"],
+                "consecutive_m": error["consecutive"]["translational_m"]["mean"],
+                "long_m": error["long"]["translational_m"]["mean"],
+                "error_deg": error["all"]["rotational_deg"]["mean"],
+                "used": error["all"]["translational_m"]["count"]}
+    ref = read_tum(reference)
+    if by_order:
+        if len(ref.poses) != len(run.poses):
+            raise ValueError(f"{trajectory}: {len(run.poses)} poses, reference "
+                             f"{len(ref.poses)}: cannot pair by order")
+        i_run = i_ref = np.arange(len(run.poses))
+    else:
+        i_ref, i_run = match_times(ref.timestamps, run.timestamps, MATCH_TOLERANCE)
+    ate = absolute_trajectory_error(run.poses[i_run], ref.poses[i_ref])
+    return {"error_m": ate.rmse, "error_max_m": ate.as_dict()["ate_max_m"],
+            "used": int(len(i_run))}
+
+
+def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
+    """One run and its scores (None: the log is absent)."""
+    prepared = prepare(name, seed, work / "logs")
+    if prepared is None:
+        return None
+    log_path, kind, reference, time_step = prepared
+    base, overrides = METHODS[method]
+    config = with_overrides(preset(base), overrides)
+    out = work / "runs" / f"{name}-s{seed}-{method}"
+    options = LogOptions(time_from_index=time_step)
+    started = time.perf_counter()
+    result = run_log(log_path, out, config, options)
+    wall = time.perf_counter() - started
+    summary = result.summary
+    stages = summary["timings"]
+    row = {"log": name, "seed": seed, "method": method, "scans": summary["scans"],
+           "features": summary["features"], "wall_s": wall,
+           "real_time_factor": summary["real_time_factor"],
+           "peak_memory_mb": summary["peak_memory_mb"],
+           "ms_per_scan": 1e3 * wall / max(summary["scans"], 1),
+           "stage_median_ms": {k: v.get("median_ms") for k, v in stages.items()},
+           "loops": summary["loops"].get("events", 0),
+           "filtered": score(kind, reference, out / "trajectory.tum", time_step is not None)}
+    smoothed = out / "trajectory_smoothed.tum"
+    if smoothed.exists():
+        row["smoothed"] = score(kind, reference, smoothed, time_step is not None)
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    """The markdown table: one row per log and method, mean ± std over seeds."""
+    lines = ["| log | method | runs | scans | filtered error m | smoothed error m | "
+             "loops | real-time factor | ms/scan | peak MB |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(r["log"], r["method"]) for r in rows},
+                  key=lambda k: (list(LOGS).index(k[0]), list(METHODS).index(k[1])))
+
+    def stat(values: list[float], digits: int = 3) -> str:
+        if not values:
+            return "–"
+        if len(values) == 1:
+            return f"{values[0]:.{digits}f}"
+        return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+    for log, method in keys:
+        group = [r for r in rows if r["log"] == log and r["method"] == method]
+        filtered = [r["filtered"]["error_m"] for r in group]
+        smoothed = [r["smoothed"]["error_m"] for r in group if "smoothed" in r]
+        metric = "relations" if LOGS[log][1] == "relations" else "ATE"
+        lines.append(
+            f"| {log} ({metric}) | {method} | {len(group)} | {group[0]['scans']} | "
+            f"{stat(filtered)} | {stat(smoothed)} | {stat([r['loops'] for r in group], 0)} | "
+            f"{stat([r['real_time_factor'] for r in group], 1)} | "
+            f"{stat([r['ms_per_scan'] for r in group], 1)} | "
+            f"{stat([r['peak_memory_mb'] for r in group], 0)} |")
+    return "\n".join(lines)
+
+
+def draw_map(run_dir: Path, target: Path, title: str) -> None:
+    """The occupancy grid of a run with its trajectories (filtered, smoothed), as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meta = {}
+    for line in (run_dir / "map.yaml").read_text().splitlines():
+        key, _, value = line.partition(":")
+        meta[key.strip()] = value.strip()
+    resolution = float(meta["resolution"])
+    origin = [float(v) for v in meta["origin"].strip("[]").split(",")]
+    with open(run_dir / "map.pgm", "rb") as handle:
+        header: list[bytes] = []
+        while len(header) < 4:
+            line = handle.readline()
+            if not line.startswith(b"#"):  # comment lines in the PGM header
+                header += line.split()
+        width, height = int(header[1]), int(header[2])
+        image = np.frombuffer(handle.read(), dtype=np.uint8).reshape(height, width)
+    fig, ax = plt.subplots(figsize=(8, 8))
+    extent = (origin[0], origin[0] + width * resolution, origin[1],
+              origin[1] + height * resolution)
+    ax.imshow(image, cmap="gray", extent=extent, origin="upper")
+    filtered = read_tum(run_dir / "trajectory.tum").poses
+    ax.plot(filtered[:, 0], filtered[:, 1], lw=0.6, color="tab:blue", label="filtered")
+    smoothed_path = run_dir / "trajectory_smoothed.tum"
+    if smoothed_path.exists():
+        smoothed = read_tum(smoothed_path).poses
+        ax.plot(smoothed[:, 0], smoothed[:, 1], lw=0.6, color="tab:red",
+                label="smoothed (pose graph)")
+    ax.set_title(title)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal")
+    ax.legend(loc="best", fontsize=8)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(target, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("benchmark_real"))
+    parser.add_argument("--logs", nargs="+", default=list(LOGS), choices=list(LOGS))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--seeds", type=int, default=3,
+                        help="perturbation seeds of the corrected logs (1..N)")
+    parser.add_argument("--figures", type=Path, default=None,
+                        help="write the vorslam map of each log here as PNG")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = args.out / "results.jsonl"
+    rows = [json.loads(line) for line in results.read_text().splitlines()
+            if line.strip()] if results.exists() else []
+    done = {(r["log"], r["seed"], r["method"]) for r in rows}
+    for name in args.logs:
+        seeds = range(1, args.seeds + 1) if LOGS[name][1] == "perturb" else [0]
+        for seed in seeds:
+            for method in args.methods:
+                if (name, seed, method) in done:
+                    continue
+                row = run_one(name, seed, method, args.out)
+                if row is None:
+                    print(f"{name}: data absent under {DATA}, skipped")
+                    break
+                rows.append(row)
+                with open(results, "a", encoding="utf-8") as handle:
+                    handle.write(json.dumps(row) + "\n")
+                smoothed = row.get("smoothed", {}).get("error_m")
+                print(f"{name} s{seed} {method}: filtered {row['filtered']['error_m']:.3f} m, "
+                      f"smoothed {'–' if smoothed is None else f'{smoothed:.3f}'} m, "
+                      f"{row['loops']} loops, RTF {row['real_time_factor']:.1f}", flush=True)
+            if args.figures is not None and "vorslam" in args.methods and seed == seeds[0]:
+                run_dir = args.out / "runs" / f"{name}-s{seed}-vorslam"
+                if (run_dir / "map.pgm").exists():
+                    draw_map(run_dir, args.figures / f"map_{name}.png", f"{name}: vorslam")
+    text = table([r for r in rows if r["log"] in args.logs])
+    (args.out / "benchmark_real.md").write_text(text + "\n", encoding="utf-8")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
