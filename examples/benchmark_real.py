@@ -85,6 +85,7 @@ def prepare(name: str, seed: int, work: Path) -> tuple[Path, str, Path, float | 
             return None
         ref_path = work / f"{name}.reference.tum"
         if not ref_path.exists():
+            work.mkdir(parents=True, exist_ok=True)
             scans = list(open_log(source))
             write_tum(ref_path, [s.stamp for s in scans], np.array([s.odometry for s in scans]))
         return log_path, "tum", ref_path, time_step
