@@ -78,26 +78,27 @@ def _fill_gaps(ranges: np.ndarray, gap: float) -> np.ndarray:
     """Fill empty runs of bins bounded by two points closer than ``gap`` (circularly)."""
     bins = len(ranges)
     covered = np.flatnonzero(np.isfinite(ranges))
-    if len(covered) < 2 or gap <= 0:
+    if len(covered) < 2 or gap <= 0 or len(covered) == bins:
         return ranges
-    empty = np.flatnonzero(~np.isfinite(ranges))
-    if len(empty) == 0:
+    # One entry per run (covered bin -> the next covered bin, circularly): the trigonometry
+    # is per run, not per empty bin.
+    following = np.roll(covered, -1)
+    span = (following - covered) % bins  # bins from one bound to the next (the run plus one)
+    r_left, r_right = ranges[covered], ranges[following]
+    # The chord between the two bounding points (law of cosines over their bin centres).
+    chord2 = (r_left**2 + r_right**2
+              - 2.0 * r_left * r_right * np.cos(span * (TWO_PI / bins)))
+    fill = (span > 1) & (chord2 < gap * gap)
+    if not fill.any():
         return ranges
-    # Bounding covered bins of every empty bin (circular).
-    after = np.searchsorted(covered, empty)
-    right = covered[after % len(covered)]
-    left = covered[(after - 1) % len(covered)]
-    span = (right - left) % bins  # bins from left to right (the run plus one)
-    span = np.where(span == 0, bins, span)
-    offset = (empty - left) % bins
-    centres = bin_centres(bins)
-    r_left, r_right = ranges[left], ranges[right]
-    chord = np.hypot(r_left * np.cos(centres[left]) - r_right * np.cos(centres[right]),
-                     r_left * np.sin(centres[left]) - r_right * np.sin(centres[right]))
-    fill = (chord < gap) & (span > 1)
-    t = offset / span
+    length = span[fill] - 1
+    starts = np.repeat(np.cumsum(length) - length, length)
+    step = np.arange(int(length.sum())) - starts + 1  # 1..length within each run
+    t = step / np.repeat(span[fill], length)
+    left = np.repeat(r_left[fill], length)
     out = ranges.copy()
-    out[empty[fill]] = (r_left + t * (r_right - r_left))[fill]
+    out[(np.repeat(covered[fill], length) + step) % bins] = \
+        left + t * (np.repeat(r_right[fill], length) - left)
     return out
 
 
