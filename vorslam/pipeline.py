@@ -490,7 +490,7 @@ class SLAM:
         """The back end's pose ``(K, 3)`` (world frame) of every scan stepped, with the
         scans' timestamp texts, or None when no loop was closed or the back end is off
         (the filtered trajectory is then the answer)."""
-        if (self.loops is None or not self.config.loops.optimize_on_loop
+        if (self.loops is None or self.localize or not self.config.loops.optimize_on_loop
                 or self.loops.stats.get("events", 0) == 0 or not self.scan_indices):
             return None
         return self.scan_stamps, self.loops.smoothed_poses(np.asarray(self.scan_indices))

@@ -219,7 +219,7 @@ def run_log(
         if save is not None:
             save_state(save, slam, dump_config(config), str(log_path), out)
         summary = _finish(out, slam, reader, started, interrupted, first_stamp, last_stamp,
-                          config, grid)
+                          config, grid, reopen=lambda: open_log(log_path, options or LogOptions()))
         summary.update(error=error,
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
@@ -228,16 +228,37 @@ def run_log(
     return RunResult(out, summary, slam)
 
 
+def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
+                     config: Config) -> OccupancyGridBuilder:
+    """An occupancy grid of the scans of ``reader`` whose log index is in ``indices``
+    ``(K,)``, each at its pose ``(K, 3)`` (world frame)."""
+    output = config.output
+    grid = OccupancyGridBuilder(output.occupancy_resolution,
+                                max_range=output.occupancy_max_range)
+    pose_of = dict(zip(indices, range(len(indices)), strict=True))
+    for scan in reader:
+        row = pose_of.get(scan.index)
+        if row is not None:
+            grid.add_scan(poses[row], scan.points_robot(), scan.laser_pose[:2])
+    return grid
+
+
 def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config,
-            grid: OccupancyGridBuilder | None) -> dict:
+            grid: OccupancyGridBuilder | None, reopen: Callable[[], Any] | None = None) -> dict:
     """Write the end-of-run files and the summary; returns the summary."""
     slam.finish()
     smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
+    map_source = "filtered"
     if smoothed is not None:
         # trajectory.tum holds the filtered poses as they were produced; the pose graph's
         # answer for every scan, loops included, can only be known at the end.
         write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
+        if grid is not None and reopen is not None and not interrupted:
+            # The map from the best trajectory: the log is read once more (the grid, not
+            # the scans, is what a run keeps).
+            grid = _grid_from_poses(reopen(), slam.scan_indices, smoothed[1], config)
+            map_source = "smoothed"
     table = slam.feature_table()
     write_features_csv(out / "features.csv", table)
     write_local_maps_npz(out / "local_maps.npz", slam.local_maps, table["ids"])
@@ -246,7 +267,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
     write_cells_geojson(out / "cells.geojson", table["features"], table["ids"], bounds,
                         slam.local_maps)
     if grid is not None:
-        grid.add_occupied(map_points)
+        if map_source == "filtered":
+            # Local-map points live in the filter's frame: they sharpen only its map.
+            grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started
     duration = (last_stamp - first_stamp) if first_stamp is not None else 0.0
@@ -269,6 +292,7 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
         "real_time_factor": duration / wall if wall > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
         "predict_source": getattr(slam, "predict_source", None),
+        "map_source": map_source if grid is not None else None,
         **getattr(slam, "registrations", {
             kind: {"attempted": 0, "succeeded": 0, "failures": {}}
             for kind in ("icp", "odometry", "loops")}),
