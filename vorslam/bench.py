@@ -34,6 +34,7 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     over the wall time of reading and processing (no result files are written).
     """
     started = time.perf_counter()
+    started_cpu = time.thread_time()
     reader = open_log(log_path, options or LogOptions())
     slam = make_slam(config, simulated=reader.meta.simulated)
     read_times: list[float] = []
@@ -52,11 +53,14 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
         first = scan.timestamp if first is None else first
         last = scan.timestamp
     wall = time.perf_counter() - started
+    cpu = time.thread_time() - started_cpu
     duration = (last - first) if first is not None else 0.0
     stages = {"read": _stats(read_times), **slam.timer.summary(), "step": _stats(step_times)}
     return {"scans": len(step_times), "features": slam.num_features,
             "wall_s": wall, "log_duration_s": duration,
             "real_time_factor": duration / wall if wall > 0 else float("nan"),
+            "cpu_s": cpu,
+            "real_time_factor_cpu": duration / cpu if cpu > 0 else float("nan"),
             "stages": stages, "counts": dict(slam.counters)}
 
 

@@ -133,6 +133,7 @@ def run_log(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
+    started_cpu = time.thread_time()
     reader = open_log(log_path, options or LogOptions())
     saved = load_state(resume or localize) if (resume or localize) else None
     if saved is not None:
@@ -218,8 +219,9 @@ def run_log(
         files.close()
         if save is not None:
             save_state(save, slam, dump_config(config), str(log_path), out)
-        summary = _finish(out, slam, reader, started, interrupted, first_stamp, last_stamp,
-                          config, grid, reopen=lambda: open_log(log_path, options or LogOptions()))
+        summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
+                          first_stamp, last_stamp, config, grid,
+                          reopen=lambda: open_log(log_path, options or LogOptions()))
         summary.update(error=error,
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
@@ -243,7 +245,8 @@ def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
     return grid
 
 
-def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: bool,
+def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
+            interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config,
             grid: OccupancyGridBuilder | None, reopen: Callable[[], Any] | None = None) -> dict:
     """Write the end-of-run files and the summary; returns the summary."""
@@ -271,7 +274,10 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
             # Local-map points live in the filter's frame: they sharpen only its map.
             grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
-    wall = time.perf_counter() - started
+    wall = time.perf_counter() - started[0]
+    # The run's own thread: on a shared machine the CPU time says what the run costs, the
+    # wall time also how long it waited for a core.
+    cpu = time.thread_time() - started[1]
     duration = (last_stamp - first_stamp) if first_stamp is not None else 0.0
     summary = {
         "log": str(reader.path) if hasattr(reader, "path") else "",
@@ -290,6 +296,8 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: float, interrupted: boo
         "wall_time_s": wall,
         "log_duration_s": duration,
         "real_time_factor": duration / wall if wall > 0 else None,
+        "cpu_time_s": cpu,
+        "real_time_factor_cpu": duration / cpu if cpu > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
         "predict_source": getattr(slam, "predict_source", None),
         "map_source": map_source if grid is not None else None,
