@@ -239,6 +239,8 @@ class SLAM:
         self._last_increment = np.zeros(3)
         self._last_increment_cov = np.zeros((3, 3))
         self._graph_pose: np.ndarray | None = None  # the robot in the loop closer's frame
+        # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
+        self._anchor_covs: dict[int, np.ndarray] = {}
         self._graph_cov = np.zeros((3, 3))
 
     def _resolve_predict_source(self) -> str:
@@ -440,11 +442,18 @@ class SLAM:
         """
         ekf = self.ekf
         anchor = None
+        anchor_cov = None
         if ekf.num_features:
             features_world = ekf.features()
             nearest = int(np.argmin(np.hypot(features_world[:, 0] - ekf.robot[0],
                                               features_world[:, 1] - ekf.robot[1])))
-            anchor = (int(ekf.ids[nearest]), relative(features_world[nearest], ekf.robot))
+            # The robot in the feature's frame and how well the filter knows it now: a
+            # young feature's frame is uncertain, and a loop through it must say so.
+            z_hat, hph = ekf.predict_observations(np.array([nearest]))
+            jac = inverse_jacobian(z_hat[0])
+            anchor = (int(ekf.ids[nearest]), inverse(z_hat[0]))
+            anchor_cov = jac @ hph[0] @ jac.T
+        keyframes_before = self.loops.num_keyframes
         if self._graph_pose is None:
             self._graph_pose, self._graph_cov = ekf.robot.copy(), ekf.robot_covariance.copy()
         else:
@@ -456,6 +465,8 @@ class SLAM:
                                     points_robot, self._last_increment,
                                     self._last_increment_cov, anchor=anchor,
                                     sensor_origin=scan.laser_pose[:2])
+        if self.loops.num_keyframes > keyframes_before and anchor_cov is not None:
+            self._anchor_covs[self.loops.num_keyframes - 1] = 0.5 * (anchor_cov + anchor_cov.T)
         if event is None:
             return
         self._graph_pose = (event.optimized_pose if event.optimized_pose is not None
@@ -468,10 +479,14 @@ class SLAM:
             self.counters["loops_without_anchor"] += 1
             return
         robot_in_feature = compose(anchor_pose, event.relative)
-        _, jac_relative = compose_jacobians(anchor_pose, event.relative)
-        jac = inverse_jacobian(robot_in_feature) @ jac_relative
+        jac_anchor, jac_relative = compose_jacobians(anchor_pose, event.relative)
+        cov_in_feature = jac_relative @ event.relative_cov @ jac_relative.T
+        anchor_cov = self._anchor_covs.get(int(event.keyframe))
+        if anchor_cov is not None:
+            cov_in_feature = cov_in_feature + jac_anchor @ anchor_cov @ jac_anchor.T
+        jac = inverse_jacobian(robot_in_feature)
         z = inverse(robot_in_feature)
-        z_cov = jac @ event.relative_cov @ jac.T
+        z_cov = jac @ cov_in_feature @ jac.T
         z_cov = 0.5 * (z_cov + z_cov.T)
         slot = ekf.slot(feature_id)
         z_hat, hph = ekf.predict_observations(np.array([slot]))
@@ -806,6 +821,10 @@ class SLAM:
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
             (self._last_increment, self._last_increment_cov.ravel()))
+        keys = sorted(self._anchor_covs)
+        state["pipeline/anchor_keyframes"] = np.asarray(keys, dtype=np.int64)
+        state["pipeline/anchor_covs"] = np.asarray(
+            [self._anchor_covs[k] for k in keys], dtype=float).reshape(-1, 3, 3)
         if self._graph_pose is not None:
             state["pipeline/graph_pose"] = np.concatenate(
                 (self._graph_pose, self._graph_cov.ravel()))
@@ -854,6 +873,10 @@ class SLAM:
             packed = np.asarray(state["pipeline/last_increment"], dtype=float)
             self._last_increment = packed[:3].copy()
             self._last_increment_cov = packed[3:].reshape(3, 3).copy()
+        if "pipeline/anchor_keyframes" in state:
+            self._anchor_covs = {int(k): np.array(c, dtype=float) for k, c in
+                                 zip(state["pipeline/anchor_keyframes"],
+                                     state["pipeline/anchor_covs"], strict=True)}
         if "pipeline/graph_pose" in state:
             packed = np.asarray(state["pipeline/graph_pose"], dtype=float)
             self._graph_pose = packed[:3].copy()
