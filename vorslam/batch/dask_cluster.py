@@ -137,9 +137,10 @@ class JobSubmitter:
             self._threads = max(1, sum(self.client.nthreads().values()))
         return self._threads
 
-    def submit(self, job: Job) -> str:
-        """Submit one job; returns its task key."""
-        key = f"vorslam-job-{job.id}-{self.token}"
+    def submit(self, job: Job, attempt: int = 0) -> str:
+        """Submit one job (``attempt``: how many times it was submitted before); returns its
+        task key."""
+        key = f"vorslam-job-{job.id}-{self.token}" + (f"-{attempt}" if attempt else "")
         self.futures[key] = self.client.submit(_job_task, self.job_runner, job, key=key)
         return key
 

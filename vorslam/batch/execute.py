@@ -175,15 +175,19 @@ def run_in_process(plan: Plan, progress: Callable[[BatchProgress], None] | None 
 def run_on_dask(plan: Plan, client: Any,
                 progress: Callable[[BatchProgress], None] | None = None,
                 job_runner: JobRunner = default_job_runner,
-                poll_s: float = 0.2) -> BatchResult:
+                poll_s: float = 0.2, resubmit_killed: int = 1) -> BatchResult:
     """Run the plan's jobs on the Dask cluster of ``client`` (a ``distributed.Client``).
 
     Jobs go to the cluster in plan order, as many at once as it has worker threads
     (:class:`vorslam.batch.dask_cluster.JobSubmitter`). A shared simulation is written by
     the first job that needs it (the others wait for it). A job whose worker dies is
     retried by Dask on another worker (up to the scheduler's
-    ``distributed.scheduler.allowed-failures``) and then recorded as failed. Ctrl-C
-    cancels the jobs in flight and records what finished.
+    ``distributed.scheduler.allowed-failures``); a job Dask then gives up on
+    (``KilledWorker``) is submitted afresh up to ``resubmit_killed`` times and only then
+    recorded as failed: Dask also counts a death against the tasks a dying worker merely
+    held, and when it re-places a dead worker's task on a busy worker, an innocent job can
+    be given up because of another job's deaths. Ctrl-C cancels the jobs in flight and
+    records what finished.
     """
     from vorslam.batch.dask_cluster import JobSubmitter
 
@@ -192,6 +196,7 @@ def run_on_dask(plan: Plan, client: Any,
     book.tell()
     waiting = deque(book.todo())
     in_flight: dict[str, Job] = {}
+    attempts: dict[str, int] = {}
     submitter = JobSubmitter(client, job_runner)
     last_tell = time.perf_counter()
     try:
@@ -199,11 +204,16 @@ def run_on_dask(plan: Plan, client: Any,
             if waiting and len(in_flight) < submitter.capacity():
                 while waiting and len(in_flight) < submitter.capacity():
                     job = waiting.popleft()
-                    in_flight[submitter.submit(job)] = job
+                    in_flight[submitter.submit(job, attempts.get(job.id, 0))] = job
                 book.running = len(in_flight)
             for key, outcome in submitter.wait(poll_s):
                 job = in_flight.pop(key)
                 book.running = len(in_flight)
+                if (type(outcome).__name__ == "KilledWorker"
+                        and attempts.get(job.id, 0) < resubmit_killed):
+                    attempts[job.id] = attempts.get(job.id, 0) + 1
+                    waiting.appendleft(job)
+                    continue
                 book.record(_row_of(outcome, job))
                 last_tell = time.perf_counter()
             book.flush()
