@@ -78,7 +78,8 @@ and kiss-icp on one thread each), or an existing cluster (``--scheduler ADDRESS`
 workers need vorslam installed and must see the batch folder and the inputs at the same
 paths). At most as many jobs are handed to the cluster as it has threads, so a worker that
 dies (out of memory, killed) takes only its own job with it, which Dask retries elsewhere
-and after repeated deaths reports (``KilledWorker``), recorded as failed.
+and after repeated deaths reports (``KilledWorker``); the batch then submits it afresh
+once more and only after that records it as failed.
 
 Library use: :func:`load_plan` then :func:`run_batch` (Dask) or :func:`run_in_process`;
 :func:`run_job` runs one job anywhere (the association study builds on it). A script that
