@@ -147,3 +147,17 @@ class TestJacobians:
         for k in range(5):
             sa, sb = g.relative_jacobians(a[k], b[k])
             assert np.allclose(ja[k], sa) and np.allclose(jb[k], sb)
+
+
+def test_compose_with_covariance_matches_monte_carlo() -> None:
+    """First-order covariance of a ⊕ b against the spread of sampled compositions (small
+    noise, where first order holds)."""
+    rng = np.random.default_rng(3)
+    a, b = np.array([1.0, -2.0, 0.7]), np.array([0.8, 0.3, -0.4])
+    cov_a = np.diag([0.01**2, 0.02**2, np.radians(0.5) ** 2])
+    cov_b = np.diag([0.015**2, 0.005**2, np.radians(0.3) ** 2])
+    pose, cov = g.compose_with_covariance(a, cov_a, b, cov_b)
+    np.testing.assert_allclose(pose, g.compose(a, b))
+    samples = g.compose(rng.multivariate_normal(a, cov_a, 20000),
+                      rng.multivariate_normal(b, cov_b, 20000))
+    np.testing.assert_allclose(np.cov(samples.T), cov, rtol=0.05, atol=1e-7)

@@ -53,6 +53,14 @@ def compose_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndar
     return j1, j2
 
 
+def compose_with_covariance(a: np.ndarray, cov_a: np.ndarray, b: np.ndarray,
+                            cov_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a ⊕ b`` ``(3,)`` and its first-order covariance ``(3, 3)``, ``a`` and ``b``
+    independent with covariances ``cov_a`` and ``cov_b`` (``b`` in ``a``'s frame)."""
+    jac_a, jac_b = compose_jacobians(a, b)
+    return compose(a, b), jac_a @ cov_a @ jac_a.T + jac_b @ cov_b @ jac_b.T
+
+
 def inverse(a: np.ndarray) -> np.ndarray:
     """``⊖a``: the inverse pose, so that ``a ⊕ ⊖a = 0``."""
     a = np.asarray(a, dtype=float)

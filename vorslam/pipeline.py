@@ -32,6 +32,7 @@ from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import (
     compose,
     compose_jacobians,
+    compose_with_covariance,
     inverse,
     inverse_jacobian,
     inverse_transform_points,
@@ -173,6 +174,29 @@ def extract_observations(scan: Scan, config) -> tuple[np.ndarray, Observations]:
     return extraction.points, Observations(corners.features, corners.cov,
                                            corners.kind.astype("<U7"), corners.angle,
                                            angle_var)
+
+
+def take_pending_motion(pending: np.ndarray, pending_cov: np.ndarray, increment: np.ndarray,
+                        covariance: np.ndarray | None, config, simulated: bool,
+                        laser_odometry: bool) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Add one scan's motion ``increment`` ``(3,)`` (and, from laser odometry, its
+    covariance) to the motion pending since the last processed scan (that scan's robot
+    frame); returns the pending motion, its covariance and whether the robot moved enough
+    (``pipeline.min_translation`` / ``min_rotation``) for the scan to be processed. When it
+    did, the covariance is the prediction's noise: the chained laser-odometry covariance,
+    or the motion model's (:func:`vorslam.ekf.motion_noise`)."""
+    if covariance is None:
+        pending = compose(pending, increment)
+    else:
+        pending, pending_cov = compose_with_covariance(pending, pending_cov, increment,
+                                                       covariance)
+    cfg = config.pipeline
+    if (np.hypot(pending[0], pending[1]) < cfg.min_translation
+            and abs(pending[2]) < cfg.min_rotation):
+        return pending, pending_cov, False
+    if not laser_odometry:
+        pending_cov = motion_noise(config.ekf, pending, simulated)
+    return pending, pending_cov, True
 
 
 def _fitness(score: PairScore) -> float:
@@ -332,21 +356,14 @@ class SLAM:
         """Step 1: predict with the motion since the last processed scan; False when the
         robot stood still (the motion is kept and added to the next processed scan's)."""
         increment, covariance = self._motion(scan)
-        jac_pending, jac_increment = compose_jacobians(self._pending, increment)
-        self._pending = compose(self._pending, increment)
-        if covariance is not None:
-            self._pending_cov = (jac_pending @ self._pending_cov @ jac_pending.T
-                                 + jac_increment @ covariance @ jac_increment.T)
-        cfg = self.config.pipeline
-        if (np.hypot(self._pending[0], self._pending[1]) < cfg.min_translation
-                and abs(self._pending[2]) < cfg.min_rotation):
+        motion, noise, moved = take_pending_motion(
+            self._pending, self._pending_cov, increment, covariance, self.config,
+            self.simulated, self.laser_odometry is not None)
+        if not moved:
+            self._pending, self._pending_cov = motion, noise
             return False
-        if self.laser_odometry is not None:
-            noise = self._pending_cov
-        else:
-            noise = motion_noise(self.config.ekf, self._pending, self.simulated)
-        self.ekf.predict(self._pending, noise)
-        self._last_increment = self._pending
+        self.ekf.predict(motion, noise)
+        self._last_increment = motion
         self._last_increment_cov = noise
         self._pending = np.zeros(3)
         self._pending_cov = np.zeros((3, 3))
@@ -457,10 +474,9 @@ class SLAM:
         if self._graph_pose is None:
             self._graph_pose, self._graph_cov = ekf.robot.copy(), ekf.robot_covariance.copy()
         else:
-            jac_pose, jac_increment = compose_jacobians(self._graph_pose, self._last_increment)
-            self._graph_pose = compose(self._graph_pose, self._last_increment)
-            self._graph_cov = (jac_pose @ self._graph_cov @ jac_pose.T
-                               + jac_increment @ self._last_increment_cov @ jac_increment.T)
+            self._graph_pose, self._graph_cov = compose_with_covariance(
+                self._graph_pose, self._graph_cov, self._last_increment,
+                self._last_increment_cov)
         event = self.loops.add_scan(scan.index, self._graph_pose, self._graph_cov,
                                     points_robot, self._last_increment,
                                     self._last_increment_cov, anchor=anchor,

@@ -54,7 +54,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from vorslam.association import Observations
-from vorslam.ekf import motion_noise
 from vorslam.fastslam.config import FastSLAMConfig
 from vorslam.fastslam.evolution import evolve
 from vorslam.fastslam.gaussian import (
@@ -92,6 +91,7 @@ from vorslam.pipeline import (
     StageTimer,
     StepRecord,
     extract_observations,
+    take_pending_motion,
 )
 from vorslam.scan import Scan
 from vorslam.voronoi import LocalMaps
@@ -309,20 +309,13 @@ class FastSLAM:
         """The increment and its noise ``(3, 3)`` since the last processed scan, or None
         when the robot stood still (the motion is kept for the next scan)."""
         increment, covariance = self._motion(scan)
-        jac_pending, jac_increment = compose_jacobians(self._pending, increment)
-        self._pending = compose(self._pending, increment)
-        if covariance is not None:
-            self._pending_cov = (jac_pending @ self._pending_cov @ jac_pending.T
-                                 + jac_increment @ covariance @ jac_increment.T)
-        cfg = self.config.pipeline
-        if (np.hypot(self._pending[0], self._pending[1]) < cfg.min_translation
-                and abs(self._pending[2]) < cfg.min_rotation):
+        motion, noise, moved = take_pending_motion(
+            self._pending, self._pending_cov, increment, covariance, self.config,
+            self.simulated, self.laser_odometry is not None)
+        if not moved:
+            self._pending, self._pending_cov = motion, noise
             return None
-        if self.laser_odometry is not None:
-            noise = self._pending_cov
-        else:
-            noise = motion_noise(self.config.ekf, self._pending, self.simulated)
-        increment = self._pending
+        increment = motion
         self._pending = np.zeros(3)
         self._pending_cov = np.zeros((3, 3))
         return increment, symmetrise(noise) * self.params.process_noise_scale**2

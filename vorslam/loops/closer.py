@@ -56,6 +56,7 @@ from scanmatch import ICPConfig, Target, match_target
 from vorslam.geometry import (
     compose,
     compose_jacobians,
+    compose_with_covariance,
     inverse,
     inverse_jacobian,
     relative,
@@ -288,10 +289,9 @@ class LoopCloser:
 
         increment = np.asarray(increment, dtype=float).reshape(3)
         increment_cov = _spd(np.asarray(increment_cov, dtype=float).reshape(3, 3))
-        jac_chain, jac_increment = compose_jacobians(self._chain_pose, increment)
-        self._chain_cov = _spd(jac_chain @ self._chain_cov @ jac_chain.T
-                               + jac_increment @ increment_cov @ jac_increment.T)
-        self._chain_pose = compose(self._chain_pose, increment)
+        self._chain_pose, chain_cov = compose_with_covariance(
+            self._chain_pose, self._chain_cov, increment, increment_cov)
+        self._chain_cov = _spd(chain_cov)
         step = math.hypot(increment[0], increment[1])
         self._path_length += step
         self._chain_motion += step + abs(float(increment[2])) * (cfg.keyframe_distance
