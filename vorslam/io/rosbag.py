@@ -566,44 +566,46 @@ class _Records12:
 # --------------------------------------------------------------------------- rosbags sources
 
 
-class _Rosbags1:
+class _RosbagsSource:
+    """A bag read through one of rosbags' readers (``module``: ``rosbag1`` or ``rosbag2``)."""
+
+    kind = ""
+    encoding = ""
+    backend = "rosbags"
+    module = ""
+    with_digest = False
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        reader = self._reader_class()(path)
+        reader.open()
+        try:
+            self.topics = _rosbags_topics(reader, with_digest=self.with_digest)
+        finally:
+            reader.close()
+
+    def _reader_class(self) -> Any:
+        return getattr(_rosbags(), self.module).Reader
+
+    def messages(self) -> Iterator[_Message | _Damage]:
+        yield from _rosbags_messages(self._reader_class(), self.path)
+
+
+class _Rosbags1(_RosbagsSource):
     """ROS 1 format 2.0 through :class:`rosbags.rosbag1.Reader`."""
 
     kind = "rosbag1"
     encoding = "ros1"
-    backend = "rosbags"
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        reader = _rosbags().rosbag1.Reader(path)
-        reader.open()
-        try:
-            self.topics = _rosbags_topics(reader, with_digest=True)
-        finally:
-            reader.close()
-
-    def messages(self) -> Iterator[_Message | _Damage]:
-        yield from _rosbags_messages(_rosbags().rosbag1.Reader, self.path)
+    module = "rosbag1"
+    with_digest = True
 
 
-class _Rosbags2:
+class _Rosbags2(_RosbagsSource):
     """ROS 2 bags through :class:`rosbags.rosbag2.Reader`."""
 
     kind = "rosbag2"
     encoding = "cdr"
-    backend = "rosbags"
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        reader = _rosbags().rosbag2.Reader(path)
-        reader.open()
-        try:
-            self.topics = _rosbags_topics(reader, with_digest=False)
-        finally:
-            reader.close()
-
-    def messages(self) -> Iterator[_Message | _Damage]:
-        yield from _rosbags_messages(_rosbags().rosbag2.Reader, self.path)
+    module = "rosbag2"
 
 
 def _rosbags_topics(reader: Any, with_digest: bool) -> dict[str, BagTopic]:
