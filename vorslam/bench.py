@@ -14,6 +14,7 @@ from vorslam.config import Config
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
 from vorslam.runner import make_slam
+from vorslam.threads import single_threaded_blas
 
 STANDALONE_STAGES = ("read", "segmentation")
 
@@ -26,6 +27,7 @@ def _stats(durations_s: list[float] | np.ndarray) -> dict[str, float]:
             "p95_ms": float(np.percentile(arr, 95) * 1e3), "total_s": float(arr.sum())}
 
 
+@single_threaded_blas()
 def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | None = None,
                    stop_after: int | None = None) -> dict[str, Any]:
     """Run the whole pipeline over a log in memory; per-stage timings and real-time factor.
@@ -34,7 +36,7 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     over the wall time of reading and processing (no result files are written).
     """
     started = time.perf_counter()
-    started_cpu = time.thread_time()
+    started_cpu = time.process_time()
     reader = open_log(log_path, options or LogOptions())
     slam = make_slam(config, simulated=reader.meta.simulated)
     read_times: list[float] = []
@@ -53,7 +55,7 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
         first = scan.timestamp if first is None else first
         last = scan.timestamp
     wall = time.perf_counter() - started
-    cpu = time.thread_time() - started_cpu
+    cpu = time.process_time() - started_cpu
     duration = (last - first) if first is not None else 0.0
     stages = {"read": _stats(read_times), **slam.timer.summary(), "step": _stats(step_times)}
     return {"scans": len(step_times), "features": slam.num_features,
@@ -64,6 +66,7 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
             "stages": stages, "counts": dict(slam.counters)}
 
 
+@single_threaded_blas()
 def bench_stage(log_path: str | Path, stage: str, config: Config,
                 options: LogOptions | None = None, stop_after: int | None = None,
                 repeat: int = 3) -> dict[str, Any]:

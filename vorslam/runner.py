@@ -35,6 +35,7 @@ from vorslam.io.tum import write_tum
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
 from vorslam.state import load_state, save_state
+from vorslam.threads import single_threaded_blas
 
 
 class Interrupted(Exception):
@@ -107,6 +108,7 @@ def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = N
     return SLAM(config, simulated=simulated, oracle=oracle)
 
 
+@single_threaded_blas()
 def run_log(
     log_path: str | Path,
     out_dir: str | Path,
@@ -133,7 +135,7 @@ def run_log(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    started_cpu = time.thread_time()
+    started_cpu = time.process_time()
     reader = open_log(log_path, options or LogOptions())
     saved = load_state(resume or localize) if (resume or localize) else None
     if saved is not None:
@@ -275,9 +277,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
             grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started[0]
-    # The run's own thread: on a shared machine the CPU time says what the run costs, the
-    # wall time also how long it waited for a core.
-    cpu = time.thread_time() - started[1]
+    # The process's CPU time, all its threads (BLAS, kiss-icp's): on a shared machine it
+    # says what the run costs, the wall time also how long it waited for a core.
+    cpu = time.process_time() - started[1]
     duration = (last_stamp - first_stamp) if first_stamp is not None else 0.0
     summary = {
         "log": str(reader.path) if hasattr(reader, "path") else "",

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from vorslam.batch.plan import Job, SimSpec
+from vorslam.threads import BLAS_THREAD_VARIABLES
 
 JOB_FILE = "job.json"
 """Written last (atomically) into a job's folder: its row, parameters and status."""
@@ -31,7 +32,7 @@ STATUS_OK = "ok"
 STATUS_FAILED = "failed"
 STATUS_NOT_RUN = "not run"
 
-BLAS_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+BLAS_VARIABLES = BLAS_THREAD_VARIABLES
 
 
 def read_job_file(out_dir: str | Path) -> dict[str, Any] | None:
@@ -256,7 +257,7 @@ def run_job(job: Job) -> dict[str, Any]:
     from vorslam.runner import run_log
 
     started = time.perf_counter()
-    started_cpu = time.thread_time()
+    started_cpu = time.process_time()
     out = Path(job.out_dir)
     if out.exists():
         shutil.rmtree(out)  # what an interrupted attempt left: this attempt starts afresh
@@ -291,7 +292,7 @@ def run_job(job: Job) -> dict[str, Any]:
     row["job_wall_s"] = time.perf_counter() - started
     # The job runs in this one thread: its CPU time beside the wall time shows how much of
     # a core it had (on a shared machine, wall time alone does not).
-    row["job_cpu_s"] = time.thread_time() - started_cpu
+    row["job_cpu_s"] = time.process_time() - started_cpu
     row["peak_memory_mb"] = _peak_memory_mb()
     info = worker_info()
     row["worker"] = info["worker"] or f"pid {info['pid']}"

@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{result['scans']} scans, {result['features']} features, wall {result['wall_s']:.2f} s, "
           f"log {result['log_duration_s']:.1f} s, real-time factor "
           f"{result['real_time_factor']:.1f} (CPU {result['cpu_s']:.2f} s: "
-          f"{result['real_time_factor_cpu']:.1f} on the run's own CPU time)")
+          f"{result['real_time_factor_cpu']:.1f} on the process's CPU time, all threads)")
     print(f"{'stage':16s} {'calls':>7s} {'median ms':>10s} {'p95 ms':>9s} {'total s':>8s}")
     for stage, s in result["stages"].items():
         print(f"{stage:16s} {s['calls']:7d} {s['median_ms']:10.3f} {s['p95_ms']:9.3f} "

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import vorslam.cli
 from vorslam._version import __version__
 from vorslam.errors import VorSLAMError
+from vorslam.threads import BLAS_THREAD_VARIABLES
 
 # Every module of this package that defines ``register(subparsers)`` adds one sub-command
 # and sets ``func`` (called with the parsed arguments, returns the exit code). Modules
@@ -49,15 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
 
 def single_threaded_blas() -> None:
     """Ask BLAS for one thread unless the user chose otherwise (must run before numpy loads).
 
     The matrices of a 2D SLAM step are small: a multi-threaded BLAS was measured 5-10x
-    slower on them (thread start-up and contention), worse on a shared machine. One run
-    uses one core; batch runs parallelise across runs.
+    slower on them (thread start-up and contention), worse on a shared machine
+    (:mod:`vorslam.threads`). One run uses one core; batch runs parallelise across runs.
     """
     for variable in BLAS_THREAD_VARIABLES:
         os.environ.setdefault(variable, "1")
