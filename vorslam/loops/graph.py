@@ -95,6 +95,51 @@ class OptimizationResult:
     loop_weights: np.ndarray
 
 
+class _HessianPattern:
+    """The sparsity of ``H`` ``(3F, 3F)`` and ``g`` ``(3F,)`` of the edges ``(i, j)`` over the
+    ``F`` free nodes (node 0 is the gauge), found once per solve: each Gauss-Newton
+    iteration only sums the edges' blocks into it."""
+
+    def __init__(self, i: np.ndarray, j: np.ndarray, n_free: int) -> None:
+        self.size = 3 * n_free
+        rows, cols, keeps = [], [], []
+        for a_nodes, b_nodes in ((i, i), (i, j), (j, i), (j, j)):
+            keep = (a_nodes > 0) & (b_nodes > 0)
+            rr = 3 * (a_nodes[keep] - 1)[:, None, None] + np.arange(3)[None, :, None]
+            cc = 3 * (b_nodes[keep] - 1)[:, None, None] + np.arange(3)[None, None, :]
+            rows.append(np.broadcast_to(rr, (len(rr), 3, 3)).ravel())
+            cols.append(np.broadcast_to(cc, (len(cc), 3, 3)).ravel())
+            keeps.append(keep)
+        self._keeps = keeps
+        rows_all, cols_all = np.concatenate(rows), np.concatenate(cols)
+        # Row-major unique entries: CSR order, which for a symmetric matrix is also its CSC.
+        entries, self._slot = np.unique(rows_all * self.size + cols_all, return_inverse=True)
+        self._indices = (entries % self.size).astype(np.int32)
+        counts = np.bincount(entries // self.size, minlength=self.size)
+        self._indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.int32)
+        self._entries = len(entries)
+        self._g_index = [(3 * (nodes[nodes > 0] - 1))[:, None] + np.arange(3)
+                         for nodes in (i, j)]
+        self._g_keep = [i > 0, j > 0]
+
+    def matrix(self, h_ii: np.ndarray, h_ij: np.ndarray, h_jj: np.ndarray
+               ) -> scipy.sparse.csc_matrix:
+        """``H`` from the per-edge blocks ``(E, 3, 3)`` (``h_ji = h_ijᵀ``)."""
+        blocks = (h_ii, h_ij, np.transpose(h_ij, (0, 2, 1)), h_jj)
+        values = np.concatenate([block[keep].ravel()
+                                 for block, keep in zip(blocks, self._keeps, strict=True)])
+        data = np.bincount(self._slot, weights=values, minlength=self._entries)
+        return scipy.sparse.csc_matrix((data, self._indices, self._indptr),
+                                       shape=(self.size, self.size))
+
+    def gradient(self, g_i: np.ndarray, g_j: np.ndarray) -> np.ndarray:
+        """``g`` from the per-edge parts ``(E, 3)`` of the two nodes."""
+        out = np.zeros(self.size)
+        for index, keep, part in zip(self._g_index, self._g_keep, (g_i, g_j), strict=True):
+            np.add.at(out, index, part[keep])
+        return out
+
+
 class PoseGraph:
     """Poses ``(N, 3)`` and relative-pose edges; see the module docstring.
 
@@ -214,6 +259,7 @@ class PoseGraph:
             w = self._weights(sq, kind, robust) if weights is None else weights
             return float(np.sum(w * sq)), sq
 
+        pattern = _HessianPattern(i, j, n_free)
         for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported
             residual = edge_residuals(poses[i], poses[j], z)
             squared = np.einsum("ea,eab,eb->e", residual, info, residual)
@@ -221,40 +267,24 @@ class PoseGraph:
             cost = float(np.sum(weights * squared))
             jac_i, jac_j = edge_jacobians(poses[i], poses[j], z)
             w_info = info * weights[:, None, None]
-            # Blocks of H = Σ Jᵀ W J and g = Σ Jᵀ W e per edge; node 0 is the gauge.
-            h_ii = np.einsum("eba,ebc,ecd->ead", jac_i, w_info, jac_i)
-            h_ij = np.einsum("eba,ebc,ecd->ead", jac_i, w_info, jac_j)
-            h_jj = np.einsum("eba,ebc,ecd->ead", jac_j, w_info, jac_j)
-            g_i = np.einsum("eba,ebc,ec->ea", jac_i, w_info, residual)
-            g_j = np.einsum("eba,ebc,ec->ea", jac_j, w_info, residual)
-            rows, cols, vals = [], [], []
-            for a_nodes, b_nodes, block in ((i, i, h_ii), (i, j, h_ij), (j, i, None),
-                                            (j, j, h_jj)):
-                if block is None:
-                    block = np.transpose(h_ij, (0, 2, 1))
-                keep = (a_nodes > 0) & (b_nodes > 0)
-                base_r = 3 * (a_nodes[keep] - 1)
-                base_c = 3 * (b_nodes[keep] - 1)
-                rr = base_r[:, None, None] + np.arange(3)[None, :, None]
-                cc = base_c[:, None, None] + np.arange(3)[None, None, :]
-                rows.append(np.broadcast_to(rr, block[keep].shape).ravel())
-                cols.append(np.broadcast_to(cc, block[keep].shape).ravel())
-                vals.append(block[keep].ravel())
-            size = 3 * n_free
-            hessian = scipy.sparse.coo_matrix(
-                (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                shape=(size, size)).tocsc()
-            gradient = np.zeros(size)
-            for nodes, g in ((i, g_i), (j, g_j)):
-                keep = nodes > 0
-                np.add.at(gradient, (3 * (nodes[keep] - 1))[:, None] + np.arange(3), g[keep])
+            # Blocks of H = Σ Jᵀ W J and g = Σ Jᵀ W e per edge (stacked matmul: einsum
+            # with three operands is several times slower here); node 0 is the gauge.
+            jt_w_i = np.matmul(np.transpose(jac_i, (0, 2, 1)), w_info)
+            jt_w_j = np.matmul(np.transpose(jac_j, (0, 2, 1)), w_info)
+            hessian = pattern.matrix(np.matmul(jt_w_i, jac_i), np.matmul(jt_w_i, jac_j),
+                                     np.matmul(jt_w_j, jac_j))
+            gradient = pattern.gradient(np.matmul(jt_w_i, residual[:, :, None])[:, :, 0],
+                                        np.matmul(jt_w_j, residual[:, :, None])[:, :, 0])
             diagonal = hessian.diagonal()
             step_taken = False
             for _ in range(8):
                 system = hessian
                 if damping > 0.0:
                     system = hessian + scipy.sparse.diags(damping * np.maximum(diagonal, 1e-9))
-                step = scipy.sparse.linalg.spsolve(system.tocsc(), -gradient)
+                # H is symmetric: a minimum-degree ordering of H + Hᵀ fills in less than
+                # SuperLU's default (COLAMD of HᵀH's pattern) and factors faster.
+                step = scipy.sparse.linalg.spsolve(system.tocsc(), -gradient,
+                                                   permc_spec="MMD_AT_PLUS_A")
                 if not np.all(np.isfinite(step)):
                     damping = max(1e-4, 10.0 * damping)
                     continue
