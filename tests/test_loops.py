@@ -356,6 +356,36 @@ def test_coarse_levels_bound_the_fine_scores():
             assert coarse[i, j] == pytest.approx(fine[i:i + size, j:j + size].max())
 
 
+
+def test_likelihood_field_is_the_gaussian_of_the_distance_to_the_nearest_cell():
+    """Over a grid much larger than the points (a search region around them): exp(-d²/2σ²)
+    of the distance between cell centres, zero beyond 8σ; the coarse levels are the maxima
+    of their windows everywhere, also outside the points' box."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(9)
+    points = rng.uniform(0.0, 2.0, (150, 2))
+    resolution, sigma = 0.05, 0.07
+    field = LikelihoodField(points, resolution, sigma, 4, 2,
+                            region=(np.array([-6.0, -5.0]), np.array([7.0, 8.0])))
+    fine = field.grids[0].reshape(field.shape)
+    occupied = np.unique(field.cells(points), axis=0)
+    cells = np.indices(field.shape).reshape(2, -1).T
+    distance, _ = cKDTree(occupied).query(cells)
+    expected = np.exp(-0.5 * (distance * resolution / sigma) ** 2)
+    expected[distance * resolution >= 8.0 * sigma] = 0.0
+    expected = expected.reshape(field.shape)
+    expected[0, :] = expected[-1, :] = expected[:, 0] = expected[:, -1] = 0.0
+    assert fine.shape[0] * fine.shape[1] > 20 * len(occupied)
+    np.testing.assert_allclose(fine, expected, atol=1e-12)
+    for level in (1, 2):
+        size = 4**level
+        coarse = field.grids[level].reshape(field.shape)
+        for _ in range(300):
+            i, j = rng.integers(0, field.shape[0]), rng.integers(0, field.shape[1])
+            assert coarse[i, j] == fine[i:i + size, j:j + size].max()
+
+
 # ---------------------------------------------------------------- configuration
 
 

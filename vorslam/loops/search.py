@@ -115,19 +115,34 @@ class LikelihoodField:
         self.origin = low - pad * resolution
         shape = np.ceil((high - self.origin) / resolution).astype(int) + pad + 1
         cells = np.floor((points - self.origin) / resolution).astype(int)
-        occupied = np.zeros(shape, dtype=bool)
-        occupied[cells[:, 0], cells[:, 1]] = True
-        distance = distance_transform_edt(~occupied) * resolution
-        fine = np.exp(-0.5 * (distance / sigma) ** 2)
+        # The likelihood is below 1e-14 beyond 8σ of the nearest point (taken as zero):
+        # the distance transform and the block maxima need only the box of the points
+        # grown by that much, often a fraction of the window's grid.
+        margin = int(math.ceil(8.0 * sigma / resolution)) + 1
+        low_cell = np.maximum(cells.min(axis=0) - margin, 0)
+        high_cell = np.minimum(cells.max(axis=0) + margin + 1, shape)
+        box = (slice(low_cell[0], high_cell[0]), slice(low_cell[1], high_cell[1]))
+        free = np.ones(high_cell - low_cell, dtype=bool)
+        free[cells[:, 0] - low_cell[0], cells[:, 1] - low_cell[1]] = False
+        distance = distance_transform_edt(free) * resolution
+        near = distance < 8.0 * sigma
+        fine = np.zeros(shape)
+        fine_box = np.zeros(free.shape)
+        fine_box[near] = np.exp(-0.5 * (distance[near] / sigma) ** 2)
+        fine[box] = fine_box
         fine[0, :] = fine[-1, :] = fine[:, 0] = fine[:, -1] = 0.0
         self.shape = fine.shape
         # grids[l][i, j] = max of fine[i:i+f^l, j:j+f^l] (origin -(size // 2) puts the
-        # filter's window there; zero beyond the grid).
+        # filter's window there; zero beyond the grid). Only windows that reach into the
+        # box can be non-zero: those starting up to f^l - 1 cells before it.
         self.grids = [fine.ravel()]
         for level in range(1, int(levels) + 1):
             size = self.factor**level
-            block = maximum_filter(fine, size=size, origin=-(size // 2), mode="constant",
-                                   cval=0.0)
+            start = np.maximum(low_cell - (size - 1), 0)
+            reach = (slice(start[0], high_cell[0]), slice(start[1], high_cell[1]))
+            block = np.zeros(shape)
+            block[reach] = maximum_filter(fine[reach], size=size, origin=-(size // 2),
+                                          mode="constant", cval=0.0)
             self.grids.append(block.ravel())
 
     @property
