@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +151,8 @@ def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
     row = {"log": name, "seed": seed, "method": method, "scans": summary["scans"],
            "features": summary["features"], "wall_s": wall,
            "real_time_factor": summary["real_time_factor"],
+           "real_time_factor_cpu": summary.get("real_time_factor_cpu"),
+           "cpu_s": summary.get("cpu_time_s"),
            "peak_memory_mb": summary["peak_memory_mb"],
            "ms_per_scan": 1e3 * wall / max(summary["scans"], 1),
            "stage_median_ms": {k: v.get("median_ms") for k, v in stages.items()},
@@ -163,8 +167,8 @@ def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
 def table(rows: list[dict]) -> str:
     """The markdown table: one row per log and method, mean ± std over seeds."""
     lines = ["| log | method | runs | scans | filtered error m | smoothed error m | "
-             "loops | real-time factor | ms/scan | peak MB |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "loops | real-time factor | RTF on CPU time | ms/scan | peak MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["log"], r["method"]) for r in rows},
                   key=lambda k: (list(LOGS).index(k[0]), list(METHODS).index(k[1])))
 
@@ -180,10 +184,12 @@ def table(rows: list[dict]) -> str:
         filtered = [r["filtered"]["error_m"] for r in group]
         smoothed = [r["smoothed"]["error_m"] for r in group if "smoothed" in r]
         metric = "relations" if LOGS[log][1] == "relations" else "ATE"
+        cpu_factor = [r["real_time_factor_cpu"] for r in group if r.get("real_time_factor_cpu")]
         lines.append(
             f"| {log} ({metric}) | {method} | {len(group)} | {group[0]['scans']} | "
             f"{stat(filtered)} | {stat(smoothed)} | {stat([r['loops'] for r in group], 0)} | "
             f"{stat([r['real_time_factor'] for r in group], 1)} | "
+            f"{stat(cpu_factor, 1)} | "
             f"{stat([r['ms_per_scan'] for r in group], 1)} | "
             f"{stat([r['peak_memory_mb'] for r in group], 0)} |")
     return "\n".join(lines)
@@ -240,37 +246,54 @@ def main() -> None:
                         help="perturbation seeds of the corrected logs (1..N)")
     parser.add_argument("--figures", type=Path, default=None,
                         help="write the vorslam map of each log here as PNG")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="runs at once, each in its own process (default 1: the "
+                             "wall-time real-time factor is then not shared with a second run)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results = args.out / "results.jsonl"
     rows = [json.loads(line) for line in results.read_text().splitlines()
             if line.strip()] if results.exists() else []
     done = {(r["log"], r["seed"], r["method"]) for r in rows}
+    todo = []
     for name in args.logs:
         seeds = range(1, args.seeds + 1) if LOGS[name][1] == "perturb" else [0]
-        for seed in seeds:
-            for method in args.methods:
-                if (name, seed, method) in done:
-                    continue
-                row = run_one(name, seed, method, args.out)
-                if row is None:
-                    print(f"{name}: data absent under {DATA}, skipped")
-                    break
-                rows.append(row)
-                with open(results, "a", encoding="utf-8") as handle:
-                    handle.write(json.dumps(row) + "\n")
-                smoothed = row.get("smoothed", {}).get("error_m")
-                print(f"{name} s{seed} {method}: filtered {row['filtered']['error_m']:.3f} m, "
-                      f"smoothed {'–' if smoothed is None else f'{smoothed:.3f}'} m, "
-                      f"{row['loops']} loops, RTF {row['real_time_factor']:.1f}", flush=True)
-            if args.figures is not None and "vorslam" in args.methods and seed == seeds[0]:
-                run_dir = args.out / "runs" / f"{name}-s{seed}-vorslam"
-                if (run_dir / "map.pgm").exists():
-                    draw_map(run_dir, args.figures / f"map_{name}.png", f"{name}: vorslam")
+        todo += [(name, seed, method) for seed in seeds for method in args.methods
+                 if (name, seed, method) not in done]
+    # Perturbed logs are made here, once, before runs that share them start in parallel.
+    absent = set()
+    for name, seed, _ in todo:
+        if name not in absent and prepare(name, seed, args.out / "logs") is None:
+            print(f"{name}: data absent under {DATA}, skipped")
+            absent.add(name)
+    todo = [job for job in todo if job[0] not in absent]
+    # One fresh process per run: the peak memory a run reports (the process's maximum
+    # resident size) is then its own, not the largest of the runs before it.
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=max(args.jobs, 1), mp_context=context,
+                             max_tasks_per_child=1) as pool:
+        futures = {pool.submit(run_one, name, seed, method, args.out): (name, seed, method)
+                   for name, seed, method in todo}
+        for future in as_completed(futures):
+            name, seed, method = futures[future]
+            row = future.result()
+            rows.append(row)
+            with open(results, "a", encoding="utf-8") as handle:
+                handle.write(json.dumps(row) + "\n")
+            smoothed = row.get("smoothed", {}).get("error_m")
+            print(f"{name} s{seed} {method}: filtered {row['filtered']['error_m']:.3f} m, "
+                  f"smoothed {'–' if smoothed is None else f'{smoothed:.3f}'} m, "
+                  f"{row['loops']} loops, RTF {row['real_time_factor']:.1f} "
+                  f"({row['real_time_factor_cpu']:.1f} on CPU time)", flush=True)
+    if args.figures is not None and "vorslam" in args.methods:
+        for name in args.logs:
+            seed = 1 if LOGS[name][1] == "perturb" else 0
+            run_dir = args.out / "runs" / f"{name}-s{seed}-vorslam"
+            if (run_dir / "map.pgm").exists():
+                draw_map(run_dir, args.figures / f"map_{name}.png", f"{name}: vorslam")
     text = table([r for r in rows if r["log"] in args.logs])
     (args.out / "benchmark_real.md").write_text(text + "\n", encoding="utf-8")
     print(text)
-
 
 if __name__ == "__main__":
     main()
