@@ -208,19 +208,22 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
     size = np.array([f**level for level in range(top + 1)])
     base = np.array([field.cells(source @ rotation(theta).T + center[:2]) for theta in thetas])
     base_x, base_y = base[:, :, 0], base[:, :, 1]          # (T, N)
-    reach = n_x + n_y + int(size[top])
-    clip = (base_x.min() - reach < 0 or base_y.min() - reach < 0
-            or base_x.max() + reach >= field.shape[0] or base_y.max() + reach >= field.shape[1])
+    # Offsets run over [-n, n + top block) on each axis: clip only if that leaves the grid.
+    block = int(size[top])
+    clip = (base_x.min() - n_x < 0 or base_y.min() - n_y < 0
+            or base_x.max() + n_x + block >= field.shape[0]
+            or base_y.max() + n_y + block >= field.shape[1])
     width = field.shape[1]
+    base_flat = base_x * width + base_y                     # (T, N) flat cell indices
     inverse_n = 1.0 / base_x.shape[1]
 
     def bounds(level: int, k: np.ndarray, ox: np.ndarray, oy: np.ndarray) -> np.ndarray:
         """Scores (level 0) or bounds ``(B,)`` of nodes at headings ``k``, offsets ``ox, oy``."""
-        ix = base_x[k] + ox[:, None]
-        iy = base_y[k] + oy[:, None]
         if clip:
-            return field.lookup(level, ix, iy).sum(axis=1) * inverse_n
-        return field.grids[level][ix * width + iy].sum(axis=1) * inverse_n
+            return field.lookup(level, base_x[k] + ox[:, None],
+                                base_y[k] + oy[:, None]).sum(axis=1) * inverse_n
+        return field.grids[level][base_flat[k] + (ox * width + oy)[:, None]].sum(axis=1) \
+            * inverse_n
 
     # Root nodes: every heading × the top-level blocks covering [-n, n] on each axis.
     grid_x, grid_y = np.meshgrid(np.arange(-n_x, n_x + 1, size[top]),
