@@ -418,6 +418,11 @@ def test_garbage_strict_names_file_and_line(tmp_path: Path, room: Simulation, ca
     # The partial results say why the run stopped (not a finished run's summary).
     summary = json.loads((tmp_path / "api" / "summary.json").read_text())
     assert summary["error"] == str(caught.value) and not summary["interrupted"]
+    # The map of the scans before the bad line is drawn at the end by reading the log
+    # again: that must stop before the bad line, not raise it a second time.
+    stepped = len(read_tum(tmp_path / "api" / "trajectory.tum").poses)
+    assert stepped > 0 and summary["scans"] == stepped
+    assert (read_pgm(tmp_path / "api" / "map.pgm") == 0).any()  # walls drawn
     assert main(["run", str(log), "-o", str(tmp_path / "cli"), "--quiet"]) == 1
     err = capsys.readouterr().err
     assert f"{log}:{first}: " in err and bad[first] in err

@@ -149,10 +149,10 @@ def run_log(
         else:
             resume_after = slam.last_index
     atomic_write_text(out / "config.toml", dump_config(config))
-    output = config.output
-    grid = (OccupancyGridBuilder(output.occupancy_resolution,
-                                 max_range=output.occupancy_max_range)
-            if output.occupancy else None)
+    # The occupancy grid is drawn once, at the end, from the poses the run published
+    # (log index -> pose): drawing it scan by scan cost as much again when the pose graph's
+    # poses replace them at the end, and the grid is written only at the end anyway.
+    drawn_poses: dict[int, np.ndarray] | None = {} if config.output.occupancy else None
     earlier_poses: dict[str, np.ndarray] = {}
     if resume:
         for name, text in saved.files.items():
@@ -190,15 +190,14 @@ def run_log(
                 # Processed before the state was saved: only the occupancy grid, which is
                 # not part of the state, still needs the scan (at its published pose).
                 pose = earlier_poses.get(scan.stamp)
-                if grid is not None and pose is not None:
-                    grid.add_scan(pose, scan.points_robot(), scan.laser_pose[:2])
+                if drawn_poses is not None and pose is not None:
+                    drawn_poses[scan.index] = pose
                 continue
             record: StepRecord = slam.step(scan)
             files.write(record)
-            if grid is not None:
-                # The filtered pose of each scan is what trajectory.tum holds: the grid is
-                # built from exactly the published trajectory, without re-reading the log.
-                grid.add_scan(record.pose, scan.points_robot(), scan.laser_pose[:2])
+            if drawn_poses is not None:
+                # The filtered pose of each scan is what trajectory.tum holds.
+                drawn_poses[scan.index] = np.array(record.pose, dtype=float)
             first_stamp = scan.timestamp if first_stamp is None else first_stamp
             last_stamp = scan.timestamp
             if progress is not None:
@@ -222,7 +221,7 @@ def run_log(
         if save is not None:
             save_state(save, slam, dump_config(config), str(log_path), out)
         summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
-                          first_stamp, last_stamp, config, grid,
+                          first_stamp, last_stamp, config, drawn_poses,
                           reopen=lambda: open_log(log_path, options or LogOptions()))
         summary.update(error=error,
                        resumed_from=str(resume) if resume else None,
@@ -235,35 +234,52 @@ def run_log(
 def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
                      config: Config) -> OccupancyGridBuilder:
     """An occupancy grid of the scans of ``reader`` whose log index is in ``indices``
-    ``(K,)``, each at its pose ``(K, 3)`` (world frame)."""
+    ``(K,)``, each at its pose ``(K, 3)`` (world frame); the log is read up to the last."""
     output = config.output
     grid = OccupancyGridBuilder(output.occupancy_resolution,
                                 max_range=output.occupancy_max_range)
     pose_of = dict(zip(indices, range(len(indices)), strict=True))
+    if not indices:
+        return grid
+    last = max(indices)
     for scan in reader:
         row = pose_of.get(scan.index)
         if row is not None:
             grid.add_scan(poses[row], scan.points_robot(), scan.laser_pose[:2])
+        if scan.index >= last:
+            # Not a line further: a run stopped by a bad line must not meet it again here.
+            break
     return grid
 
 
 def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
             interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config,
-            grid: OccupancyGridBuilder | None, reopen: Callable[[], Any] | None = None) -> dict:
-    """Write the end-of-run files and the summary; returns the summary."""
+            drawn_poses: dict[int, np.ndarray] | None,
+            reopen: Callable[[], Any] | None = None) -> dict:
+    """Write the end-of-run files and the summary; returns the summary.
+
+    ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
+    the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
     smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
     map_source = "filtered"
+    grid_indices: list[int] = []
+    grid_poses = np.zeros((0, 3))
+    if drawn_poses:
+        grid_indices = list(drawn_poses)
+        grid_poses = np.array([drawn_poses[i] for i in grid_indices]).reshape(-1, 3)
     if smoothed is not None:
         # trajectory.tum holds the filtered poses as they were produced; the pose graph's
         # answer for every scan, loops included, can only be known at the end.
         write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
-        if grid is not None and reopen is not None and not interrupted:
-            # The map from the best trajectory: the log is read once more (the grid, not
-            # the scans, is what a run keeps).
-            grid = _grid_from_poses(reopen(), slam.scan_indices, smoothed[1], config)
+        if drawn_poses is not None and not interrupted:
+            grid_indices, grid_poses = list(slam.scan_indices), smoothed[1]
             map_source = "smoothed"
+    grid = None
+    if drawn_poses is not None and reopen is not None:
+        # The grid, not the scans, is what a run keeps: the log is read once more.
+        grid = _grid_from_poses(reopen(), grid_indices, grid_poses, config)
     table = slam.feature_table()
     write_features_csv(out / "features.csv", table)
     write_local_maps_npz(out / "local_maps.npz", slam.local_maps, table["ids"])
