@@ -327,13 +327,36 @@ class OccupancyGridBuilder:
         first = np.cumsum(samples) - samples
         t = (np.arange(total) - np.repeat(first, samples)) * step
         unit = delta / np.maximum(length, 1e-12)[:, None]
-        free_points = origin + t[:, None] * unit[ray]
+        # Per axis (the same arithmetic as on (M, 2) arrays, without the copies).
+        free_cells = np.empty((total, 2), dtype=np.int64)
+        for axis in (0, 1):
+            free_cells[:, axis] = np.floor((origin[axis] + t * unit[ray, axis])
+                                           / self.resolution)
         end_cells = self._cells(ends[hit])
-        free_cells = self._cells(free_points)
-        every = np.concatenate((end_cells, free_cells, self._cells(origin[None, :])))
-        self._ensure(every.min(axis=0), every.max(axis=0))
-        occupied = np.unique(self._linear(end_cells))
-        free = np.setdiff1d(np.unique(self._linear(free_cells)), occupied, assume_unique=True)
+        origin_cell = self._cells(origin[None, :])[0]
+        low, high = origin_cell.copy(), origin_cell.copy()
+        for cells in (end_cells, free_cells):
+            if len(cells):
+                low = np.minimum(low, cells.min(axis=0))
+                high = np.maximum(high, cells.max(axis=0))
+        self._ensure(low, high)
+        # Each touched cell once: marks in the scan's own box instead of sorting the
+        # ~10⁵ ray samples (np.unique was most of a scan's cost).
+        box_width = int(high[0] - low[0]) + 1
+        box_cells = box_width * (int(high[1] - low[1]) + 1)
+        hit_mark = np.zeros(box_cells, dtype=bool)
+        hit_mark[(end_cells[:, 1] - low[1]) * box_width + (end_cells[:, 0] - low[0])] = True
+        free_mark = np.zeros(box_cells, dtype=bool)
+        free_mark[(free_cells[:, 1] - low[1]) * box_width + (free_cells[:, 0] - low[0])] = True
+        free_mark &= ~hit_mark
+        width = self._log_odds.shape[1]
+
+        def linear(mark: np.ndarray) -> np.ndarray:
+            local = np.flatnonzero(mark)
+            return ((local // box_width + (low[1] - self._iy0)) * width
+                    + local % box_width + (low[0] - self._ix0))
+
+        occupied, free = linear(hit_mark), linear(free_mark)
         flat = self._log_odds.reshape(-1)
         seen = self._seen.reshape(-1)
         flat[free] += self._miss
