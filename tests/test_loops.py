@@ -315,6 +315,25 @@ def test_correlative_search_is_the_exhaustive_maximum():
                 or abs(wrap_angle(pose[2] - found.pose[2])) > math.radians(10))
 
 
+
+@pytest.mark.parametrize("batch", [1, 5, 32, 500])
+def test_correlative_search_result_does_not_depend_on_the_batch(batch: int) -> None:
+    """The batch only groups the nodes split together: poses, scores and peaks are the
+    same as node by node (batch 1), in a window with look-alike competitors."""
+    rng = np.random.default_rng(4)
+    target = room_points()
+    source = inverse_transform_points(np.array([2.0, 1.5, 0.3]), target)[::3]
+    source = source + rng.normal(0.0, 0.02, source.shape)
+    field = LikelihoodField(target, 0.05, 0.07, 4, 3)
+    window = SearchWindow(np.array([2.3, 1.3, 0.25]), np.array([1.0, 1.0, math.radians(12)]))
+    kwargs = dict(ratio_of_interest=0.3, max_peaks=4)
+    single = correlative_search(source, field, window, math.radians(1.0), batch=1, **kwargs)
+    found = correlative_search(source, field, window, math.radians(1.0), batch=batch,
+                               **kwargs)
+    assert len(single.scores) >= 2
+    np.testing.assert_array_equal(found.scores, single.scores)
+    np.testing.assert_array_equal(found.poses, single.poses)
+
 def test_correlative_search_sees_a_periodic_place_as_ambiguous():
     # Pilasters every 2.4 m along a straight wall: shifting by a pitch fits as well.
     wall = np.column_stack([np.linspace(-10.0, 10.0, 800), np.zeros(800)])

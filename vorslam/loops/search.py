@@ -170,7 +170,7 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
                        angle_step: float, exclusion_xy: float = 0.5,
                        exclusion_theta: float = math.radians(10.0),
                        ratio_of_interest: float = 0.8, min_score: float = 0.0,
-                       max_peaks: int = 2, batch: int = 64) -> SearchResult:
+                       max_peaks: int = 2, batch: int = 32) -> SearchResult:
     """The pose in ``window`` that puts ``source`` best onto the field's target.
 
     Args:
@@ -185,7 +185,8 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
         min_score: poses scoring below this are not searched for (no peak then).
         max_peaks: at most this many peaks (the best and its distinct competitors).
         batch: nodes split together in one vectorised step (more does extra work, fewer
-            costs Python overhead; the result is the same).
+            costs Python overhead; the result is the same). 32: on 120 CSAIL searches
+            2.34 s, against 2.54 s at 64 and 2.68 s at 8.
 
     Returns:
         The :class:`SearchResult`.
