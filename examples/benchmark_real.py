@@ -182,7 +182,10 @@ def table(rows: list[dict]) -> str:
     for log, method in keys:
         group = [r for r in rows if r["log"] == log and r["method"] == method]
         filtered = [r["filtered"]["error_m"] for r in group]
-        smoothed = [r["smoothed"]["error_m"] for r in group if "smoothed" in r]
+        # A run of a method with loop closure that closed none has no smoothed trajectory:
+        # its answer is the filtered one (counting only runs with loops would flatter it).
+        smoothed = ([r.get("smoothed", r["filtered"])["error_m"] for r in group]
+                    if any("smoothed" in r for r in group) else [])
         metric = "relations" if LOGS[log][1] == "relations" else "ATE"
         cpu_factor = [r["real_time_factor_cpu"] for r in group if r.get("real_time_factor_cpu")]
         lines.append(
