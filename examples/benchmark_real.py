@@ -22,6 +22,8 @@ draws the occupancy grid of the vorslam run of each log with its trajectory (PNG
     python examples/benchmark_real.py --out out/real                      # everything
     python examples/benchmark_real.py --out out/real --logs intel csail --figures examples/figures
     python examples/benchmark_real.py --out out/real --logs aces --seeds 1 --methods vorslam
+
+``OUT/benchmark_real.md`` holds every run made into ``OUT`` so far.
 """
 
 from __future__ import annotations
@@ -294,7 +296,9 @@ def main() -> None:
             run_dir = args.out / "runs" / f"{name}-s{seed}-vorslam"
             if (run_dir / "map.pgm").exists():
                 draw_map(run_dir, args.figures / f"map_{name}.png", f"{name}: vorslam")
-    text = table([r for r in rows if r["log"] in args.logs])
+    # Every run of OUT, not only this invocation's logs: runs in several invocations (as
+    # the README's two commands do) make one table.
+    text = table(rows)
     (args.out / "benchmark_real.md").write_text(text + "\n", encoding="utf-8")
     print(text)
 
