@@ -388,14 +388,25 @@ class OccupancyGridBuilder:
         cols = np.flatnonzero(self._seen.any(axis=0))
         r0, r1 = rows[0] - margin_cells, rows[-1] + 1 + margin_cells
         c0, c1 = cols[0] - margin_cells, cols[-1] + 1 + margin_cells
-        padded = np.pad(self._log_odds, margin_cells)
-        seen = np.pad(self._seen, margin_cells)
-        log_odds = padded[r0 + margin_cells:r1 + margin_cells, c0 + margin_cells:c1 + margin_cells]
-        seen = seen[r0 + margin_cells:r1 + margin_cells, c0 + margin_cells:c1 + margin_cells]
-        probability = 1.0 / (1.0 + np.exp(-log_odds.astype(np.float64)))
-        image = np.full(log_odds.shape, PGM_UNKNOWN, dtype=np.uint8)
-        image[seen & (probability > OCCUPIED_THRESH)] = PGM_OCCUPIED
-        image[seen & (probability < FREE_THRESH)] = PGM_FREE
+        # The crop plus its margin, copied once (the grid keeps growth room beyond it).
+        height, width = self._log_odds.shape
+        shape = (r1 - r0, c1 - c0)
+        log_odds = np.zeros(shape, dtype=np.float32)
+        seen = np.zeros(shape, dtype=bool)
+        src_rows = slice(max(r0, 0), min(r1, height))
+        src_cols = slice(max(c0, 0), min(c1, width))
+        dst = (slice(src_rows.start - r0, src_rows.stop - r0),
+               slice(src_cols.start - c0, src_cols.stop - c0))
+        log_odds[dst] = self._log_odds[src_rows, src_cols]
+        seen[dst] = self._seen[src_rows, src_cols]
+        image = np.full(shape, PGM_UNKNOWN, dtype=np.uint8)
+        # Row blocks: the float64 probabilities of a campus-sized map would be gigabytes.
+        block = max(1, 2**22 // max(shape[1], 1))
+        for start in range(0, shape[0], block):
+            part = slice(start, start + block)
+            probability = 1.0 / (1.0 + np.exp(-log_odds[part].astype(np.float64)))
+            image[part][seen[part] & (probability > OCCUPIED_THRESH)] = PGM_OCCUPIED
+            image[part][seen[part] & (probability < FREE_THRESH)] = PGM_FREE
         origin = np.array([(self._ix0 + c0) * self.resolution,
                            (self._iy0 + r0) * self.resolution, 0.0])
         # internal rows run bottom-up; the image's first row is the top (largest y)
