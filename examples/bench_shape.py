@@ -40,12 +40,12 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vorslam.association.check import (  # noqa: E402
-    _bins_of,
     correction_d2,
     icp_fitness,
     thin,
 )
 from vorslam.association.shape import (  # noqa: E402
+    bins_of,
     compare_profiles,
     map_side,
     observation_side,
@@ -131,7 +131,7 @@ class PairTimer:
         def fitness():
             both = profile_map.covered & profile_obs.covered
             obs_thin = thin(obs_points, cfg.icp_thinning)
-            compared = both[_bins_of(obs_thin, cfg.bins)]
+            compared = both[bins_of(obs_thin, cfg.bins)]
             _, _, correction = icp_fitness(thin(map_points, cfg.icp_thinning), obs_thin,
                                            checker.icp_config, cfg.icp_outlier_distance,
                                            compared)

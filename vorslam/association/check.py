@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vorslam.association.shape import (
+    bins_of,
     compare_profiles,
     front_half_plane,
     map_side,
@@ -204,7 +205,7 @@ class ShapeChecker:
             # scan also sees places the map has not mapped yet (they are not outliers).
             both = profile_map.covered & profile_obs.covered
             obs_thin = thin(obs_points, cfg.icp_thinning)
-            compared = both[_bins_of(obs_thin, cfg.bins)]
+            compared = both[bins_of(obs_thin, cfg.bins)]
             outliers, shift, correction = icp_fitness(
                 thin(map_points, cfg.icp_thinning), obs_thin, self.icp_config,
                 cfg.icp_outlier_distance, compared)
@@ -241,12 +242,6 @@ def correction_d2(correction: np.ndarray, corner_robot: np.ndarray, corner_cov: 
         return float(correction @ np.linalg.solve(total, correction))
     except np.linalg.LinAlgError:
         return float("inf")
-
-
-def _bins_of(points: np.ndarray, bins: int) -> np.ndarray:
-    """The visibility bin ``(N,)`` of each point seen from its frame's origin."""
-    theta = np.arctan2(points[:, 1], points[:, 0])
-    return np.floor((theta + np.pi) * (bins / (2 * np.pi))).astype(np.int64) % bins
 
 
 def _in_cell(points_feature: np.ndarray, features_world: np.ndarray, slot: int) -> np.ndarray:

@@ -53,6 +53,13 @@ def bin_centres(bins: int) -> np.ndarray:
     return -np.pi + width * (np.arange(bins) + 0.5)
 
 
+def bins_of(points: np.ndarray, bins: int) -> np.ndarray:
+    """The visibility bin ``(N,)`` of each of ``(N, 2)`` points seen from their frame's
+    origin (bin 0 starts at -π)."""
+    theta = np.arctan2(points[:, 1], points[:, 0])
+    return np.floor((theta + np.pi) * (bins / TWO_PI)).astype(np.int64) % bins
+
+
 def visibility_profile(points: np.ndarray, bins: int = 1024, r_min: float = 0.15,
                        gap: float = 0.4, r_max: float = np.inf) -> Profile:
     """The visibility profile of ``(N, 2)`` points seen from the origin of their frame.
@@ -68,8 +75,7 @@ def visibility_profile(points: np.ndarray, bins: int = 1024, r_min: float = 0.15
     if not keep.any():
         return Profile(ranges)
     r = r[keep]
-    theta = np.arctan2(points[keep, 1], points[keep, 0])
-    index = np.floor((theta + np.pi) * (bins / TWO_PI)).astype(np.int64) % bins
+    index = bins_of(points[keep], bins)
     np.minimum.at(ranges, index, r)  # nearest point per bin (unbuffered: 30x a sort)
     return Profile(_fill_gaps(ranges, gap))
 
