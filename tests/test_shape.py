@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vorslam.association.shape import (
+    _fill_gaps,
     bin_centres,
     compare_profiles,
     front_half_plane,
@@ -96,3 +97,39 @@ def test_observation_span_wraps_around_pi() -> None:
 def test_front_half_plane() -> None:
     mask = front_half_plane(B)
     assert mask.sum() == B // 2 and mask[B // 2] and not mask[0]
+
+
+def _fill_gaps_reference(ranges: np.ndarray, gap: float) -> np.ndarray:
+    """Run by run in plain Python: an empty run between two covered bins whose points are
+    closer than ``gap`` is filled by linear interpolation over the bins (circularly)."""
+    bins = len(ranges)
+    covered = [i for i in range(bins) if np.isfinite(ranges[i])]
+    out = ranges.copy()
+    if len(covered) < 2 or len(covered) == bins:
+        return out
+    for n, left in enumerate(covered):
+        right = covered[(n + 1) % len(covered)]
+        span = (right - left) % bins
+        if span <= 1:
+            continue
+        a, b = ranges[left], ranges[right]
+        chord2 = a * a + b * b - 2.0 * a * b * np.cos(span * 2.0 * np.pi / bins)
+        if chord2 < gap * gap:
+            for step in range(1, span):
+                out[(left + step) % bins] = a + step / span * (b - a)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_gap_filling_matches_a_run_by_run_reference(seed: int) -> None:
+    """Random profiles (smooth walls with holes of every size, some wrapping around ±π):
+    the vectorised filling equals the run-by-run reference, and it did fill some runs."""
+    rng = np.random.default_rng(seed)
+    bins = int(rng.choice([64, 360, 1024]))
+    ranges = 2.0 + 0.5 * np.sin(np.linspace(0.0, rng.uniform(1.0, 12.0), bins))
+    holes = rng.random(bins) < rng.uniform(0.2, 0.8)
+    ranges[holes] = np.inf
+    ranges[rng.integers(bins):][: rng.integers(1, bins // 4)] = np.inf  # a wide opening
+    got = _fill_gaps(ranges, 0.4)
+    np.testing.assert_allclose(got, _fill_gaps_reference(ranges, 0.4), rtol=0, atol=1e-12)
+    assert np.isfinite(got).sum() > np.isfinite(ranges).sum()

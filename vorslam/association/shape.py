@@ -20,6 +20,7 @@ Everything is vectorised: binning is one unbuffered minimum per bin, gap filling
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -41,9 +42,9 @@ class Profile:
         """Number of bins B."""
         return len(self.ranges)
 
-    @property
+    @cached_property
     def covered(self) -> np.ndarray:
-        """``(B,)`` True where the profile has a range."""
+        """``(B,)`` True where the profile has a range (computed once; do not write)."""
         return np.isfinite(self.ranges)
 
 
@@ -83,28 +84,35 @@ def visibility_profile(points: np.ndarray, bins: int = 1024, r_min: float = 0.15
 def _fill_gaps(ranges: np.ndarray, gap: float) -> np.ndarray:
     """Fill empty runs of bins bounded by two points closer than ``gap`` (circularly)."""
     bins = len(ranges)
-    covered = np.flatnonzero(np.isfinite(ranges))
+    # ndarray methods, not their np.* wrappers: a profile is two small arrays and the
+    # wrappers' per-call cost was a third of its time.
+    covered = np.isfinite(ranges).nonzero()[0]
     if len(covered) < 2 or gap <= 0 or len(covered) == bins:
         return ranges
-    # One entry per run (covered bin -> the next covered bin, circularly): the trigonometry
-    # is per run, not per empty bin.
-    following = np.roll(covered, -1)
+    # One entry per empty run (covered bin -> the next covered bin, circularly): the
+    # trigonometry is per run, not per empty bin.
+    following = np.empty_like(covered)
+    following[:-1] = covered[1:]
+    following[-1] = covered[0]
     span = (following - covered) % bins  # bins from one bound to the next (the run plus one)
-    r_left, r_right = ranges[covered], ranges[following]
+    runs = (span > 1).nonzero()[0]
+    if len(runs) == 0:
+        return ranges
+    span = span[runs]
+    r_left, r_right = ranges[covered[runs]], ranges[following[runs]]
     # The chord between the two bounding points (law of cosines over their bin centres).
     chord2 = (r_left**2 + r_right**2
               - 2.0 * r_left * r_right * np.cos(span * (TWO_PI / bins)))
-    fill = (span > 1) & (chord2 < gap * gap)
-    if not fill.any():
+    fill = (chord2 < gap * gap).nonzero()[0]
+    if len(fill) == 0:
         return ranges
     length = span[fill] - 1
-    starts = np.repeat(np.cumsum(length) - length, length)
-    step = np.arange(int(length.sum())) - starts + 1  # 1..length within each run
-    t = step / np.repeat(span[fill], length)
-    left = np.repeat(r_left[fill], length)
+    run_of = fill.repeat(length)                 # the run each filled bin belongs to
+    step = np.arange(len(run_of)) - (length.cumsum() - length).repeat(length) + 1
+    t = step / span[run_of]                      # 1..length within each run, over the span
+    left = r_left[run_of]
     out = ranges.copy()
-    out[(np.repeat(covered[fill], length) + step) % bins] = \
-        left + t * (np.repeat(r_right[fill], length) - left)
+    out[(covered[runs][run_of] + step) % bins] = left + t * (r_right[run_of] - left)
     return out
 
 
@@ -114,15 +122,17 @@ def observation_span(profile: Profile) -> np.ndarray:
     covered = profile.covered
     bins = profile.bins
     span = np.zeros(bins, dtype=bool)
-    idx = np.flatnonzero(covered)
+    idx = covered.nonzero()[0]
     if len(idx) == 0:
         return span
     if len(idx) == 1:
         span[idx] = True
         return span
     # The complement of the largest empty circular run between consecutive covered bins.
-    gaps = np.diff(np.r_[idx, idx[0] + bins])
-    k = int(np.argmax(gaps))
+    gaps = np.empty_like(idx)
+    gaps[:-1] = idx[1:] - idx[:-1]
+    gaps[-1] = idx[0] + bins - idx[-1]
+    k = int(gaps.argmax())
     start = idx[(k + 1) % len(idx)]
     length = bins - int(gaps[k]) + 1
     span[(start + np.arange(length)) % bins] = True
