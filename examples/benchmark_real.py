@@ -38,12 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from vorslam.config import preset, with_overrides
-from vorslam.evaluate.trajectory import (
-    absolute_trajectory_error,
-    match_times,
-    read_relations,
-    relations_error,
-)
+from vorslam.evaluate.run import SMOOTHED, evaluate_reference, evaluate_relations
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
 from vorslam.io.tum import read_tum, write_tum
@@ -110,29 +105,21 @@ def prepare(name: str, seed: int, work: Path) -> tuple[Path, str, Path, float | 
     return log_path, "tum", ref_path, time_step
 
 
-def score(kind: str, reference: Path, trajectory: Path, by_order: bool) -> dict:
-    """The error of a run's trajectory file against the log's reference."""
-    run = read_tum(trajectory)
+def score(kind: str, reference: Path, run_dir: Path, trajectory: str, by_order: bool) -> dict:
+    """The error of a run's trajectory file against the log's reference (``vorslam eval``'s
+    functions, condensed to the table's figures)."""
     if kind == "relations":
-        error = relations_error(run.timestamps, run.poses, read_relations(str(reference)),
-                                MATCH_TOLERANCE).as_dict()
+        error = evaluate_relations(run_dir, reference, MATCH_TOLERANCE, trajectory)
         return {"error_m": error["all"]["translational_m"]["mean"],
                 "error_std_m": error["all"]["translational_m"]["std"],
                 "consecutive_m": error["consecutive"]["translational_m"]["mean"],
                 "long_m": error["long"]["translational_m"]["mean"],
                 "error_deg": error["all"]["rotational_deg"]["mean"],
                 "used": error["all"]["translational_m"]["count"]}
-    ref = read_tum(reference)
-    if by_order:
-        if len(ref.poses) != len(run.poses):
-            raise ValueError(f"{trajectory}: {len(run.poses)} poses, reference "
-                             f"{len(ref.poses)}: cannot pair by order")
-        i_run = i_ref = np.arange(len(run.poses))
-    else:
-        i_ref, i_run = match_times(ref.timestamps, run.timestamps, MATCH_TOLERANCE)
-    ate = absolute_trajectory_error(run.poses[i_run], ref.poses[i_ref])
-    return {"error_m": ate.rmse, "error_max_m": ate.as_dict()["ate_max_m"],
-            "used": int(len(i_run))}
+    ate = evaluate_reference(run_dir, reference, MATCH_TOLERANCE, trajectory,
+                             pair_by_order=by_order)
+    return {"error_m": ate["ate_rmse_m"], "error_max_m": ate["ate_max_m"],
+            "used": ate["matched"]}
 
 
 def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
@@ -159,10 +146,9 @@ def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
            "ms_per_scan": 1e3 * wall / max(summary["scans"], 1),
            "stage_median_ms": {k: v.get("median_ms") for k, v in stages.items()},
            "loops": summary["loops"].get("events", 0),
-           "filtered": score(kind, reference, out / "trajectory.tum", time_step is not None)}
-    smoothed = out / "trajectory_smoothed.tum"
-    if smoothed.exists():
-        row["smoothed"] = score(kind, reference, smoothed, time_step is not None)
+           "filtered": score(kind, reference, out, "trajectory.tum", time_step is not None)}
+    if (out / SMOOTHED).exists():
+        row["smoothed"] = score(kind, reference, out, SMOOTHED, time_step is not None)
     return row
 
 

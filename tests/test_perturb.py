@@ -72,3 +72,29 @@ def test_cli_on_a_corrected_real_log(tmp_path, shared_data, capsys) -> None:
     noisy = np.array([s.odometry for s in open_log(out)])
     drift = np.hypot(*(noisy[-1, :2] - reference.poses[-1, :2]))
     assert drift > 0.1, "the odometry must actually be perturbed"
+
+
+def test_reference_paired_by_order_for_a_restamped_log(tmp_path) -> None:
+    """A log with constant timestamps runs restamped (--time-from-index): its reference
+    keeps the constant stamps, so the ATE pairs the poses in order."""
+    import pytest
+
+    from vorslam.errors import VorSLAMError
+    from vorslam.evaluate.run import evaluate_reference
+    from vorslam.io.tum import write_tum
+
+    rng = np.random.default_rng(5)
+    truth = np.cumsum(rng.normal(0.0, 0.3, (40, 3)), axis=0)
+    run = tmp_path / "run"
+    run.mkdir()
+    shifted = truth.copy()
+    shifted[:, 0] += 0.1 * np.sign(np.sin(np.arange(40)))  # 0.1 m off, not alignable away
+    write_tum(run / "trajectory.tum", [f"{0.1 * k:.1f}" for k in range(40)], shifted)
+    write_tum(tmp_path / "ref.tum", ["1000.0"] * 40, truth)
+    ate = evaluate_reference(run, tmp_path / "ref.tum", pair_by_order=True)
+    assert ate["matched"] == 40 and 0.05 < ate["ate_rmse_m"] <= 0.1 + 1e-9
+    with pytest.raises(VorSLAMError, match="no timestamp"):
+        evaluate_reference(run, tmp_path / "ref.tum")  # by time: nothing within 1 ms
+    write_tum(tmp_path / "short.tum", ["1000.0"] * 39, truth[:39])
+    with pytest.raises(VorSLAMError, match="cannot pair them by order"):
+        evaluate_reference(run, tmp_path / "short.tum", pair_by_order=True)

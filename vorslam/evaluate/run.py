@@ -117,14 +117,22 @@ def read_reference(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate_reference(run_dir: str | Path, reference_path: str | Path,
-                       max_dt: float = 0.001, trajectory: str = "trajectory.tum"
-                       ) -> dict[str, Any]:
+                       max_dt: float = 0.001, trajectory: str = "trajectory.tum",
+                       pair_by_order: bool = False) -> dict[str, Any]:
     """ATE of a run (its ``trajectory`` file) against a reference trajectory matched by
-    timestamp."""
-    stamps, poses = read_trajectory(_require(Path(run_dir) / trajectory, "run trajectory"))
+    timestamp, or pose by pose in order (``pair_by_order``: for a log restamped with
+    ``--time-from-index``, whose reference keeps the log's unusable timestamps)."""
+    run_path = _require(Path(run_dir) / trajectory, "run trajectory")
+    stamps, poses = read_trajectory(run_path)
     times = np.array([float(s) for s in stamps])
     ref_times, ref_poses = read_reference(reference_path)
-    i_est, i_ref = match_times(times, ref_times, max_dt)
+    if pair_by_order:
+        if len(ref_poses) != len(poses):
+            raise VorSLAMError(f"{run_path}: {len(poses)} poses, {reference_path} "
+                               f"{len(ref_poses)}: cannot pair them by order")
+        i_est = i_ref = np.arange(len(poses))
+    else:
+        i_est, i_ref = match_times(times, ref_times, max_dt)
     if len(i_est) == 0:
         raise VorSLAMError(f"{reference_path}: no timestamp within {max_dt} s of the run's")
     out = absolute_trajectory_error(poses[i_est], ref_poses[i_ref]).as_dict()
