@@ -106,17 +106,13 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.truth:
         _print_truth(report["truth"])
-    for key, label in (("relations", "filtered (trajectory.tum)"),
-                       ("relations_smoothed", f"smoothed ({SMOOTHED})")):
-        if args.relations and key in report and (smoothed or key == "relations"):
-            if smoothed:
-                print(label)
-            _print_relations(report[key])
-    for key, label in (("reference", "filtered (trajectory.tum)"),
-                       ("reference_smoothed", f"smoothed ({SMOOTHED})")):
-        if args.reference and key in report and (smoothed or key == "reference"):
-            if smoothed:
-                print(label)
-            _print_reference(report[key])
+    for asked, section, show in ((args.relations, "relations", _print_relations),
+                                 (args.reference, "reference", _print_reference)):
+        for key, label in ((section, "filtered (trajectory.tum)"),
+                           (f"{section}_smoothed", f"smoothed ({SMOOTHED})")):
+            if asked and key in report and (smoothed or key == section):
+                if smoothed:
+                    print(label)
+                show(report[key])
     print(f"written to {eval_path}")
     return 0
