@@ -3,6 +3,7 @@ branch and bound search (JCBB, Neira & Tardós 2001) over the individually compa
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,9 +107,30 @@ def jcbb(
     """
     m = len(observations)
     joint = JointCompatibility(ekf, observations)
-    order = sorted(range(m), key=lambda j: len(gating.candidates[j]))
-    order = [j for j in order if len(gating.candidates[j])]
-    gates = [0.0] + [config.joint_gate(3 * k) for k in range(1, len(order) + 1)]
+    best_pairs, best_nis, nodes, truncated = branch_and_bound(
+        gating.candidates, joint.nis, config.joint_gate, config.jcbb_max_nodes)
+    assigned = -np.ones(m, dtype=int)
+    for j, slot in best_pairs:
+        assigned[j] = slot
+    return JCBBResult(assigned, best_nis if best_pairs else 0.0, nodes, truncated)
+
+
+def branch_and_bound(
+    candidates: Sequence[np.ndarray],
+    joint_nis: Callable[[list[tuple[int, int]]], float],
+    joint_gate: Callable[[int], float],
+    max_nodes: int,
+) -> tuple[list[tuple[int, int]], float, int, bool]:
+    """The JCBB search over any pairing problem (observations or map features).
+
+    ``candidates[j]`` are the individually compatible partners of item j (best first);
+    ``joint_nis(pairs)`` is the joint NIS of a list of ``(j, partner)`` pairs and
+    ``joint_gate(dof)`` its chi-square gate (3 dof per pair). Returns the best pairs, their
+    joint NIS (inf when none), the nodes expanded and whether ``max_nodes`` stopped it.
+    """
+    order = sorted(range(len(candidates)), key=lambda j: len(candidates[j]))
+    order = [j for j in order if len(candidates[j])]
+    gates = [0.0] + [joint_gate(3 * k) for k in range(1, len(order) + 1)]
     best_pairs: list[tuple[int, int]] = []
     best_nis = float("inf")
     nodes = 0
@@ -116,7 +138,7 @@ def jcbb(
 
     def search(level: int, pairs: list[tuple[int, int]], used: set[int], nis: float) -> None:
         nonlocal best_pairs, best_nis, nodes, truncated
-        if nodes >= config.jcbb_max_nodes:
+        if nodes >= max_nodes:
             truncated = True
             return
         nodes += 1
@@ -125,21 +147,18 @@ def jcbb(
                 best_pairs, best_nis = list(pairs), nis
             return
         j = order[level]
-        for slot in gating.candidates[j]:
-            slot = int(slot)
-            if slot in used:
+        for partner in candidates[j]:
+            partner = int(partner)
+            if partner in used:
                 continue
-            trial = pairs + [(j, slot)]
-            trial_nis = joint.nis(trial)
+            trial = pairs + [(j, partner)]
+            trial_nis = joint_nis(trial)
             if trial_nis < gates[len(trial)]:
-                search(level + 1, trial, used | {slot}, trial_nis)
+                search(level + 1, trial, used | {partner}, trial_nis)
         # Leaving j unpaired only helps if the rest could still match the best (ties are
         # explored: they may have a smaller joint NIS).
         if len(pairs) + (len(order) - level - 1) >= len(best_pairs):
             search(level + 1, pairs, used, nis)
 
     search(0, [], set(), 0.0)
-    assigned = -np.ones(m, dtype=int)
-    for j, slot in best_pairs:
-        assigned[j] = slot
-    return JCBBResult(assigned, best_nis if best_pairs else 0.0, nodes, truncated)
+    return best_pairs, best_nis, nodes, truncated
