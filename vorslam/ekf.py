@@ -81,6 +81,19 @@ class EKFConfig:
                                doc="proportional model: heading std added every step")
     initial_capacity: int = param(64, unit="features", min=1,
                                   doc="features the state has room for before it grows (x2)")
+    local_map_features: int = param(
+        0, unit="features", min=0,
+        doc="map joining (Neira's local maps): close the current local map when it holds "
+            "this many features, join it into the global map and start a new one at the "
+            "robot; 0 = one global map (the full EKF)")
+    local_map_distance: float = param(
+        0.0, unit="m", min=0.0,
+        doc="map joining: also close the local map when the robot travelled this far in "
+            "it; 0 = no distance limit")
+    map_joining: str = param(
+        "sequential", unit="", choices=("sequential", "tree"),
+        doc="order of the joins: 'sequential' (each local map into the global one) or "
+            "'tree' (divide and conquer: maps of equal size joined pairwise)")
 
     # The paper: constant Q = diag(0.01², 0.01², (4°)²) for every log.
     PAPER = {"motion_model": "constant"}
@@ -128,6 +141,7 @@ class EKF:
         pose: np.ndarray,
         pose_covariance: np.ndarray | None = None,
         capacity: int = 64,
+        first_id: int = 0,
     ) -> None:
         capacity = max(int(capacity), 1)
         dim = 3 + 3 * capacity
@@ -141,7 +155,8 @@ class EKF:
         self._n = 0
         self._ids: list[int] = []
         self._slot_of: dict[int, int] = {}
-        self._next_id = 0
+        # Local maps of one run draw their ids from one sequence (map joining keeps them).
+        self._next_id = int(first_id)
 
     # ------------------------------------------------------------------ access
     @property

@@ -1,0 +1,328 @@
+"""Local maps and map joining (Tardós et al. 2002; Neira's "scaling problem" lecture).
+
+A local map is an :class:`vorslam.ekf.EKF` started at the robot's pose with zero
+covariance: its base frame ``B`` is that pose, its state ``[x_r; f_1 .. f_m]`` is in ``B``
+and it shares no information with any other map. The global map (any map whose robot
+estimate is the pose where the next local map starts) has its robot at ``B``'s pose in
+the world, with the covariance and correlations the global filter gives it.
+
+:func:`join` stacks the two, moves the local map into the global frame through that robot
+pose (``b ⊕ x``; ``b`` then correlates the joined features with the old ones), pairs the
+features seen in both with the joint-compatibility test, imposes each pairing as an EKF
+update with the measurement ``f_global − f_local = 0`` and removes the local copies. The
+cost is O(d² (k + 1)) for the d-dimensional joined state and k pairings, paid once per
+local map instead of O(n²) at every step.
+
+:class:`MapJoiner` keeps the closed maps of a run and joins them sequentially or in
+divide-and-conquer order (maps built from equally many local maps are joined pairwise,
+like a binary counter). Nothing here reads files or prints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_triangular
+from scipy.stats import chi2
+
+from vorslam.association.jcbb import branch_and_bound
+from vorslam.ekf import EKF, subtract_outer
+from vorslam.geometry import compose, compose_jacobians, compose_with_covariance, wrap_angle
+
+# Variance (m², rad²) of the identity measurement f_global − f_local = 0: exact to the
+# micrometre, yet S = H P Hᵀ + ε I stays positive definite when two copies of a feature
+# are already almost perfectly correlated.
+IDENTITY_VARIANCE = 1e-12
+
+Compatible = Callable[[int, int], bool]
+"""``compatible(global_id, local_id)``: whether two features' descriptors (kind, opening
+angle) allow them to be one corner."""
+
+
+@dataclass(frozen=True)
+class JoinConfig:
+    """The joint-compatibility test of a join.
+
+    ``gate_probability``: chi-square probability of the individual (3 dof) and joint
+    (3k dof) gates; ``max_distance`` (m): pairs farther apart than this in the stacked
+    estimate are never paired, however uncertain (inf: only the gate decides);
+    ``max_nodes``: JCBB's node limit.
+    """
+
+    gate_probability: float = 0.99
+    max_distance: float = float("inf")
+    max_nodes: int = 20000
+
+
+@dataclass(frozen=True)
+class JoinResult:
+    """A joined map and what became of the local map's features.
+
+    ``ids`` maps every local feature id to its id in ``map`` (a paired feature to the
+    global feature that survives, the others to themselves or a fresh id when theirs was
+    taken); ``pairs`` lists the ``(local id, global id)`` identities imposed; ``nis`` is
+    their joint NIS; ``truncated`` says whether JCBB's node limit stopped the search.
+    """
+
+    map: EKF
+    ids: dict[int, int]
+    pairs: list[tuple[int, int]]
+    nis: float
+    truncated: bool
+
+
+def start_local_map(capacity: int = 64, first_id: int = 0) -> EKF:
+    """A new local map: the robot at the origin of its own base frame, zero covariance."""
+    return EKF(np.zeros(3), np.zeros((3, 3)), capacity=capacity, first_id=first_id)
+
+
+def transform_state(base: np.ndarray, local_x: np.ndarray) -> np.ndarray:
+    """The local state ``(3 + 3m,)`` (base frame) in the global frame: every pose ``b ⊕ ·``.
+
+    ``base (3,)`` is the local map's base pose in the global frame."""
+    poses = np.asarray(local_x, dtype=float).reshape(-1, 3)
+    return compose(np.asarray(base, dtype=float), poses).reshape(-1)
+
+
+def transform_jacobians(base: np.ndarray, local_x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`transform_state`: ``(3 + 3m, 3)`` w.r.t. ``base`` and the
+    ``(m + 1, 3, 3)`` diagonal blocks w.r.t. ``local_x`` (each pose depends on itself only)."""
+    poses = np.asarray(local_x, dtype=float).reshape(-1, 3)
+    jac_base, jac_local = compose_jacobians(np.asarray(base, dtype=float), poses)
+    return np.asarray(jac_base).reshape(-1, 3), np.asarray(jac_local).reshape(-1, 3, 3)
+
+
+def _stack(global_map: EKF, local_map: EKF) -> tuple[np.ndarray, np.ndarray]:
+    """The stacked state in the global frame ``[b ⊕ x_r; f_G; b ⊕ f_L]`` and its covariance.
+
+    The two maps are independent, so ``P = J blkdiag(P_G, P_L) Jᵀ`` has only three kinds
+    of blocks: the old features' (unchanged), the new part's rows against the old ones
+    (``J_b P_G[b, :]``) and the new part with itself (``J_b P_bb J_bᵀ + J_l P_L J_lᵀ``)."""
+    n, m = global_map.num_features, local_map.num_features
+    d_g = 3 + 3 * n
+    d = d_g + 3 * m
+    base = global_map.robot
+    jac_base, jac_local = transform_jacobians(base, local_map.x)
+    p_g = global_map.P
+    p_l = local_map.P
+    x = np.empty(d)
+    P = np.empty((d, d))
+    new = np.r_[0:3, d_g:d]  # rows of the moved local part: robot, then its features
+    x[3:d_g] = global_map.x[3:]
+    x[new] = transform_state(base, local_map.x)
+    x[5::3] = wrap_angle(x[5::3])
+    P[3:d_g, 3:d_g] = p_g[3:, 3:]
+    cross = jac_base @ p_g[0:3, 3:]  # (3 + 3m, 3n)
+    blocks = p_l.reshape(m + 1, 3, m + 1, 3)
+    local_part = np.einsum("aij,ajbk,blk->aibl", jac_local, blocks, jac_local).reshape(
+        3 + 3 * m, 3 + 3 * m)
+    local_part += jac_base @ p_g[0:3, 0:3] @ jac_base.T
+    P[np.ix_(new, new)] = 0.5 * (local_part + local_part.T)
+    P[new, 3:d_g] = cross
+    P[3:d_g, new] = cross.T
+    return x, P
+
+
+def _candidates(x: np.ndarray, P: np.ndarray, n: int, m: int, global_ids: np.ndarray,
+                local_ids: np.ndarray, compatible: Compatible | None, config: JoinConfig
+                ) -> list[np.ndarray]:
+    """Individually compatible global slots of every local feature, nearest first."""
+    gate = float(chi2.ppf(config.gate_probability, 3))
+    out = []
+    if n == 0:
+        return [np.zeros(0, dtype=int) for _ in range(m)]
+    g_xy = x[3 : 3 + 3 * n].reshape(n, 3)[:, :2]
+    # A pair farther apart than sqrt(gate) (σ_g + σ_l) (σ² the trace of a position
+    # covariance, at least its largest eigenvalue) cannot pass the gate: a safe prefilter.
+    diag = np.diagonal(P)
+    g_sigma = np.sqrt(diag[3 : 3 + 3 * n : 3] + diag[4 : 4 + 3 * n : 3])
+    l_sigma = np.sqrt(diag[3 + 3 * n :: 3] + diag[4 + 3 * n :: 3])
+    for i in range(m):
+        li = 3 + 3 * n + 3 * i
+        reach = np.minimum(config.max_distance, np.sqrt(gate) * (g_sigma + l_sigma[i]) + 1e-9)
+        near = np.flatnonzero(np.hypot(*(g_xy - x[li : li + 2]).T) <= reach)
+        if compatible is not None:
+            near = np.array([s for s in near
+                             if compatible(int(global_ids[s]), int(local_ids[i]))], dtype=int)
+        if len(near) == 0:
+            out.append(np.zeros(0, dtype=int))
+            continue
+        gi = 3 + 3 * near[:, None] + np.arange(3)[None, :]  # (k, 3)
+        nu = x[gi] - x[li : li + 3][None, :]
+        nu[:, 2] = wrap_angle(nu[:, 2])
+        s = (P[gi[:, :, None], gi[:, None, :]] + P[li : li + 3, li : li + 3][None]
+             - P[gi][:, :, li : li + 3] - P[li : li + 3][:, gi].transpose(1, 0, 2))
+        s = s + IDENTITY_VARIANCE * np.eye(3)
+        d2 = np.einsum("ki,ki->k", nu, np.linalg.solve(s, nu[..., None])[..., 0])
+        inside = d2 < gate
+        out.append(near[inside][np.argsort(d2[inside], kind="stable")])
+    return out
+
+
+def _difference_rows(P: np.ndarray, g_idx: np.ndarray, l_idx: np.ndarray) -> np.ndarray:
+    """``P Hᵀ`` ``(d, 3k)`` for ``H`` with +I at the global and −I at the local blocks."""
+    return P[:, g_idx] - P[:, l_idx]
+
+
+def _joint_nis(x: np.ndarray, P: np.ndarray, n: int) -> Callable[[list[tuple[int, int]]], float]:
+    """The joint NIS of pairs ``(local feature i, global slot s)`` of the stacked map."""
+
+    def nis(pairs: list[tuple[int, int]]) -> float:
+        g_idx = np.concatenate([3 + 3 * s + np.arange(3) for _, s in pairs])
+        l_idx = np.concatenate([3 + 3 * n + 3 * i + np.arange(3) for i, _ in pairs])
+        nu = x[g_idx] - x[l_idx]
+        nu[2::3] = wrap_angle(nu[2::3])
+        s = (P[np.ix_(g_idx, g_idx)] + P[np.ix_(l_idx, l_idx)] - P[np.ix_(g_idx, l_idx)]
+             - P[np.ix_(l_idx, g_idx)]) + IDENTITY_VARIANCE * np.eye(len(g_idx))
+        try:
+            return float(nu @ np.linalg.solve(s, nu))
+        except np.linalg.LinAlgError:
+            return float("inf")
+
+    return nis
+
+
+def impose_identities(x: np.ndarray, P: np.ndarray, g_idx: np.ndarray, l_idx: np.ndarray,
+                      variance: float = IDENTITY_VARIANCE) -> None:
+    """In place: the EKF update with ``x[g_idx] − x[l_idx] = 0`` (indices of whole feature
+    blocks, ``(3k,)`` each) measured with ``variance`` (m², rad²); P stays symmetric."""
+    if len(g_idx) == 0:
+        return
+    nu = x[l_idx] - x[g_idx]
+    nu[2::3] = wrap_angle(nu[2::3])
+    pht = _difference_rows(P, g_idx, l_idx)
+    s = pht[g_idx] - pht[l_idx] + variance * np.eye(len(g_idx))
+    lower = np.linalg.cholesky(0.5 * (s + s.T))
+    k_mat = solve_triangular(lower, pht.T, lower=True).T
+    x += k_mat @ solve_triangular(lower, nu, lower=True)
+    x[2::3] = wrap_angle(x[2::3])
+    subtract_outer(P, k_mat)
+
+
+def join(global_map: EKF, local_map: EKF, compatible: Compatible | None = None,
+         config: JoinConfig | None = None) -> JoinResult:
+    """Join ``local_map`` (in its base frame) into ``global_map``, whose robot is that base.
+
+    Returns the joined map in the global frame, its robot the local map's last robot pose;
+    the inputs are not modified. ``compatible`` restricts the pairings by descriptor."""
+    config = config or JoinConfig()
+    n, m = global_map.num_features, local_map.num_features
+    x, P = _stack(global_map, local_map)
+    global_ids, local_ids = global_map.ids, local_map.ids
+    candidates = _candidates(x, P, n, m, global_ids, local_ids, compatible, config)
+    nis_of = _joint_nis(x, P, n)
+    pairs, nis, _, truncated = branch_and_bound(
+        candidates, nis_of, lambda dof: float(chi2.ppf(config.gate_probability, dof)),
+        config.max_nodes)
+    pairs = sorted(pairs)
+    if pairs:
+        g_idx = np.concatenate([3 + 3 * s + np.arange(3) for _, s in pairs])
+        l_idx = np.concatenate([3 + 3 * n + 3 * i + np.arange(3) for i, _ in pairs])
+        impose_identities(x, P, g_idx, l_idx)
+    paired = {i: s for i, s in pairs}
+    ids: dict[int, int] = {}
+    taken = set(int(g) for g in global_ids)
+    next_id = max(global_map.next_id, local_map.next_id)
+    keep = list(range(3 + 3 * n))
+    joined_ids = [int(g) for g in global_ids]
+    for i, lid in enumerate(int(v) for v in local_ids):
+        if i in paired:
+            ids[lid] = int(global_ids[paired[i]])
+            continue
+        new_id = lid
+        if new_id in taken:  # two maps that did not share an id sequence
+            new_id = next_id
+            next_id += 1
+        taken.add(new_id)
+        ids[lid] = new_id
+        joined_ids.append(new_id)
+        keep.extend(3 + 3 * n + 3 * i + np.arange(3))
+    keep_idx = np.asarray(keep, dtype=int)
+    P_kept = P[np.ix_(keep_idx, keep_idx)]
+    state = {"x": x[keep_idx], "P": 0.5 * (P_kept + P_kept.T),
+             "ids": np.asarray(joined_ids, dtype=int),
+             "next_id": np.array(max(next_id, max(joined_ids, default=-1) + 1))}
+    joined = EKF.from_state_dict(state, capacity=max(len(joined_ids), 1))
+    identity_pairs = [(int(local_ids[i]), int(global_ids[s])) for i, s in pairs]
+    return JoinResult(joined, ids, identity_pairs, float(nis) if pairs else 0.0, truncated)
+
+
+def robot_in_world(maps: list[EKF]) -> tuple[np.ndarray, np.ndarray]:
+    """The robot ``(3,)`` and its covariance ``(3, 3)`` at the end of a chain of
+    independent maps, each in the frame of the previous one's robot (the first in the world)."""
+    pose = maps[0].robot
+    cov = maps[0].robot_covariance
+    for ekf in maps[1:]:
+        pose, cov = compose_with_covariance(pose, cov, ekf.robot, ekf.robot_covariance)
+    return pose, cov
+
+
+def _resolve(ids: dict[int, int], later: dict[int, int]) -> dict[int, int]:
+    """Compose two id maps: where ``ids``' targets went in a later join."""
+    return {k: later.get(v, v) for k, v in ids.items()}
+
+
+class MapJoiner:
+    """The closed maps of a run, joined sequentially or in divide-and-conquer order.
+
+    The stack holds independent maps, each in the frame of the previous map's final robot
+    (the first in the world frame); sequential joining keeps one map, the tree order keeps
+    at most log2(k) maps of 1, 2, 4, ... local maps each.
+    """
+
+    def __init__(self, order: str = "sequential", compatible: Compatible | None = None,
+                 config: JoinConfig | None = None) -> None:
+        if order not in ("sequential", "tree"):
+            raise ValueError(f"map joining order must be 'sequential' or 'tree', got {order!r}")
+        self.order = order
+        self.compatible = compatible
+        self.config = config or JoinConfig()
+        self.maps: list[EKF] = []
+        self._sizes: list[int] = []  # local maps joined into each stacked map
+        self.joins = 0
+        self.pairs = 0
+
+    def add(self, local_map: EKF) -> dict[int, int]:
+        """Close ``local_map`` (in the frame of the previous map's robot; the first in the
+        world): push it and join as the order says. Returns where every removed duplicate
+        id went, over all the joins this call made (the caller merges their descriptors and
+        dense maps into the survivors')."""
+        self.maps.append(local_map)
+        self._sizes.append(1)
+        moved: dict[int, int] = {}
+        while len(self.maps) > 1 and (self.order == "sequential"
+                                      or self._sizes[-1] >= self._sizes[-2]):
+            local = self.maps.pop()
+            size = self._sizes.pop()
+            result = join(self.maps[-1], local, self.compatible, self.config)
+            self.joins += 1
+            self.pairs += len(result.pairs)
+            self.maps[-1] = result.map
+            self._sizes[-1] += size
+            removed = {k: v for k, v in result.ids.items() if k != v}
+            moved = _resolve(moved, removed)
+            moved.update(removed)
+        return moved
+
+    def robot_in_world(self, current: EKF | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The robot pose and covariance in the world at the end of the stack (and of the
+        open ``current`` local map)."""
+        return robot_in_world(self.maps + ([current] if current is not None else []))
+
+    def joined(self, current: EKF | None = None) -> tuple[EKF, dict[int, int]]:
+        """The whole map in the world frame (the stack and the open ``current`` map joined
+        sequentially, nothing modified) and where the duplicate ids went."""
+        maps = self.maps + ([current] if current is not None else [])
+        if not maps:
+            raise ValueError("MapJoiner.joined: no map yet")
+        total = maps[0]
+        moved: dict[int, int] = {}
+        for newer in maps[1:]:
+            result = join(total, newer, self.compatible, self.config)
+            removed = {k: v for k, v in result.ids.items() if k != v}
+            moved = _resolve(moved, removed)
+            moved.update(removed)
+            total = result.map
+        return total, moved
