@@ -291,9 +291,17 @@ class MapJoiner:
         dense maps into the survivors')."""
         self.maps.append(local_map)
         self._sizes.append(1)
+        return self._reduce(lambda: self.order == "sequential"
+                            or self._sizes[-1] >= self._sizes[-2])
+
+    def collapse(self) -> dict[int, int]:
+        """Join the whole stack into one map (the end of a run in tree order); returns
+        where the removed duplicate ids went, as :meth:`add`."""
+        return self._reduce(lambda: True)
+
+    def _reduce(self, should_join: Callable[[], bool]) -> dict[int, int]:
         moved: dict[int, int] = {}
-        while len(self.maps) > 1 and (self.order == "sequential"
-                                      or self._sizes[-1] >= self._sizes[-2]):
+        while len(self.maps) > 1 and should_join():
             local = self.maps.pop()
             size = self._sizes.pop()
             result = join(self.maps[-1], local, self.compatible, self.config)
@@ -305,6 +313,11 @@ class MapJoiner:
             moved = _resolve(moved, removed)
             moved.update(removed)
         return moved
+
+    @property
+    def next_id(self) -> int:
+        """The first id no stacked map has used (the next local map's ``first_id``)."""
+        return max((ekf.next_id for ekf in self.maps), default=0)
 
     def robot_in_world(self, current: EKF | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The robot pose and covariance in the world at the end of the stack (and of the

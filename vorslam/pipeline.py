@@ -39,6 +39,7 @@ from vorslam.geometry import (
     relative,
     wrap_angle,
 )
+from vorslam.mapjoin import JoinConfig, MapJoiner, start_local_map
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
 from vorslam.refinement import refine_observation
@@ -266,6 +267,11 @@ class SLAM:
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
         self._graph_cov = np.zeros((3, 3))
+        # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
+        # self.local_maps are the open local map's; the closed ones are in the joiner.
+        self.joiner: MapJoiner | None = None
+        self._joined_dense: LocalMaps | None = None
+        self._local_travel = 0.0
 
     def _resolve_predict_source(self) -> str:
         """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
@@ -308,6 +314,7 @@ class SLAM:
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        self._join_local_map()
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
@@ -491,7 +498,7 @@ class SLAM:
         if not self.config.loops.update_filter:
             return
         feature_id, anchor_pose = self.loops.keyframe_anchor(event.keyframe)
-        if feature_id < 0 or feature_id not in self.features:
+        if feature_id < 0 or feature_id not in self.features or not ekf.has(feature_id):
             self.counters["loops_without_anchor"] += 1
             return
         robot_in_feature = compose(anchor_pose, event.relative)
@@ -529,6 +536,7 @@ class SLAM:
     def finish(self) -> None:
         """End-of-run work: re-partition every local map with the final feature estimates
         (DESIGN step 9: when results are written)."""
+        self._join_local_map(final=True)
         if self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
         if self.loops is not None:
@@ -542,9 +550,11 @@ class SLAM:
                 "inconsistent_with_filter": self.counters.get("loops_ekf_inconsistent", 0)}
 
     # ------------------------------------------------------------------ 4. propose
-    def _descriptor_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Kinds, opening angles and their variances of the features, in slot order."""
-        infos = [self.features[i] for i in self.ekf.ids]
+    def _descriptor_arrays(self, ids: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Kinds, opening angles and their variances of the features ``ids`` (default: the
+        filter's, in slot order)."""
+        infos = [self.features[i] for i in (self.ekf.ids if ids is None else ids)]
         kinds = np.array([f.kind for f in infos], dtype="<U7")
         angles = np.array([f.angle for f in infos], dtype=float)
         angle_var = np.array([f.angle_var for f in infos], dtype=float)
@@ -805,9 +815,11 @@ class SLAM:
         for row in rows or []:
             if row.decision == REJECTED:
                 self.counters["rejected"] += 1
+        pose, pose_cov = ((self.ekf.robot, self.ekf.robot_covariance) if self.joiner is None
+                          else self.joiner.robot_in_world(self.ekf))
         return StepRecord(
             index=scan.index, timestamp=scan.timestamp, stamp=scan.stamp,
-            pose=self.ekf.robot, pose_covariance=self.ekf.robot_covariance,
+            pose=pose, pose_covariance=pose_cov,
             skipped=skipped, associations=rows or [], features=self.ekf.num_features,
         )
 
@@ -933,9 +945,81 @@ class SLAM:
             return {"ids": np.zeros(0, dtype=int), "features": np.zeros((0, 3)),
                     "std": np.zeros((0, 3)), "kind": np.zeros(0, dtype="<U7"),
                     "angle": np.zeros(0)}
-        covs = self.ekf.feature_covariances()
+        # With map joining the map is the closed local maps and the open one joined (the
+        # filter itself is left alone: that join is done again when the local map closes).
+        ekf = self.ekf if self.joiner is None else self.joiner.joined(self.ekf)[0]
+        covs = ekf.feature_covariances()
         std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
-        kinds, angles, _ = self._descriptor_arrays()
-        return {"ids": self.ekf.ids, "features": self.ekf.features().copy(), "std": std,
+        kinds, angles, _ = self._descriptor_arrays(ekf.ids)
+        return {"ids": ekf.ids, "features": ekf.features().copy(), "std": std,
                 "kind": kinds, "angle": angles}
+
+    # ------------------------------------------------------------------ map joining
+    def _join_local_map(self, final: bool = False) -> None:
+        """Local maps and map joining (Tardós et al. 2002; ``ekf.local_map_features``,
+        ``ekf.local_map_distance``, ``ekf.map_joining``).
+
+        When the open local map holds ``local_map_features`` features or the robot has
+        travelled ``local_map_distance`` in it (``final``: always), it is closed and joined
+        into the global map (:class:`vorslam.mapjoin.MapJoiner`): the features found in
+        both by the joint-compatibility test become one, their descriptors and dense maps
+        merged into the survivor's. A new local map starts at the robot with zero
+        covariance and empty dense maps; association, shape checks and refinement work on
+        it only. With ``final`` (the end of a run) the joined map becomes the filter and
+        its dense maps the local maps, so the outputs need nothing else.
+        """
+        cfg = self.config.ekf
+        if (self.ekf is None or self.localize
+                or (cfg.local_map_features == 0 and cfg.local_map_distance == 0.0)):
+            return
+        if not final:
+            self._local_travel += float(np.hypot(self._last_increment[0],
+                                                 self._last_increment[1]))
+            full = ((cfg.local_map_features and self.ekf.num_features >= cfg.local_map_features)
+                    or (cfg.local_map_distance and self._local_travel >= cfg.local_map_distance))
+            if not full:
+                return
+        elif self.joiner is None:
+            return  # the run never closed a local map: it is the global map already
+        with self.timer("map_joining"):
+            if self.joiner is None:
+                assoc = self.config.association
+                self.joiner = MapJoiner(cfg.map_joining, self._descriptors_compatible,
+                                        JoinConfig(gate_probability=assoc.gate_probability,
+                                                   max_nodes=assoc.jcbb_max_nodes))
+                self._joined_dense = LocalMaps(self.config.local_maps)
+            merged = self.joiner.add(self.ekf)
+            if final:
+                merged.update(self.joiner.collapse())
+            for dup, survivor in merged.items():
+                info = self.features.pop(dup, None)
+                keep = self.features.get(survivor)
+                if info is not None and keep is not None:
+                    keep.fuse_angle(info.angle, info.angle_var)
+                    keep.observations += info.observations
+                    keep.created = min(keep.created, info.created)
+                    keep.last_seen = max(keep.last_seen, info.last_seen)
+            self._joined_dense.absorb(self.local_maps, merged)
+            self.counters["local_maps_closed"] += 1
+            self.counters["map_joining_pairs"] += len(merged)
+            if final:
+                self.ekf = self.joiner.maps[0]
+                self.local_maps = self._joined_dense
+                self.joiner, self._joined_dense = None, None
+                return
+            self.ekf = start_local_map(cfg.initial_capacity, first_id=self.joiner.next_id)
+            self.local_maps = LocalMaps(self.config.local_maps)
+            self._label_to_feature = {}  # the oracle's corners are new in each local map
+            self._local_travel = 0.0
+
+    def _descriptors_compatible(self, a: int, b: int) -> bool:
+        """Whether features ``a`` and ``b`` may be one corner: same kind, opening angles
+        within the association's tolerance."""
+        fa, fb = self.features.get(a), self.features.get(b)
+        if fa is None or fb is None:
+            return True
+        cfg = self.config.association
+        tolerance = max(cfg.angle_tolerance, cfg.angle_sigmas * np.sqrt(fa.angle_var
+                                                                        + fb.angle_var))
+        return fa.kind == fb.kind and abs(fa.angle - fb.angle) <= tolerance
 

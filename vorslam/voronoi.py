@@ -595,6 +595,27 @@ class LocalMaps:
         self._deliver(index, index.nearest_rows(world), world, grid.counts)
         return len(grid)
 
+    def absorb(self, other: LocalMaps | None, merged: Mapping[int, int]) -> None:
+        """Take every local map of ``other`` (a closed local map's, same configuration),
+        then fold the map of each duplicate ``merged[dup] = survivor`` into the survivor's.
+
+        Map joining: a duplicate is the same corner as its survivor, so both maps are in
+        one feature frame and their voxels add directly (the counters add too).
+        """
+        if other is not None:
+            for fid, grid in other._grids.items():
+                self._grid(fid).accumulate(grid.keys, grid.sums, grid.counts, None)
+            for key in STATS_KEYS:
+                self._stats[key] += other._stats[key]
+            self._reach = max(self._reach, other._reach)
+        for dup, survivor in merged.items():
+            if int(dup) == int(survivor):
+                continue
+            grid = self._grids.pop(int(dup), None)
+            if grid is not None:
+                self._grid(int(survivor)).accumulate(grid.keys, grid.sums, grid.counts, None)
+        self._cache = None
+
     # -- reading ------------------------------------------------------------------------
 
     def points(self, fid: int) -> np.ndarray:
