@@ -94,6 +94,11 @@ class EKFConfig:
         "sequential", unit="", choices=("sequential", "tree"),
         doc="order of the joins: 'sequential' (each local map into the global one) or "
             "'tree' (divide and conquer: maps of equal size joined pairwise)")
+    join_gate_probability: float = param(
+        0.999, unit="", min=0.5, max=0.999999,
+        doc="map joining: chi-square probability of the individual and joint gates that "
+            "pair the features of two maps (wider than association's: a missed pair stays "
+            "a duplicate for good, a false one must pass the joint test of all the pairs)")
 
     # The paper: constant Q = diag(0.01², 0.01², (4°)²) for every log.
     PAPER = {"motion_model": "constant"}

@@ -184,6 +184,33 @@ def _joint_nis(x: np.ndarray, P: np.ndarray, n: int) -> Callable[[list[tuple[int
     return nis
 
 
+def _extend(pairs: list[tuple[int, int]], nis: float, candidates: list[np.ndarray],
+            nis_of: Callable[[list[tuple[int, int]]], float], gate: Callable[[int], float]
+            ) -> tuple[list[tuple[int, int]], float]:
+    """Add to JCBB's pairs every left-out candidate pair with which the whole set is still
+    jointly compatible. JCBB gates every partial set too, so a correct pair met early,
+    while the set is small and its gate tight, can be cut although the full set passes;
+    in a join such a miss is a duplicate for good."""
+    pairs = list(pairs)
+    used_local = {i for i, _ in pairs}
+    used_global = {s for _, s in pairs}
+    for i, options in enumerate(candidates):
+        if i in used_local:
+            continue
+        for s in options:
+            s = int(s)
+            if s in used_global:
+                continue
+            trial = nis_of(pairs + [(i, s)])
+            if trial < gate(3 * (len(pairs) + 1)):
+                pairs.append((i, s))
+                used_local.add(i)
+                used_global.add(s)
+                nis = trial
+                break
+    return pairs, nis
+
+
 def impose_identities(x: np.ndarray, P: np.ndarray, g_idx: np.ndarray, l_idx: np.ndarray,
                       variance: float = IDENTITY_VARIANCE) -> None:
     """In place: the EKF update with ``x[g_idx] − x[l_idx] = 0`` (indices of whole feature
@@ -213,9 +240,11 @@ def join(global_map: EKF, local_map: EKF, compatible: Compatible | None = None,
     global_ids, local_ids = global_map.ids, local_map.ids
     candidates = _candidates(x, P, n, m, global_ids, local_ids, compatible, config)
     nis_of = _joint_nis(x, P, n)
-    pairs, nis, _, truncated = branch_and_bound(
-        candidates, nis_of, lambda dof: float(chi2.ppf(config.gate_probability, dof)),
-        config.max_nodes)
+    def gate(dof: int) -> float:
+        return float(chi2.ppf(config.gate_probability, dof))
+
+    pairs, nis, _, truncated = branch_and_bound(candidates, nis_of, gate, config.max_nodes)
+    pairs, nis = _extend(pairs, nis, candidates, nis_of, gate)
     pairs = sorted(pairs)
     if pairs:
         g_idx = np.concatenate([3 + 3 * s + np.arange(3) for _, s in pairs])
