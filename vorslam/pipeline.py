@@ -293,6 +293,7 @@ class SLAM:
         if not moved:
             self.counters["skipped_standstill"] += 1
             return self._record(scan, skipped=True)
+        self._join_local_map()
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
         with self.timer("partition"):
@@ -314,7 +315,6 @@ class SLAM:
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
-        self._join_local_map(observations, rows, parts)
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
@@ -955,9 +955,7 @@ class SLAM:
                 "kind": kinds, "angle": angles}
 
     # ------------------------------------------------------------------ map joining
-    def _join_local_map(self, observations: Observations | None = None,
-                        rows: list[AssociationRow] | None = None,
-                        parts: list[np.ndarray] | None = None, final: bool = False) -> None:
+    def _join_local_map(self, final: bool = False) -> None:
         """Local maps and map joining (Tardós et al. 2002; ``ekf.local_map_features``,
         ``ekf.local_map_distance``, ``ekf.map_joining``).
 
@@ -966,10 +964,12 @@ class SLAM:
         into the global map (:class:`vorslam.mapjoin.MapJoiner`): the features found in
         both by the joint-compatibility test become one, their descriptors and dense maps
         merged into the survivor's. A new local map starts at the robot with zero
-        covariance, holding the corners of this step's ``observations`` that were matched or
-        added (``rows``), as new features with their scan ``parts`` as dense maps: the
-        robot is then anchored to features seen from the origin, as in the first map, and
-        the next join has these corners in both maps. Association, shape checks and
+        covariance. Called after the prediction and before the step's observations: they
+        all go to the new map (each observation is in one map only, the maps stay
+        independent), as features seen from its origin, which anchors the robot as in the
+        first map. (Started after the update, the robot would move with the full process
+        noise before it saw any feature; on the corridor the local maps' heading then went
+        overconfident and the joins missed pairs.) Association, shape checks and
         refinement work on the open local map only. With ``final`` (the end of a run) the
         joined map becomes the filter and its dense maps the local maps, so the outputs
         need nothing else.
@@ -1017,21 +1017,6 @@ class SLAM:
             self.local_maps = LocalMaps(self.config.local_maps)
             self._label_to_feature = {}  # the oracle's corners are new in each local map
             self._local_travel = 0.0
-            if observations is None or rows is None or parts is None:
-                return
-            seen = [row for row in rows if row.decision in (MATCHED, NEW)
-                    and merged.get(row.chosen, row.chosen) in self.features]
-            copies = []  # the rows as new features of the new map: its dense maps grow
-            for row in seen:
-                old = self.features[merged.get(row.chosen, row.chosen)]
-                fid = self.ekf.augment(observations.z[row.obs], observations.cov[row.obs])
-                self.features[fid] = FeatureInfo(old.kind, old.angle, old.angle_var,
-                                                 old.created, old.last_seen, label=old.label)
-                if old.label >= 0:
-                    self._label_to_feature[old.label] = fid
-                copies.append(AssociationRow(row.obs, row.z, row.kind, row.angle, chosen=fid,
-                                             decision=NEW))
-            self._grow_local_maps(copies, parts)
 
     def _descriptors_compatible(self, a: int, b: int) -> bool:
         """Whether features ``a`` and ``b`` may be one corner: same kind, opening angles
