@@ -58,7 +58,8 @@ def synthetic_corridor(features: int, rng: np.random.Generator):
 def filter_run(corners, poses, increments, p: int, order: str, rng: np.random.Generator
                ) -> tuple[float, int, float]:
     """CPU s per step of a feature-level EKF run (map joining when ``p > 0``), the
-    features of the final map and the final map's position RMSE (m)."""
+    features of the final map and its joint NEES against the truth per degree of freedom
+    (1 when consistent)."""
     q = np.diag(ODO_STD**2)
     r = np.diag(OBS_STD**2)
     ekf = EKF(poses[0], np.zeros((3, 3)))
@@ -97,8 +98,12 @@ def filter_run(corners, poses, increments, p: int, order: str, rng: np.random.Ge
         cpu += time.process_time() - start
         ekf = joiner.maps[0]
     labels = np.array([label_of[int(i)] for i in ekf.ids])
-    err = ekf.features()[:, :2] - corners[labels, :2]
-    return cpu / len(poses), ekf.num_features, float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    err = (ekf.features() - corners[labels]).ravel()
+    err[2::3] = wrap_angle(err[2::3])
+    # The joint NEES of the map: a long corridor without a loop drifts by metres, so the
+    # error alone says little; its consistency with the claimed covariance does.
+    nees = float(err @ np.linalg.solve(ekf.P[3:, 3:], err)) / len(err)
+    return cpu / len(poses), ekf.num_features, nees
 
 
 # ------------------------------------------------------------------ 2-4. the pipeline
@@ -189,14 +194,14 @@ def main() -> None:
     corners, poses, increments = synthetic_corridor(args.features, rng)
     synthetic = []
     for p, order in [(0, "sequential"), (20, "sequential"), (40, "sequential"),
-                     (80, "sequential"), (160, "sequential"), (320, "sequential"),
-                     (20, "tree"), (40, "tree"), (80, "tree"), (160, "tree")]:
-        cpu, n, rmse = filter_run(corners, poses, increments, p, order,
+                     (80, "sequential"), (160, "sequential"), (20, "tree"), (40, "tree"),
+                     (80, "tree")]:
+        cpu, n, nees = filter_run(corners, poses, increments, p, order,
                                   np.random.default_rng(args.seed + 1))
         synthetic.append({"p": p, "order": order, "ms": 1e3 * cpu, "features": n,
-                          "rmse": rmse})
+                          "nees": nees})
         print(f"synthetic corridor  p={p:4d} {order:10s}  {1e3 * cpu:7.3f} ms/step  "
-              f"{n} features  map RMSE {rmse:.3f} m", flush=True)
+              f"{n} features  map NEES/dof {nees:.2f}", flush=True)
 
     ps = [0, 15, 30, 60]
     corridor = corridor_cost(ps, args.corridor_steps, args.seed)
@@ -210,7 +215,8 @@ def main() -> None:
               f"{row['filter_ms']:6.2f} ms/step  step {row['step_ms']:6.1f} ms  "
               f"{row['features']} features", flush=True)
 
-    heading = loop_heading([0, 30], args.seed, args.loop_steps)
+    # The loop world has 44 corners: local maps of 10 make about a dozen joins per lap.
+    heading = loop_heading([0, 10], args.seed, args.loop_steps)
     for p, (error, sigma) in heading.items():
         outside = float(np.mean(np.abs(error[1:]) > 2 * sigma[1:]))
         print(f"loop world, paper noise  p={p:3d}  |heading error| > 2σ on {outside:.0%} "
