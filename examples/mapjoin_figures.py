@@ -118,7 +118,9 @@ def pipeline_run(scans, config: Config, simulated: bool, oracle=None):
     slam.finish()
     total = time.process_time() - start
     stages = slam.timer.durations
-    filter_s = sum(sum(stages.get(s, [])) for s in FILTER_STAGES)
+    # "predict" includes laser odometry (timed again as "odometry"): not the filter's work.
+    filter_s = (sum(sum(stages.get(s, [])) for s in FILTER_STAGES)
+                - sum(stages.get("odometry", [])))
     return records, slam, filter_s / len(records), total / len(records)
 
 
@@ -209,7 +211,8 @@ def main() -> None:
         print(f"arched corridor     p={row['p']:4d}  filter {row['filter_ms']:6.2f} ms/step  "
               f"step {row['step_ms']:6.1f} ms  {row['features']} features  "
               f"ATE {row['ate']:.3f} m", flush=True)
-    intel = intel_cost([0, 30], args.intel_scans) if args.intel_scans else []
+    # The first 1000 Intel scans make about 30 features: local maps of 10.
+    intel = intel_cost([0, 10], args.intel_scans) if args.intel_scans else []
     for row in intel:
         print(f"intel ({args.intel_scans} scans)  p={row['p']:4d}  filter "
               f"{row['filter_ms']:6.2f} ms/step  step {row['step_ms']:6.1f} ms  "
