@@ -229,6 +229,7 @@ def main() -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 3 if intel else 2, figsize=(13 if intel else 9, 3.8))
     ax = axes[0]
@@ -238,6 +239,9 @@ def main() -> None:
         ax.plot([r["p"] for r in rows], [r["ms"] for r in rows], style, label=order)
     ax.axhline(full, color="k", lw=1, label="full EKF")
     ax.set_xscale("log")
+    ax.set_xticks(sorted({r["p"] for r in synthetic if r["p"]}))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     ax.set_xlabel("local map size p (features)")
     ax.set_ylabel("filter CPU per step (ms)")
     ax.set_title(f"synthetic corridor, {args.features} features")
