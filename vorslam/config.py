@@ -13,6 +13,7 @@ lines add ``--set section.key=value`` overrides on top.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -76,17 +77,35 @@ def paper_overrides() -> dict[str, Any]:
     return overrides
 
 
+def _did_you_mean(word: str, choices) -> str:
+    """``" (did you mean 'x'?)"`` for the choice nearest to ``word`` (difflib), or ``""``."""
+    # Separators and case ignored, so "vsmax" finds "vs_max".
+    def squash(text: str) -> str:
+        return text.replace("_", "").replace("-", "").lower()
+
+    choices = list(choices)
+    by_squashed = {squash(c): c for c in choices}
+    exact = by_squashed.get(squash(word))
+    if exact is not None:
+        return f" (did you mean '{exact}'?)"
+    close = difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
 def _field_of(key: str) -> tuple[str, str, dataclasses.Field]:
     if "." not in key:
         raise ConfigError(key, "expected section.key (see 'vorslam config --dump')")
     section_name, _, name = key.partition(".")
     classes = _section_classes()
     if section_name not in classes:
-        raise ConfigError(key, f"unknown section '{section_name}'; sections: "
+        raise ConfigError(key, f"unknown section '{section_name}'"
+                          f"{_did_you_mean(section_name, classes)}; sections: "
                           + ", ".join(classes))
     fields = {f.name: f for f in dataclasses.fields(classes[section_name])}
     if name not in fields:
-        raise ConfigError(key, f"unknown key in section [{section_name}]")
+        every = [f"{s}.{f.name}" for s, c in classes.items() for f in dataclasses.fields(c)]
+        raise ConfigError(key, f"unknown key in section [{section_name}]"
+                          f"{_did_you_mean(key, every)}")
     return section_name, name, fields[name]
 
 
@@ -141,6 +160,11 @@ def load_config(path: str | Path) -> Config:
         text = path.read_text(encoding="utf-8")
     except OSError as error:
         raise ConfigError("config", f"cannot read {path}: {error.strerror or error}") from error
+    except UnicodeDecodeError as error:
+        line = path.read_bytes()[:error.start].count(b"\n") + 1
+        raise ConfigError("config", f"{path}:{line}: not UTF-8 text (byte "
+                                    f"0x{error.object[error.start]:02x}); a configuration "
+                                    "is a TOML text file") from None
     return config_from_toml(text, str(path))
 
 

@@ -21,7 +21,8 @@ import numpy as np
 
 from vorslam._version import __version__
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
-from vorslam.io.logs import open_log
+from vorslam.errors import LogFormatError
+from vorslam.io.logs import open_log, timestamp_warnings
 from vorslam.io.maps import (
     OccupancyGridBuilder,
     map_bounds,
@@ -31,10 +32,19 @@ from vorslam.io.maps import (
 )
 from vorslam.io.options import LogOptions
 from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.io.rundir import (
+    OutputError,
+    OutputLock,
+    check_file_target,
+    clear_run_outputs,
+    describe_os_error,
+    output_error,
+    prepare_output_dir,
+)
 from vorslam.io.tum import write_tum
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
-from vorslam.state import load_state, save_state
+from vorslam.state import check_same_log, load_state, log_identity, save_state
 from vorslam.threads import single_threaded_blas
 
 
@@ -44,12 +54,15 @@ class Interrupted(Exception):
 
 @dataclass
 class Progress:
-    """What a progress display is told after every scan."""
+    """What a progress display is told after every scan: scans done (resumed ones
+    included), features in the map, seconds since the start, loop closures, and the scans
+    the run will process when known (None: not known)."""
 
     scans: int
     features: int
     elapsed_s: float
     loops: int = 0
+    total: int | None = None
 
 
 @dataclass(frozen=True)
@@ -132,12 +145,41 @@ def run_log(
     the whole log. ``localize`` runs on the map of a saved state without adding features
     or growing local maps.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_dir(out_dir)
+    if save is not None:
+        # Checked now: a state path that cannot be written must not cost a whole run.
+        check_file_target(save, "--save")
+    options = options or LogOptions()
+    reader = open_log(log_path, options)
+    state_path = resume or localize
+    saved = load_state(state_path) if state_path else None
+    identity = log_identity(open_log(log_path, options)) if (save or resume) else None
+    if resume and saved is not None and identity is not None:
+        check_same_log(saved, identity, str(resume))
+    with OutputLock(out):
+        # Only now, with every input checked: an earlier run's files must not survive
+        # beside this run's (vorslam eval would score a mixture).
+        clear_run_outputs(out)
+        total = None
+        if progress is not None:
+            total = reader.expected_scans()
+            if stop_after is not None:
+                total = stop_after if total is None else min(total, stop_after)
+        return _run_log(log_path, out, config, options, reader, saved, identity, total,
+                        stop_after=stop_after, oracle=oracle, progress=progress,
+                        handle_sigterm=handle_sigterm, save=save, resume=resume,
+                        localize=localize)
+
+
+def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOptions,
+             reader: Any, saved: Any, identity: dict | None, total: int | None, *,
+             stop_after: int | None, oracle: Oracle | None,
+             progress: Callable[[Progress], None] | None, handle_sigterm: bool,
+             save: str | Path | None, resume: str | Path | None,
+             localize: str | Path | None) -> RunResult:
+    """:func:`run_log` once the output directory is locked and cleared."""
     started = time.perf_counter()
     started_cpu = time.process_time()
-    reader = open_log(log_path, options or LogOptions())
-    saved = load_state(resume or localize) if (resume or localize) else None
     if saved is not None:
         config = config_from_toml(saved.config_toml, str(resume or localize))
     slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle)
@@ -180,6 +222,7 @@ def run_log(
         except ValueError:  # not in the main thread: nothing to install
             handle_sigterm = False
     error: str | None = None
+    failure: BaseException | None = None
     try:
         for scan in reader:
             if stop_requested:  # SIGTERM or Ctrl-C: only whole steps are written
@@ -204,12 +247,20 @@ def run_log(
                 loops = getattr(slam, "loops", None)
                 progress(Progress(slam.steps_done, record.features,
                                   time.perf_counter() - started,
-                                  0 if loops is None else loops.stats["events"]))
+                                  0 if loops is None else loops.stats["events"],
+                                  total=total))
+        if reader.stats.scans == 0 and stop_after != 0:
+            used = ", ".join(sorted({**reader.stats.used, **reader.stats.skipped})) or "none"
+            raise LogFormatError(str(log_path), 0, f"no laser scans in the log (its lines: "
+                                                   f"{used})")
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
+    except OSError as exc:  # disk full, permissions: one line, and keep what was written
+        failure = output_error(exc, out)
+        error = str(failure)
     except Exception as exc:
+        failure = exc
         error = str(exc)
-        raise
     finally:
         if stop_requested:
             interrupted = True
@@ -217,17 +268,47 @@ def run_log(
             signal.signal(signal.SIGTERM, previous_handler)
         if handle_sigterm and previous_int_handler is not None:
             signal.signal(signal.SIGINT, previous_int_handler)
-        files.close()
+        # Each step of the teardown on its own: a failure in one (the disk filled up, the
+        # state could not be saved) must not cost the files the others write.
+        later: list[OutputError] = []
+        try:
+            files.close()
+        except OSError as exc:
+            later.append(output_error(exc, out))
         if save is not None:
-            save_state(save, slam, dump_config(config), str(log_path), out)
-        summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
-                          first_stamp, last_stamp, config, drawn_poses,
-                          reopen=lambda: open_log(log_path, options or LogOptions()))
-        summary.update(error=error,
+            try:
+                save_state(save, slam, dump_config(config), str(log_path), out, identity)
+            except OSError as exc:
+                later.append(OutputError(f"--save {save}: the state was not saved: "
+                                         f"{describe_os_error(exc, Path(save).parent)}"))
+        try:
+            summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
+                              first_stamp, last_stamp, config, drawn_poses,
+                              reopen=lambda: open_log(log_path, options))
+        except OSError as exc:
+            later.append(output_error(exc, out))
+            summary = {"log": str(log_path), "method": config.pipeline.method,
+                       "interrupted": interrupted, "scans": slam.steps_done,
+                       "last_step": slam.last_index}
+        warnings = timestamp_warnings(reader.stats, options.time_from_index is not None)
+        if not (summary.get("log_duration_s") or 0) > 0:
+            # No duration (one scan, constant or backward timestamps): no real-time factor.
+            summary.update(real_time_factor=None, real_time_factor_cpu=None)
+        problems = [str(e) for e in later]
+        summary.update(error="; ".join(([error] if error else []) + problems) or None,
+                       warnings=warnings,
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
-                       saved_state=str(save) if save else None)
-        atomic_write_json(out / "summary.json", summary)
+                       saved_state=str(save) if save and not any(
+                           "--save" in p for p in problems) else None)
+        try:
+            atomic_write_json(out / "summary.json", summary)
+        except OSError as exc:
+            later.append(output_error(exc, out))
+    if failure is not None:
+        raise failure
+    if later:
+        raise OutputError("; ".join(dict.fromkeys(str(e) for e in later)))
     return RunResult(out, summary, slam)
 
 

@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from vorslam.io.options import LogOptions
 
 
 def pose_triplet(text: str) -> tuple[float, float, float]:
+    """``X,Y,THETA`` (m, m, rad) as three finite floats (argparse type)."""
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"expected X,Y,THETA (m, m, rad), got {text!r}")
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,THETA (m, m, "
+                                         f"rad), got {text!r}")
     return values  # type: ignore[return-value]
 
 

@@ -59,6 +59,44 @@ def _print_reference(result: dict) -> None:
           f"{result['run_poses']} poses")
 
 
+def _check_run_rows(run_dir: Path) -> None:
+    """The run's trajectory files must hold one pose per scan the run processed (its
+    ``summary.json``): anything else is a mixture or a damaged file, not this run."""
+    from vorslam.errors import VorSLAMError
+    from vorslam.evaluate.run import SMOOTHED
+
+    summary_path = run_dir / "summary.json"
+    if not summary_path.is_file():
+        return
+    try:
+        scans = json.loads(summary_path.read_text(encoding="utf-8")).get("scans")
+    except (ValueError, AttributeError):
+        raise VorSLAMError(f"{summary_path}: not a run summary (damaged JSON)") from None
+    if not isinstance(scans, int):
+        return
+    for name in ("trajectory.tum", SMOOTHED):
+        path = run_dir / name
+        if not path.is_file():
+            continue
+        with open(path, "rb") as handle:
+            rows = sum(1 for line in handle if line.strip() and not line.startswith(b"#"))
+        if rows != scans:
+            raise VorSLAMError(f"{path}: {rows} poses, but the run processed {scans} scans "
+                               "(summary.json): not the trajectory of this run")
+
+
+def _used(result: dict, run_dir: Path, max_dt: float) -> dict:
+    """``result`` of :func:`evaluate_relations`, or an error when no relation could be used."""
+    from vorslam.errors import VorSLAMError
+
+    if result["relations_used"] == 0:
+        raise VorSLAMError(
+            f"{result['relations_file']}: none of its {result['relations_total']} relations "
+            f"has both timestamps within {max_dt} s of a pose of {run_dir} (the relations "
+            "of another log?)")
+    return result
+
+
 def run(args: argparse.Namespace) -> int:
     from vorslam.errors import VorSLAMError
     from vorslam.evaluate.run import (
@@ -78,9 +116,10 @@ def run(args: argparse.Namespace) -> int:
     report = {}
     if eval_path.is_file():
         try:
-            report = json.loads(eval_path.read_text())
-        except json.JSONDecodeError:
+            report = json.loads(eval_path.read_text(encoding="utf-8"))
+        except ValueError:  # not JSON, not UTF-8: an earlier eval's file, redone
             report = {}
+    _check_run_rows(run_dir)
     if args.truth:
         truth = evaluate_truth(run_dir, args.truth)
         truth.pop("_nees", None)
@@ -91,10 +130,12 @@ def run(args: argparse.Namespace) -> int:
         report.pop("relations_smoothed", None)
         report.pop("reference_smoothed", None)
     if args.relations:
-        report["relations"] = evaluate_relations(run_dir, args.relations, args.max_dt)
+        report["relations"] = _used(evaluate_relations(run_dir, args.relations, args.max_dt),
+                                    run_dir, args.max_dt)
         if smoothed:
-            report["relations_smoothed"] = evaluate_relations(run_dir, args.relations,
-                                                              args.max_dt, SMOOTHED)
+            report["relations_smoothed"] = _used(
+                evaluate_relations(run_dir, args.relations, args.max_dt, SMOOTHED),
+                run_dir, args.max_dt)
     if args.reference:
         report["reference"] = evaluate_reference(run_dir, args.reference, args.max_dt)
         if smoothed:

@@ -66,7 +66,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``vorslam`` command; returns the process exit code."""
     single_threaded_blas()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        _unrecognized(parser, args, unknown)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
@@ -80,6 +82,43 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as error:
+        # The file system said no (a folder that is missing, read-only, full): its own
+        # words and the file are the whole story, a traceback adds nothing.
+        from vorslam.io.rundir import describe_os_error
+
+        print(f"vorslam {args.command}: error: {describe_os_error(error, '.')}",
+              file=sys.stderr)
+        return 1
+
+
+def _subparser(parser: argparse.ArgumentParser, command: str | None
+               ) -> argparse.ArgumentParser:
+    """The parser of sub-command ``command`` (the top-level parser if there is none)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction) and command in action.choices:
+            return action.choices[command]
+    return parser
+
+
+def _unrecognized(parser: argparse.ArgumentParser, args: argparse.Namespace,
+                  unknown: list[str]) -> None:
+    """Exit with the sub-command's usage and, for a mistyped option, the nearest one."""
+    import difflib
+
+    command = getattr(args, "command", None)
+    sub = _subparser(parser, command)
+    options = [o for action in sub._actions for o in action.option_strings
+               if o.startswith("--")]
+    hints = []
+    for token in unknown:
+        if token.startswith("-"):
+            close = difflib.get_close_matches(token.split("=", 1)[0], options, n=1,
+                                              cutoff=0.6)
+            if close:
+                hints.append(f"{token.split('=', 1)[0]}: did you mean {close[0]}?")
+    sub.error(f"unrecognized arguments: {' '.join(unknown)}"
+              + (f" ({'; '.join(hints)})" if hints else ""))
 
 
 if __name__ == "__main__":

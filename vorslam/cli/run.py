@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
 from vorslam.methods import USER_METHODS
@@ -48,28 +47,73 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-class ProgressLine:
-    """A one-line progress display on stderr (scans/s, features), refreshed twice a second."""
+class ProgressDisplay:
+    """Progress on stderr with ``tqdm``: scans done of the total (when known), percentage,
+    rate, time left, features and loop closures. On a terminal a live bar; otherwise (a log
+    file, a batch job) one line per 10 % of the scans (every minute if the total is not
+    known); nothing when disabled (``--quiet``)."""
 
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled and sys.stderr.isatty()
-        self._last = 0.0
+    LINE_FORMAT = ("{percentage:3.0f}% {n_fmt}/{total_fmt} scans [{elapsed}<{remaining}, "
+                   "{rate_fmt}{postfix}]")
+    LINE_FORMAT_NO_TOTAL = "{n_fmt} scans [{elapsed}, {rate_fmt}{postfix}]"
+
+    def __init__(self, enabled: bool, stream=None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled
+        isatty = getattr(self.stream, "isatty", None)
+        self.live = bool(isatty and isatty())
+        self._bar = None
+        self._first: int | None = None
+        self._next_step = 1
+        self._last_line = 0.0
 
     def __call__(self, progress) -> None:
         if not self.enabled:
             return
-        now = time.monotonic()
-        if now - self._last < 0.5:
+        if self._first is None:
+            # Resumed runs start with the scans of the state: the rate is of this run's.
+            self._first = progress.scans - 1
+        postfix = f"features={progress.features}, loops={progress.loops}"
+        if self.live:
+            self._live(progress, postfix)
+        else:
+            self._line(progress, postfix)
+
+    def _live(self, progress, postfix: str) -> None:
+        from tqdm import tqdm
+
+        if self._bar is None:
+            self._bar = tqdm(total=progress.total, initial=self._first, unit="scan",
+                             file=self.stream, dynamic_ncols=True, mininterval=0.5,
+                             leave=True)
+        self._bar.set_postfix_str(postfix, refresh=False)
+        self._bar.update(progress.scans - self._bar.n)
+
+    def _line(self, progress, postfix: str) -> None:
+        from tqdm import tqdm
+
+        total = progress.total
+        if total:
+            due = progress.scans * 10 >= self._next_step * total
+            if not due:
+                return
+            while progress.scans * 10 >= self._next_step * total:
+                self._next_step += 1
+        elif progress.elapsed_s - self._last_line < 60.0:
             return
-        self._last = now
-        rate = progress.scans / progress.elapsed_s if progress.elapsed_s > 0 else 0.0
-        sys.stderr.write(f"\r  {progress.scans} scans  {rate:6.1f} scans/s  "
-                         f"{progress.features} features  {progress.loops} loops   ")
-        sys.stderr.flush()
+        self._last_line = progress.elapsed_s
+        text = tqdm.format_meter(
+            progress.scans, total, progress.elapsed_s, unit="scan",
+            bar_format=self.LINE_FORMAT if total else self.LINE_FORMAT_NO_TOTAL,
+            postfix=postfix, initial=self._first or 0)
+        self.stream.write(text + "\n")
+        self.stream.flush()
 
     def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
+        """End the bar (a live bar keeps its last state on screen)."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -92,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     if args.stop_after is not None and args.stop_after < 0:
         print("vorslam run: error: --stop-after must be >= 0", file=sys.stderr)
         return 2
-    progress = ProgressLine(not args.quiet)
+    progress = ProgressDisplay(not args.quiet)
     try:
         result = run_log(args.log, args.output, config, log_options(args),
                          stop_after=args.stop_after, progress=progress, save=args.save,
@@ -100,11 +144,13 @@ def run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     summary = result.summary
+    for warning in summary.get("warnings") or []:
+        print(f"vorslam run: warning: {warning}", file=sys.stderr)
     rtf = summary.get("real_time_factor")
     state = "interrupted after" if summary["interrupted"] else "processed"
     print(f"{state} {summary['scans']} scans, {summary['features']} features, "
           f"{summary['wall_time_s']:.1f} s"
-          + (f" (real-time factor {rtf:.1f})" if rtf else ""))
+          + (f" (real-time factor {rtf:.1f})" if rtf and rtf > 0 else ""))
     loops = summary.get("loops") or {}
     if loops.get("events"):
         print(f"{loops['events']} loop closures; the pose graph's trajectory is in "

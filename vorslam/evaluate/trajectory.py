@@ -130,25 +130,28 @@ def pose_nees(estimate: np.ndarray, covariance: np.ndarray, truth: np.ndarray) -
 
 def read_relations(path: str) -> np.ndarray:
     """Kümmerle relations ``(K, 5)``: ``t1, t2, dx, dy, dyaw`` (dz, droll, dpitch dropped)."""
+    from pathlib import Path
+
     from vorslam.errors import LogFormatError
+    from vorslam.io.logs import iter_lines
 
     rows = []
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            tokens = text.split()
-            if len(tokens) != 8:
-                raise LogFormatError(path, number, f"expected 8 numbers (t1 t2 dx dy dz droll "
-                                                   f"dpitch dyaw), got {len(tokens)}")
-            try:
-                values = [float(t) for t in tokens]
-            except ValueError as error:
-                raise LogFormatError(path, number, f"not a number: {error}") from error
-            if not np.all(np.isfinite(values)):
-                raise LogFormatError(path, number, "non-finite value")
-            rows.append([values[0], values[1], values[2], values[3], values[7]])
+    # iter_lines: a missing file or bytes that are not UTF-8 become a one-line error
+    for number, line in iter_lines(Path(path)):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        tokens = text.split()
+        if len(tokens) != 8:
+            raise LogFormatError(path, number, f"expected 8 numbers (t1 t2 dx dy dz droll "
+                                               f"dpitch dyaw), got {len(tokens)}")
+        try:
+            values = [float(t) for t in tokens]
+        except ValueError as error:
+            raise LogFormatError(path, number, f"not a number: {error}") from error
+        if not np.all(np.isfinite(values)):
+            raise LogFormatError(path, number, "non-finite value")
+        rows.append([values[0], values[1], values[2], values[3], values[7]])
     return np.asarray(rows, dtype=float).reshape(-1, 5)
 
 

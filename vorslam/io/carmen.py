@@ -68,6 +68,7 @@ from vorslam.io.logs import (
     EMPTY,
     SIMULATOR_HEADER,
     LogReader,
+    count_line_starts,
     frozen,
     iter_lines,
     parse_count,
@@ -200,6 +201,12 @@ class CarmenReader(LogReader):
                     return
         except LogFormatError:
             return  # reported, with its line, when the scans are read
+
+    def expected_scans(self) -> int | None:
+        """Lines of the log's scan message (:meth:`LogReader.expected_scans`)."""
+        if self.meta.scan_message is None:
+            return None
+        return count_line_starts(self.path, self.meta.scan_message)
 
     # ------------------------------------------------------------------ reading
 

@@ -203,6 +203,11 @@ class LogReader:
     def _inspect_head(self) -> None:
         """Fill :attr:`meta` from the first lines (cheap: reads only the head of the file)."""
 
+    def expected_scans(self) -> int | None:
+        """How many scans the log holds, counted without parsing them (an upper bound when
+        malformed lines are skipped), or None when that is not known cheaply."""
+        return None
+
     # helpers shared by the readers -------------------------------------------------
 
     def _error(self, line: int, reason: str) -> LogFormatError:
@@ -251,6 +256,45 @@ def iter_lines(path: Path) -> Iterator[tuple[int, str]]:
         ) from None
     except OSError as error:
         raise LogFormatError(str(path), number, f"cannot read the file: {error}") from None
+
+
+def count_line_starts(path: Path, word: str | None = None) -> int:
+    """Lines of a text file (gzip or not) that start with ``word`` followed by a space, or
+    every line that holds more than white space (``word`` None); bytes, not text: fast."""
+    needle = b"\n" + word.encode("ascii") + b" " if word else None
+    count = 0
+    opener = gzip.open if is_gzip(path) else open
+    try:
+        with opener(path, "rb") as stream:
+            tail = b"\n"
+            while chunk := stream.read(1 << 20):
+                block = tail + chunk
+                if needle is None:
+                    count += sum(1 for line in block.split(b"\n")[1:-1] if line.strip())
+                    tail = b"\n" + block.rsplit(b"\n", 1)[-1]
+                else:
+                    count += block.count(needle)
+                    tail = block[-len(needle) + 1:]
+            if needle is None and tail.strip():
+                count += 1
+    except (OSError, EOFError, zlib.error):
+        return count
+    return count
+
+
+def timestamp_warnings(stats: LogStats, restamped: bool = False) -> list[str]:
+    """Warnings about the scans' log timestamps once a log was read (``vorslam run``):
+    all equal, or not increasing; none when ``restamped`` (``--time-from-index``)."""
+    if restamped or stats.scans < 2:
+        return []
+    if stats.constant_timestamps:
+        return [f"all {stats.scans} scans have the same timestamp: durations and real-time "
+                "factors are meaningless; use --time-from-index PERIOD"]
+    bad = stats.nonincreasing_timestamps
+    if bad:
+        return [f"{bad} of {stats.scans - 1} scan timestamps do not increase (kept in "
+                "order, not reordered); consider --time-from-index PERIOD"]
+    return []
 
 
 def token_problem(token: str) -> str:

@@ -38,7 +38,15 @@ import numpy as np
 
 from vorslam.errors import ConfigError, LogFormatError
 from vorslam.geometry import wrap_angle
-from vorslam.io.logs import COMMENT, EMPTY, LogReader, frozen, iter_lines, parse_floats
+from vorslam.io.logs import (
+    COMMENT,
+    EMPTY,
+    LogReader,
+    count_line_starts,
+    frozen,
+    iter_lines,
+    parse_floats,
+)
 from vorslam.io.options import LogOptions
 from vorslam.scan import Scan
 
@@ -104,6 +112,10 @@ class MinesReader(LogReader):
     def _inspect_head(self) -> None:
         self.meta.sensor = "urg04lx"
         self.meta.scan_message = "mines"
+
+    def expected_scans(self) -> int | None:
+        """Non-empty lines of the log (:meth:`LogReader.expected_scans`)."""
+        return count_line_starts(self.path)
 
     def _scans(self) -> Iterator[Scan]:
         stats = self.stats

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vorslam.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class LogOptions:
@@ -38,6 +40,13 @@ class LogOptions:
     wheel_radius: float = 0.077
     half_axle: float = 0.165
     ticks_per_degree: float = 2000.0 / 360.0
+
+    def __post_init__(self) -> None:
+        if self.laser_pose is not None and not (
+                len(self.laser_pose) == 3 and np.isfinite(np.asarray(self.laser_pose,
+                                                                     dtype=float)).all()):
+            raise ConfigError("laser_pose", f"expected three finite numbers (x, y, theta), "
+                                            f"got {self.laser_pose!r}")
 
     def laser_pose_array(self) -> np.ndarray | None:
         """The laser-pose override as a ``(3,)`` array, or None."""

@@ -22,3 +22,20 @@ class OutputConfig:
                                 doc="cells.geojson is clipped to the map's extent plus this")
 
     PAPER = {}
+
+
+RUN_OUTPUTS = (
+    "trajectory.tum", "trajectory_online.tum", "trajectory_smoothed.tum",
+    "pose_covariance.csv", "associations.csv", "features.csv", "segments.csv",
+    "local_maps.npz", "cells.geojson", "map.pgm", "map.yaml", "config.toml", "summary.json",
+    "eval.json", "partition.png", "partition.svg", "*_vsvb.png", "*_vsvb.svg",
+    ".*.tmp",
+)
+"""The files a ``vorslam run`` owns in its output directory (glob patterns): the run's own
+outputs and those later commands derive from them (``vorslam eval`` writes ``eval.json``,
+``vorslam plot`` the partition and VS/VB figures). A run removes every one of them before
+it writes anything, so a reused directory never mixes two runs; ``.*.tmp`` are the
+temporary files of an atomic write that a killed process left behind."""
+
+LOCK_NAME = ".vorslam.lock"
+"""The lock file that keeps two runs from writing into one directory at once."""

@@ -34,11 +34,21 @@ def number(value: float) -> str:
     return text[:-2] if text.endswith(".0") else text
 
 
+def default_file_mode() -> int:
+    """The mode ``open()`` gives a new file: 0666 less the process's umask (``mkstemp``
+    files are 0600 whatever the umask, so atomic writes set this mode themselves)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write a whole text file atomically (a temporary file renamed over the target)."""
+    """Write a whole text file atomically (a temporary file renamed over the target),
+    with the mode a plain ``open()`` would give it (the user's umask)."""
     path = Path(path)
     handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(handle, default_file_mode())
         with os.fdopen(handle, "w", encoding="utf-8") as out:
             out.write(text)
         os.replace(tmp, path)

@@ -783,6 +783,10 @@ class RosbagReader(LogReader):
             self._typestore = typesys.get_typestore(typesys.Stores.ROS2_HUMBLE)
             self._deserialize = self._typestore.deserialize_cdr
 
+    def expected_scans(self) -> int | None:
+        """Messages on the scan topic, from the bag's index (:meth:`LogReader.expected_scans`)."""
+        return self.topics[self.scan_topic].count
+
     # ------------------------------------------------------------------ topics
 
     def _topic_list(self) -> str:

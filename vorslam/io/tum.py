@@ -20,6 +20,10 @@ from vorslam.errors import LogFormatError
 from vorslam.geometry import quaternion_to_yaw, wrap_angle, yaw_to_quaternion
 from vorslam.io.logs import iter_lines, parse_floats
 
+QUATERNION_NORM_TOLERANCE = 1e-3
+"""How far from 1 a TUM quaternion's norm may be (files written with 4 decimals are within
+2e-4); anything further is not a rotation but a damaged file."""
+
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
@@ -110,11 +114,11 @@ def _read_columns(path: str | Path, columns: int, layout: str) -> tuple[list[str
 def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM trajectory ``timestamp x y z qx qy qz qw`` as planar poses.
 
-    The heading is the yaw of the normalised quaternion; z, roll and pitch are dropped.
+    The heading is the yaw of the quaternion; z, roll and pitch are dropped.
 
     Raises:
-        LogFormatError: ``path:line`` of a line without 8 finite numbers or with a zero
-            quaternion.
+        LogFormatError: ``path:line`` of a line without 8 finite numbers or whose
+            quaternion is not of unit norm (within :data:`QUATERNION_NORM_TOLERANCE`).
     """
     stamps, values = _read_columns(path, 8, "timestamp x y z qx qy qz qw")
     norms = np.linalg.norm(values[:, 4:8], axis=1)
@@ -122,6 +126,12 @@ def read_tum(path: str | Path) -> Trajectory:
         bad = int(np.argmin(norms > 1e-9))
         raise LogFormatError(str(path), _data_line(path, bad),
                              "the quaternion is zero (no orientation)")
+    off = np.abs(norms - 1.0) > QUATERNION_NORM_TOLERANCE
+    if off.any():
+        bad = int(np.argmax(off))
+        raise LogFormatError(str(path), _data_line(path, bad),
+                             f"the quaternion qx qy qz qw has norm {norms[bad]:.6g}, not 1: "
+                             "not a rotation (a damaged or hand-edited trajectory?)")
     quaternions = values[:, 4:8] / norms[:, None] if len(norms) else values[:, 4:8]
     poses = np.column_stack((values[:, 1], values[:, 2], quaternion_to_yaw(quaternions)))
     return Trajectory(stamps=tuple(stamps), timestamps=values[:, 0].copy(),
