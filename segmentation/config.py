@@ -60,6 +60,11 @@ class SegmentationConfig:
         math.radians(10.0), unit="rad", min=1e-3, max=math.pi / 2,
         doc="adaptive breakpoint detector (Borges & Aldon): the shallowest incidence angle "
             "of a wall that still keeps neighbouring beams in one cluster (10°)")
+    bridge_missing_beams: int = param(
+        2, unit="beams", min=0,
+        doc="a run of at most this many beams without a reading (zero, negative or NaN "
+            "error codes) does not split a cluster: the breakpoint test across it decides; "
+            "beams with no return (max range) always split")
     breakpoint_sigmas: float = param(
         3.0, unit="sigma", min=0.0,
         doc="adaptive breakpoint detector: range-noise allowance added to the jump "

@@ -253,13 +253,15 @@ def extract(
     skipped = len(ranges) - index.size
     r = ranges[index]
     beams = Beams.from_polar(angles[index], r, range_sigma(r, config, model))
-    first, stop = breakpoint_clusters(beams, index, config.breakpoint_lambda,
-                                      config.breakpoint_sigmas)
+    first, stop = breakpoint_clusters(beams, _gap_positions(ranges, usable, low, config)[index],
+                                      config.breakpoint_lambda, config.breakpoint_sigmas)
     cluster = np.repeat(np.arange(len(first)), stop - first)
-    big = (stop - first) >= config.min_segment_points
+    # Sizes in beams of the scan, so a bridged beam without a reading does not make a wall
+    # too short to keep (a cluster never spans a gap that was not bridged).
+    big = (_span(index, first, stop) >= config.min_segment_points) & ((stop - first) >= 2)
     segments, corners = _empty_segments(), _empty_corners()
     if np.any(big):
-        segments, corners = _segments_and_corners(beams, first[big], stop[big], cluster,
+        segments, corners = _segments_and_corners(beams, index, first[big], stop[big], cluster,
                                                   config)
     segments, corners = _to_robot(segments, corners, pose)
     points_robot = _transform(pose, beams.points)
@@ -268,10 +270,45 @@ def extract(
                       noise_model=model, skipped=int(skipped))
 
 
-def _segments_and_corners(beams: Beams, first: np.ndarray, stop: np.ndarray,
-                          cluster: np.ndarray, config: SegmentationConfig) -> tuple[
-                              Segments, Corners]:
-    """Steps 3–5 of the module docstring, laser frame."""
+def _gap_positions(ranges: np.ndarray, usable: np.ndarray, low: float,
+                   config: SegmentationConfig) -> np.ndarray:
+    """Each beam's position ``(N,)`` for the breakpoint detector's missing-beam test: runs
+    of at most ``bridge_missing_beams`` beams without a reading share a position with their
+    neighbour, so the distance test alone decides whether the wall goes on across them.
+
+    A beam without a reading (an error code: zero, negative, non-finite, below the minimum
+    range) says nothing about the scene, and a single one used to split a wall in two and
+    lose the corners at its ends. A beam with no return (at or beyond the longest range)
+    says the wall has a gap there: it still splits.
+    """
+    positions = np.arange(len(ranges))
+    cap = config.bridge_missing_beams
+    with np.errstate(invalid="ignore"):
+        silent = ~usable & ~(ranges >= low)  # NaN, negative, zero, below the minimum
+    if cap <= 0 or not silent.any():
+        return positions
+    edges = np.diff(np.concatenate(([0], silent.view(np.int8), [0])))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    bridged = np.zeros(len(ranges), dtype=bool)
+    for start, stop in zip(starts, stops, strict=True):
+        if stop - start <= cap and start > 0 and stop < len(ranges):
+            bridged[start:stop] = True
+    return np.cumsum(~bridged) - 1
+
+
+def _span(index: np.ndarray, first: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Beams of the scan from the first to the last usable beam of ``[first, stop)``
+    ``(K,)``: the usable beams plus the bridged ones between them."""
+    if len(first) == 0:
+        return np.zeros(0, dtype=np.intp)
+    return np.abs(index[stop - 1] - index[first]) + 1
+
+
+def _segments_and_corners(beams: Beams, index: np.ndarray, first: np.ndarray,
+                          stop: np.ndarray, cluster: np.ndarray,
+                          config: SegmentationConfig) -> tuple[Segments, Corners]:
+    """Steps 3–5 of the module docstring, laser frame (``index`` ``(N,)``: each usable
+    beam's index in the scan)."""
     z = float(ndtri(config.line_probability))
     a, b = split(beams, first, stop, config.split_sigmas, z)
     a, b = merge(beams, a, b, config.split_sigmas, z)
@@ -280,7 +317,8 @@ def _segments_and_corners(beams: Beams, first: np.ndarray, stop: np.ndarray,
         beams, a, b, 1 + config.breakpoint_trim, config.ambiguity_sigmas)
     fit_first = a + drop_first
     fit_stop = b + 1 - drop_last
-    enough = (fit_stop - fit_first) >= max(config.min_segment_points, 2)
+    enough = ((_span(index, fit_first, fit_stop) >= config.min_segment_points)
+              & ((fit_stop - fit_first) >= 2))
     if not np.any(enough):
         return _empty_segments(), _empty_corners()
     # Consecutive in the unfiltered list means no segment was dropped in between.

@@ -357,7 +357,11 @@ def test_ros1_round_trip(tmp_path: Path, compression: str) -> None:
         reader = RosbagReader(path, options, backend=backend)
         assert reader.backend == backend and reader.meta.format == "rosbag1"
         check_round_trip(reader, with_odometry=True)
-    check_round_trip(open_log(path), with_odometry=False)
+    # By default the bag's only odometry topic, and the reader says so; "none": without.
+    default = open_log(path)
+    assert default.odom_topic == "/odom" and "/odom" in default.meta.notes[0]
+    check_round_trip(default, with_odometry=True)
+    check_round_trip(open_log(path, LogOptions(odom_topic="none")), with_odometry=False)
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
@@ -371,7 +375,8 @@ def test_ros2_round_trip(tmp_path: Path, storage: str) -> None:
     (storage_file,) = [p for p in folder.iterdir() if p.suffix in (".db3", ".mcap")]
     check_round_trip(open_log(storage_file, LogOptions(odom_topic="/odom")), True)
     (folder / "metadata.yaml").unlink()
-    check_round_trip(open_log(folder), with_odometry=False)
+    check_round_trip(open_log(folder, LogOptions(odom_topic="none")), with_odometry=False)
+    check_round_trip(open_log(folder), with_odometry=True)
 
 
 def test_both_ros1_back_ends_agree(tmp_path: Path) -> None:
@@ -454,8 +459,30 @@ def test_topic_choice(tmp_path: Path) -> None:
         assert reader.scan_topic == "/scan_rear" and len(scans) == NUM_SCANS
         np.testing.assert_array_equal(scans[0].ranges[::-1][:3],
                                       scan_ranges(0)[:3].astype(float))
-        assert reader.stats.skipped == {"/scan": NUM_SCANS, "/chatter": NUM_SCANS,
-                                        "/odom": int(ODOM_RATE) + 1}
+        # the bag's only odometry topic is read by default
+        assert reader.stats.skipped == {"/scan": NUM_SCANS, "/chatter": NUM_SCANS}
+        assert reader.stats.used == {"/odom": int(ODOM_RATE) + 1}
+
+
+def test_several_odometry_topics_are_not_guessed(tmp_path: Path) -> None:
+    messages = synthetic_messages(TS1)
+    messages += [("/odom_filtered", topic_type, receive + 1, message)
+                 for topic, topic_type, receive, message in messages if topic == "/odom"]
+    path = write_ros1(tmp_path / "two_odom.bag", sorted(messages, key=lambda m: m[2]))
+    reader = open_log(path)
+    assert reader.odom_topic is None
+    assert "several nav_msgs/Odometry topics (/odom, /odom_filtered)" in reader.meta.notes[0]
+    assert all(scan.odometry is None for scan in reader)
+    assert open_log(path, LogOptions(odom_topic="/odom_filtered")).odom_topic == "/odom_filtered"
+
+
+@pytest.mark.data
+def test_a_cropped_hokuyo_scan_is_not_called_sick(shared_data: Path) -> None:
+    """512 beams of 360°/1024 (180°) are a Hokuyo URG-04LX cropped, not a SICK."""
+    reader = open_log(shared_data / "ccny-scan-tools-bags" / "laser_scan_sparsifier_demo.bag")
+    scan = next(iter(reader))
+    assert scan.num_beams == 512 and scan.sensor == "urg04lx"
+    assert reader.meta.sensor == "urg04lx"
 
 
 def test_missing_and_wrong_topics(ros1_bag: Path) -> None:

@@ -296,7 +296,7 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
             summary.update(real_time_factor=None, real_time_factor_cpu=None)
         problems = [str(e) for e in later]
         summary.update(error="; ".join(([error] if error else []) + problems) or None,
-                       warnings=warnings,
+                       warnings=warnings, log_notes=list(reader.meta.notes),
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
                        saved_state=str(save) if save and not any(

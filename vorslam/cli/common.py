@@ -48,7 +48,8 @@ def add_log_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--scan-topic", metavar="TOPIC",
                        help="ROS bags: the sensor_msgs/LaserScan topic (default: the only one)")
     group.add_argument("--odom-topic", metavar="TOPIC",
-                       help="ROS bags: the nav_msgs/Odometry topic (default: no odometry)")
+                       help="ROS bags: the nav_msgs/Odometry topic (default: the only one, if "
+                            "the bag has exactly one; 'none': no odometry)")
     defaults = LogOptions()
     group.add_argument("--wheel-radius", type=_positive, metavar="M",
                        help=f"URG-04LX mines logs: wheel radius (default {defaults.wheel_radius})")

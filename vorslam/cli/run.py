@@ -144,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     summary = result.summary
+    for note in summary.get("log_notes") or []:
+        print(f"vorslam run: note: {note}", file=sys.stderr)
     for warning in summary.get("warnings") or []:
         print(f"vorslam run: warning: {warning}", file=sys.stderr)
     rtf = summary.get("real_time_factor")

@@ -91,6 +91,19 @@ is that short)."""
 URG_MIN_FOV = math.radians(200.0)
 """A scan spanning more than this is from a Hokuyo URG-04LX (240°), else from a SICK (180°)."""
 
+HOKUYO_STEP = 2.0 * math.pi / 1024.0
+"""The beam spacing of the Hokuyo URG/UBG scanners (0.3516°: 1024 steps a turn); no SICK
+scanner has it (1°, 0.5°, 0.25°, 0.1667°), so a scan cropped to 180° is still a Hokuyo."""
+
+
+def sensor_from_layout(step: float, beams: int) -> str:
+    """The noise model a beam layout implies: ``"urg04lx"`` for the Hokuyo beam spacing or
+    a scan spanning more than :data:`URG_MIN_FOV`, else ``"sick"`` (``step`` rad)."""
+    step = abs(float(step))
+    if abs(step - HOKUYO_STEP) <= 0.01 * HOKUYO_STEP:
+        return "urg04lx"
+    return "urg04lx" if step * max(beams - 1, 0) > URG_MIN_FOV else "sick"
+
 FRONT_MESSAGES = ("FLASER", "ROBOTLASER1", "RAWLASER1")
 REAR_MESSAGES = ("RLASER", "ROBOTLASER2", "RAWLASER2")
 ODOM = "ODOM"
@@ -380,8 +393,7 @@ class CarmenReader(LogReader):
             max_range = log_max
         else:
             raise ValueError(f"max_range (field 6) must be positive, got {log_max!r}")
-        span = abs(resolution) * max(n - 1, 0)
-        sensor = "urg04lx" if span > URG_MIN_FOV else "sick"
+        sensor = sensor_from_layout(resolution, n)
         angles = self._angles((start, resolution, n), lambda: start + resolution * np.arange(n))
         return max_range, sensor, angles
 
@@ -513,4 +525,4 @@ def _sensor_guess(tokens: list[str]) -> str | None:
         return None
     if not math.isfinite(resolution):
         return None
-    return "urg04lx" if abs(resolution) * max(n - 1, 0) > URG_MIN_FOV else "sick"
+    return sensor_from_layout(resolution, n)

@@ -160,6 +160,8 @@ class LogMeta:
         scan_message: the message that carries the scans (``"FLASER"``, ``"ROBOTLASER1"``,
             ``"RAWLASER1"``, ...; ``"mines"`` for mines logs), None before it is known.
         params: the CARMEN ``PARAM`` values that were read (name -> value).
+        notes: choices the reader made that a user should hear of (e.g. which odometry
+            topic of a bag it read).
     """
 
     format: str
@@ -169,6 +171,7 @@ class LogMeta:
     sensor: str | None = None
     scan_message: str | None = None
     params: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------- readers

@@ -21,7 +21,8 @@ class LogOptions:
         max_range: the sensor's maximum range (m), overriding the log's; readings at or
             above it are "no return".
         scan_topic: ROS bags: the ``sensor_msgs/LaserScan`` topic (default: the only one).
-        odom_topic: ROS bags: the ``nav_msgs/Odometry`` topic (default: none).
+        odom_topic: ROS bags: the ``nav_msgs/Odometry`` topic (default: the bag's only
+            one; ``"none"``: no odometry).
         wheel_radius: URG-04LX "mines" logs: wheel radius, m.
         half_axle: URG-04LX "mines" logs: half the distance between the wheels, m.
         ticks_per_degree: URG-04LX "mines" logs: encoder ticks per wheel degree. The data's

@@ -32,7 +32,8 @@ angle_increment``; ``ranges`` as recorded (float32 widened to float64; NaN and i
 codes for no return, stored as 0); ``valid`` where the range is finite, positive and within
 ``[range_min, max_range)`` with ``max_range`` = ``LogOptions.max_range`` if given, else the
 message's ``range_max``; ``max_range`` / ``min_range`` accordingly; ``sensor`` ``"urg04lx"``
-when the scan spans more than 200° from first to last beam, else ``"sick"``; the laser pose
+for the Hokuyo beam spacing (360°/1024) or a scan spanning more than 200° from first to last
+beam, else ``"sick"`` (:func:`vorslam.io.carmen.sensor_from_layout`); the laser pose
 ``LogOptions.laser_pose`` or identity — **tf is not read**, so a laser mounted off the robot's
 centre needs ``--laser-pose``. ``timestamp`` is the header stamp in seconds, or the bag's
 receive time when the header stamp is zero; ``stamp`` writes that instant with all its
@@ -42,8 +43,9 @@ Topics: ``LogOptions.scan_topic`` names the ``LaserScan`` topic; by default the 
 one (several are an error that lists them). ``LogOptions.odom_topic`` names a
 ``nav_msgs/Odometry`` topic whose poses (x, y, and the yaw of the quaternion) are
 interpolated at each scan's time, as the CARMEN reader does for ``RAWLASER`` + ``ODOM``;
-without it ``Scan.odometry`` is None. Names match with or without the leading ``/`` (ROS 1.2
-bags record ``scan`` for ``/scan``).
+by default the bag's only ``Odometry`` topic (said in ``meta.notes``), none when it has
+several or none or for ``"none"``, and then ``Scan.odometry`` is None. Names match with or
+without the leading ``/`` (ROS 1.2 bags record ``scan`` for ``/scan``).
 
 Statistics (:class:`~vorslam.io.logs.LogStats`) count messages where text logs count lines:
 ``lines`` is the number of messages read (all topics), ``skipped`` the messages of other
@@ -76,7 +78,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from vorslam.errors import LogFormatError, MissingDependencyError
-from vorslam.io.carmen import MAX_PENDING_SCANS, URG_MIN_FOV, interpolate_odometry
+from vorslam.io.carmen import MAX_PENDING_SCANS, interpolate_odometry, sensor_from_layout
 from vorslam.io.logs import ROSBAG1_MAGIC, ROSRECORD_MAGIC, LogReader, frozen
 from vorslam.io.options import LogOptions
 from vorslam.scan import Scan
@@ -769,8 +771,7 @@ class RosbagReader(LogReader):
         self.rosbags_problem: str | None = getattr(source, "rosbags_problem", None)
         self.topics: dict[str, BagTopic] = dict(source.topics)
         self.scan_topic = self._choose_topic(self.options.scan_topic, SCAN_TYPE, "--scan-topic")
-        self.odom_topic = (None if self.options.odom_topic is None else
-                           self._choose_topic(self.options.odom_topic, ODOM_TYPE, "--odom-topic"))
+        self.odom_topic = self._default_odometry(self.options.odom_topic)
         self.meta.scan_message = self.scan_topic
         typesys = _rosbags().typesys
         if source.encoding == "ros1":
@@ -788,6 +789,24 @@ class RosbagReader(LogReader):
         return self.topics[self.scan_topic].count
 
     # ------------------------------------------------------------------ topics
+
+    def _default_odometry(self, wanted: str | None) -> str | None:
+        """The odometry topic: the one asked for (``"none"``: no odometry), else the bag's
+        only ``nav_msgs/Odometry`` topic; the choice is told in :attr:`LogMeta.notes`."""
+        if wanted is not None and wanted.lower() == "none":
+            return None
+        if wanted is not None:
+            return self._choose_topic(wanted, ODOM_TYPE, "--odom-topic")
+        of_type = sorted(name for name, t in self.topics.items() if t.msgtype == ODOM_TYPE)
+        if len(of_type) == 1:
+            self.meta.notes.append(f"odometry from {of_type[0]}, the bag's only "
+                                   "nav_msgs/Odometry topic (--odom-topic none: without)")
+            return of_type[0]
+        if of_type:
+            self.meta.notes.append(f"no odometry: the bag has several nav_msgs/Odometry "
+                                   f"topics ({', '.join(of_type)}); choose one with "
+                                   "--odom-topic")
+        return None
 
     def _topic_list(self) -> str:
         rows = [f"{t.name} ({t.msgtype}" + (f", {t.count} messages)" if t.count is not None
@@ -924,7 +943,7 @@ class RosbagReader(LogReader):
                 self._angle_cache.clear()
             angles = frozen(angle_min + step * np.arange(n, dtype=float))
             self._angle_cache[key] = angles
-        sensor = "urg04lx" if abs(step) * (n - 1) > URG_MIN_FOV else "sick"
+        sensor = sensor_from_layout(step, n)
         return _Pending(number=number, timestamp=timestamp, stamp=stamp, angles=angles,
                         ranges=ranges, valid=valid, max_range=max_range, min_range=range_min,
                         sensor=sensor)
