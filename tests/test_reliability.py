@@ -386,3 +386,73 @@ def test_features_file_is_unchanged_by_the_reliability_checks(rooms, tmp_path) -
     second = read_csv_columns(out / "features.csv")
     assert list(first["id"]) == list(second["id"])
     assert np.array_equal(first["x"], second["x"])
+
+
+# ------------------------------------------------------------------ a single bad reading
+INTEL = "intel/intel-910scans-odom.clf"
+
+
+def _without_reading(scan, beam: int, value: float):
+    """``scan`` with beam ``beam`` replaced by an error code (-1 or 0: no reading)."""
+    ranges, valid = scan.ranges.copy(), scan.valid.copy()
+    ranges[beam], valid[beam] = value, False
+    return scan.with_ranges(ranges, valid)
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("value", [-1.0, 0.0])
+def test_one_beam_without_reading_inside_a_wall_keeps_the_corners(shared_data,
+                                                                 value) -> None:
+    """Every beam of every wall of Intel's scans 4-7, at least four beams inside the
+    wall's fitted ends, set to an error code in turn: the corners stay (within 1 cm).
+    Splitting the wall there left a piece of four beams or fewer, too small to keep
+    (``min_segment_points`` 5), and the corner at that end of the wall was lost."""
+    from segmentation import extract
+    from vorslam.config import Config
+    from vorslam.io.logs import open_log
+
+    config = Config().segmentation
+    inside = config.min_segment_points - 1
+    tried = 0
+    for scan in open_log(shared_data / INTEL):
+        if scan.index >= 8:
+            break
+        if scan.index < 4:
+            continue
+        clean = extract(scan, config)
+        for first, stop in clean.segments.fit_range:
+            ends = int(clean.beams[first]), int(clean.beams[stop - 1])
+            for beam in range(ends[0] + inside, ends[1] - inside + 1):
+                corrupt = extract(_without_reading(scan, beam, value), config)
+                tried += 1
+                assert len(corrupt.corners) == len(clean.corners), (scan.index, beam)
+                assert np.allclose(corrupt.corners.xy, clean.corners.xy, atol=0.01), (
+                    scan.index, beam)
+    assert tried >= 300  # the loop above did test walls
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("beam", [84, 94, 125, 128])
+def test_one_bad_beam_does_not_move_a_short_run(shared_data, tmp_path, beam) -> None:
+    """Intel scan 6 with one beam at -1 (inside the walls whose corners the filter uses):
+    the first 16 poses of the laser-odometry run stay within 2.5 cm and 0.2° of the clean
+    run's (the old clustering split the wall, lost a corner and turned the map by 2-4°,
+    16-32 cm by scan 16)."""
+    lines = (shared_data / INTEL).read_text().splitlines()
+    scans, out = -1, []
+    for line in lines:
+        tokens = line.split()
+        if tokens and tokens[0] == "FLASER":
+            scans += 1
+            if scans == 6:
+                tokens[2 + beam] = "-1"
+                line = " ".join(tokens)
+        out.append(line)
+    bad = tmp_path / "bad.clf"
+    bad.write_text("\n".join(out) + "\n")
+    for log, name in ((shared_data / INTEL, "clean"), (bad, "bad")):
+        assert run(str(log), "-o", str(tmp_path / name), "--stop-after", "16") == 0
+    clean = read_tum(tmp_path / "clean" / "trajectory.tum").poses
+    corrupt = read_tum(tmp_path / "bad" / "trajectory.tum").poses
+    assert np.hypot(*(clean[:, :2] - corrupt[:, :2]).T).max() < 0.025
+    assert np.abs(np.angle(np.exp(1j * (clean[:, 2] - corrupt[:, 2])))).max() < np.radians(0.2)
