@@ -344,6 +344,24 @@ def test_progress_lines_every_ten_percent_when_not_a_terminal() -> None:
         str(p) for p in range(10, 101, 10)]
     assert "200/200" in lines[-1] and "features=20" in lines[-1] and "loops=2" in lines[-1]
     assert "20/200" in lines[0] and "scan/s" in lines[0]
+    assert "<" in lines[0]  # elapsed<remaining: the time left
+
+
+def test_progress_on_a_terminal_is_a_bar_with_total_and_counts() -> None:
+    from vorslam.cli.run import ProgressDisplay
+    from vorslam.runner import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    stream = Terminal()
+    display = ProgressDisplay(True, stream=stream)
+    for k in range(1, 51):
+        display(Progress(k, features=7, elapsed_s=0.1 * k, loops=1, total=50))
+    display.close()
+    last = stream.getvalue().split("\r")[-1]
+    assert "100%" in last and "50/50" in last and "features=7, loops=1" in last
     quiet = io.StringIO()
     silent = ProgressDisplay(False, stream=quiet)
     silent(Progress(1, 0, 0.1, total=10))

@@ -2,7 +2,9 @@
 
 A long run never loses finished work: the per-scan files are appended as scans are
 processed, and the map files and ``summary.json`` are written when the run ends — also
-when it is interrupted (Ctrl-C or SIGTERM), in which case the summary says so.
+when it is interrupted (Ctrl-C or SIGTERM), in which case the summary says so, and when
+one write fails (each end-of-run file is attempted on its own). The output directory is
+locked for the run and starts without any earlier run's files (:mod:`vorslam.io.rundir`).
 """
 
 from __future__ import annotations
@@ -137,6 +139,14 @@ def run_log(
     localize: str | Path | None = None,
 ) -> RunResult:
     """Run SLAM over a log and write every result file into ``out_dir``.
+
+    The inputs are checked first (the log opens, ``out_dir`` and ``save`` can be written,
+    a ``resume`` state belongs to this log: :class:`vorslam.io.rundir.OutputError` or
+    :class:`vorslam.errors.StateFormatError` otherwise); then ``out_dir`` is locked
+    against a second run and cleared of the files a run owns
+    (:data:`vorslam.io.output.RUN_OUTPUTS`), so it ends with this run's files only. A
+    write that fails at the end (disk full, ``save``) does not stop the other outputs; it
+    is raised afterwards as one :class:`~vorslam.io.rundir.OutputError`.
 
     ``save`` writes the whole filter and map state at the end (before the final
     re-partition of the local maps, so a resumed run continues exactly as an uninterrupted
