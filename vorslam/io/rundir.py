@@ -140,6 +140,8 @@ class OutputLock:
         """Give the lock back (the file stays: removing it could let two runs in)."""
         if self._handle is not None:
             if fcntl is not None:
+                self._handle.truncate(0)  # no stale process id for the next run to report
+                self._handle.flush()
                 fcntl.flock(self._handle.fileno(), fcntl.LOCK_UN)
             self._handle.close()
             self._handle = None
