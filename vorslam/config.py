@@ -21,6 +21,7 @@ from scanmatch import ICPConfig
 from segmentation import SegmentationConfig
 from vorslam.association.check import ShapeCheckConfig
 from vorslam.association.config import AssociationConfig
+from vorslam.backend.config import BackendConfig
 from vorslam.ekf import EKFConfig
 from vorslam.errors import ConfigError
 from vorslam.fastslam.config import FastSLAMConfig
@@ -49,6 +50,7 @@ class Config:
     scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
     loops: LoopConfig = dataclasses.field(default_factory=LoopConfig)
+    backend: BackendConfig = dataclasses.field(default_factory=BackendConfig)
     fastslam: FastSLAMConfig = dataclasses.field(default_factory=FastSLAMConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 

@@ -240,6 +240,17 @@ class EKF:
         self._x[ROBOT] = pose
         self._x[2] = wrap_angle(self._x[2])
 
+    def set_features(self, slots: np.ndarray, features_world: np.ndarray) -> None:
+        """Overwrite the estimates of the features in ``slots`` ``(k,)`` with
+        ``features_world`` ``(k, 3)`` (covariance untouched; phi wrapped)."""
+        slots = np.asarray(slots, dtype=int).reshape(-1)
+        if len(slots) == 0:
+            return
+        values = np.asarray(features_world, dtype=float).reshape(-1, 3).copy()
+        values[:, 2] = wrap_angle(values[:, 2])
+        rows = 3 + 3 * slots[:, None] + np.arange(3)
+        self._x[rows] = values
+
     # ------------------------------------------------------------------ observe
     def predict_observations(
         self, slots: np.ndarray | None = None

@@ -28,6 +28,7 @@ from vorslam.association import (
     nearest_neighbour,
 )
 from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
+from vorslam.backend import GraphBackend
 from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import (
     compose,
@@ -266,6 +267,12 @@ class SLAM:
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
         self._graph_cov = np.zeros((3, 3))
+        self.back_end: GraphBackend | None = None
+        if config.backend.kind == "graph":
+            self.back_end = GraphBackend(config.backend, config.loops.robust_kernel,
+                                         config.loops.kernel_scale, config.loops.outlier_chi2)
+            if self.loops is not None:
+                self.loops.back_end = self.back_end
 
     def _resolve_predict_source(self) -> str:
         """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
@@ -308,10 +315,18 @@ class SLAM:
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        if self._smoothing:
+            with self.timer("backend"):
+                self._smooth(scan.index, observations, refined, rows)
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
         return self._record(scan, skipped=False, rows=rows)
+
+    @property
+    def _smoothing(self) -> bool:
+        """Whether the factor graph takes this run's measurements (not in localization)."""
+        return self.back_end is not None and not self.localize
 
     def _restart_at(self, scan: Scan) -> None:
         """Localization: put the robot at the scan's odometry pose (the map frame), with
@@ -346,10 +361,55 @@ class SLAM:
                                labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        if self._smoothing:
+            with self.timer("backend"):
+                self._smooth(scan.index, observations, observations, rows, first=True)
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
         return self._record(scan, skipped=False, rows=rows)
+
+    # ------------------------------------------------------------------ 11. smooth
+    def _smooth(self, index: int, observations: Observations, refined: Observations,
+                rows: list[AssociationRow], first: bool = False) -> None:
+        """Step 11: this step's measurements into the factor graph — the motion the
+        prediction used, every corner matched (as the update used it, ``refined``) or made
+        a feature (``observations``) — one iSAM2 update, and the EKF re-anchored from it."""
+        back_end, ekf = self.back_end, self.ekf
+        if first:
+            node = back_end.add_first_pose(index, ekf.robot)
+        else:
+            node = back_end.add_motion(index, self._last_increment, self._last_increment_cov,
+                                       ekf.robot)
+        seen = []
+        for row in rows:
+            if row.decision == NEW:
+                back_end.add_landmark(row.chosen, ekf.feature(row.chosen))
+                back_end.add_observation(node, row.chosen, observations.z[row.obs],
+                                         observations.cov[row.obs])
+            elif row.decision == MATCHED:
+                back_end.add_observation(node, row.chosen, refined.z[row.obs],
+                                         refined.cov[row.obs])
+            else:
+                continue
+            seen.append(row.chosen)
+        back_end.update()
+        if self.config.backend.reanchor == "step":
+            self._reanchor(np.asarray(seen, dtype=int))
+
+    def _reanchor(self, feature_ids: np.ndarray | None = None) -> None:
+        """Set the EKF's robot (and the features ``feature_ids``, all when None) to the
+        graph's estimates; the covariance stays the filter's. Local maps, anchored to their
+        features, follow."""
+        back_end, ekf = self.back_end, self.ekf
+        ekf.set_robot(back_end.pose(back_end.num_nodes - 1))
+        if feature_ids is None:
+            feature_ids = ekf.ids
+            ekf.set_features(np.arange(len(feature_ids)),
+                             back_end.landmark_estimates(feature_ids))
+        elif len(feature_ids):
+            ekf.set_features(np.array([ekf.slot(int(f)) for f in feature_ids]),
+                             np.array([back_end.landmark(int(f)) for f in feature_ids]))
 
     # ------------------------------------------------------------------ 1. predict
     def _predict(self, scan: Scan) -> bool:
@@ -471,7 +531,11 @@ class SLAM:
             anchor = (int(ekf.ids[nearest]), inverse(z_hat[0]))
             anchor_cov = jac @ hph[0] @ jac.T
         keyframes_before = self.loops.num_keyframes
-        if self._graph_pose is None:
+        if self._smoothing:
+            # The closer's keyframes live in the graph's frame: so does the pose it is given.
+            self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
+            self._graph_cov = ekf.robot_covariance.copy()
+        elif self._graph_pose is None:
             self._graph_pose, self._graph_cov = ekf.robot.copy(), ekf.robot_covariance.copy()
         else:
             self._graph_pose, self._graph_cov = compose_with_covariance(
@@ -488,6 +552,10 @@ class SLAM:
         self._graph_pose = (event.optimized_pose if event.optimized_pose is not None
                             else event.measured_pose).copy()
         self._graph_cov = event.absolute_covariance.copy()
+        if self._smoothing and self.config.backend.reanchor != "never":
+            # The graph has moved the whole past: the filter's map follows it, and the
+            # loop's update below then mostly tightens the filter's covariance.
+            self._reanchor()
         if not self.config.loops.update_filter:
             return
         feature_id, anchor_pose = self.loops.keyframe_anchor(event.keyframe)
@@ -517,18 +585,39 @@ class SLAM:
         self.features[feature_id].last_seen = scan.index
         self.counters["loops_applied"] += 1
 
-    def smoothed_trajectory(self) -> tuple[list[str], np.ndarray] | None:
-        """The back end's pose ``(K, 3)`` (world frame) of every scan stepped, with the
-        scans' timestamp texts, or None when no loop was closed or the back end is off
-        (the filtered trajectory is then the answer)."""
-        if (self.loops is None or self.localize or not self.config.loops.optimize_on_loop
-                or self.loops.stats.get("events", 0) == 0 or not self.scan_indices):
+    def final_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """The graph's pose ``(K, 3)`` (world frame) of every scan stepped, after the final
+        solve, with the scans' timestamp texts (a scan skipped at a standstill takes the pose
+        of the last processed scan); None without a graph (the online trajectory is then the
+        answer)."""
+        if not self._smoothing or self.back_end.num_nodes == 0 or not self.scan_indices:
             return None
-        return self.scan_stamps, self.loops.smoothed_poses(np.asarray(self.scan_indices))
+        poses = self.back_end.poses()
+        rows = np.searchsorted(np.asarray(self.back_end.node_scan),
+                               np.asarray(self.scan_indices), side="right") - 1
+        return self.scan_stamps, poses[np.maximum(rows, 0)]
+
+    def final_pose_covariances(self) -> np.ndarray | None:
+        """The graph's marginal covariance ``(K, 3, 3)`` of every scan stepped (world-frame
+        ``x, y, theta``), or None without a graph or when the graph cannot give them."""
+        if not self._smoothing or self.back_end.num_nodes == 0 or not self.scan_indices:
+            return None
+        try:
+            covariances = self.back_end.pose_marginals()
+        except RuntimeError:  # an indeterminate graph: the filter's covariances stand
+            self.counters["backend_marginals_failed"] += 1
+            return None
+        rows = np.searchsorted(np.asarray(self.back_end.node_scan),
+                               np.asarray(self.scan_indices), side="right") - 1
+        return covariances[np.maximum(rows, 0)]
 
     def finish(self) -> None:
-        """End-of-run work: re-partition every local map with the final feature estimates
-        (DESIGN step 9: when results are written)."""
+        """End-of-run work: the graph's final solve, whose poses and features become the
+        answer (the EKF's means are set from it), then every local map re-partitioned with
+        the final feature estimates (DESIGN step 9: when results are written)."""
+        if self._smoothing and self.ekf is not None:
+            self.back_end.finish()
+            self._reanchor()
         if self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
         if self.loops is not None:
@@ -833,6 +922,8 @@ class SLAM:
                           for k, v in self.laser_odometry.state_dict().items()})
         if self.loops is not None:
             state.update({f"loops/{k}": v for k, v in self.loops.state_dict().items()})
+        if self.back_end is not None:
+            state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -882,6 +973,14 @@ class SLAM:
             from vorslam.loops import LoopCloser
 
             self.loops = LoopCloser.from_state_dict(loops, self.config.loops)
+        backend = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("backend/")}
+        if backend and self.config.backend.kind == "graph":
+            cfg = self.config.loops
+            self.back_end = GraphBackend.from_state_dict(backend, self.config.backend,
+                                                         cfg.robust_kernel, cfg.kernel_scale,
+                                                         cfg.outlier_chi2)
+        if self.loops is not None:
+            self.loops.back_end = self.back_end
         if "pipeline/scan_indices" in state:
             self.scan_indices = [int(v) for v in state["pipeline/scan_indices"]]
             self.scan_stamps = [str(v) for v in state["pipeline/scan_stamps"]]
@@ -934,6 +1033,11 @@ class SLAM:
                     "std": np.zeros((0, 3)), "kind": np.zeros(0, dtype="<U7"),
                     "angle": np.zeros(0)}
         covs = self.ekf.feature_covariances()
+        if self._smoothing and self.back_end.final is not None and self.ekf.num_features:
+            try:
+                covs = self.back_end.landmark_marginals(self.ekf.ids)
+            except RuntimeError:  # an indeterminate graph: the filter's covariances stand
+                self.counters["backend_marginals_failed"] += 1
         std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
         kinds, angles, _ = self._descriptor_arrays()
         return {"ids": self.ekf.ids, "features": self.ekf.features().copy(), "std": std,

@@ -30,7 +30,13 @@ from vorslam.io.maps import (
     write_map_pgm_yaml,
 )
 from vorslam.io.options import LogOptions
-from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.io.results import (
+    StepFiles,
+    atomic_write_json,
+    atomic_write_text,
+    write_features_csv,
+    write_pose_covariance_csv,
+)
 from vorslam.io.tum import write_tum
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
@@ -157,7 +163,7 @@ def run_log(
     if resume:
         for name, text in saved.files.items():
             atomic_write_text(out / name, text)
-        earlier_poses = _poses_by_stamp(saved.files["trajectory.tum"])
+        earlier_poses = _poses_by_stamp(saved.files["trajectory_online.tum"])
     files = StepFiles(out, append=bool(resume))
     interrupted = False
     first_stamp: float | None = None
@@ -262,20 +268,26 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
-    smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
-    map_source = "filtered"
+    final = slam.final_trajectory() if hasattr(slam, "final_trajectory") else None
+    map_source = "online"
     grid_indices: list[int] = []
     grid_poses = np.zeros((0, 3))
     if drawn_poses:
         grid_indices = list(drawn_poses)
         grid_poses = np.array([drawn_poses[i] for i in grid_indices]).reshape(-1, 3)
-    if smoothed is not None:
-        # trajectory.tum holds the filtered poses as they were produced; the pose graph's
-        # answer for every scan, loops included, can only be known at the end.
-        write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
-        if drawn_poses is not None and not interrupted:
-            grid_indices, grid_poses = list(slam.scan_indices), smoothed[1]
-            map_source = "smoothed"
+    if final is not None:
+        # The graph's answer for every scan, loops included, is known only at the end;
+        # trajectory_online.tum keeps what the run estimated at each scan.
+        write_tum(out / "trajectory.tum", final[0], final[1])
+        covariances = slam.final_pose_covariances()
+        if covariances is not None:
+            write_pose_covariance_csv(out / "pose_covariance.csv", final[0], covariances)
+        if drawn_poses is not None:
+            grid_indices, grid_poses = list(slam.scan_indices), final[1]
+            map_source = "final"
+    else:
+        online = (out / "trajectory_online.tum").read_text(encoding="utf-8")
+        atomic_write_text(out / "trajectory.tum", online)
     grid = None
     if drawn_poses is not None and reopen is not None:
         # The grid, not the scans, is what a run keeps: the log is read once more.
@@ -288,9 +300,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     write_cells_geojson(out / "cells.geojson", table["features"], table["ids"], bounds,
                         slam.local_maps)
     if grid is not None:
-        if map_source == "filtered":
-            # Local-map points live in the filter's frame: they sharpen only its map.
-            grid.add_occupied(map_points)
+        # The local maps are anchored to the features of the answer, so they lie in the
+        # frame of the poses the grid was drawn at.
+        grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started[0]
     # The process's CPU time, all its threads (BLAS, kiss-icp's): on a shared machine it
@@ -319,6 +331,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
         "peak_memory_mb": _peak_memory_mb(),
         "predict_source": getattr(slam, "predict_source", None),
         "map_source": map_source if grid is not None else None,
+        "backend": (slam.back_end.stats() if getattr(slam, "back_end", None) is not None
+                    else {"kind": "ekf" if config.pipeline.method not in PARTICLE_METHODS
+                          else config.pipeline.method}),
         **getattr(slam, "registrations", {
             kind: {"attempted": 0, "succeeded": 0, "failures": {}}
             for kind in ("icp", "odometry", "loops")}),

@@ -20,7 +20,7 @@ from vorslam.errors import StateFormatError
 
 FORMAT = "vorslam-state"
 VERSION = 1
-RUN_FILES = ("trajectory.tum", "pose_covariance.csv", "associations.csv")
+RUN_FILES = ("trajectory_online.tum", "pose_covariance.csv", "associations.csv")
 
 
 @dataclass

@@ -72,15 +72,16 @@ def _json_safe(value: Any) -> Any:
 class StepFiles:
     """The per-scan files of a run, appended step by step and flushed regularly.
 
-    ``trajectory.tum`` (``timestamp x y z qx qy qz qw``, timestamp verbatim from the log),
-    ``pose_covariance.csv`` and ``associations.csv``.
+    ``trajectory_online.tum`` (each scan's pose as estimated at that scan: ``timestamp x y
+    z qx qy qz qw``, timestamp verbatim from the log), ``pose_covariance.csv`` and
+    ``associations.csv``; the run's final ``trajectory.tum`` is written at the end.
     """
 
     def __init__(self, out_dir: str | Path, append: bool = False, flush_every: int = 50) -> None:
         self.dir = Path(out_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         mode = "a" if append else "w"
-        self._trajectory = open(self.dir / "trajectory.tum", mode, encoding="utf-8")  # noqa: SIM115
+        self._trajectory = open(self.dir / "trajectory_online.tum", mode, encoding="utf-8")  # noqa: SIM115
         self._covariance = open(self.dir / "pose_covariance.csv", mode, encoding="utf-8",  # noqa: SIM115
                                 newline="")
         self._associations = open(self.dir / "associations.csv", mode, encoding="utf-8",  # noqa: SIM115
@@ -100,10 +101,7 @@ class StepFiles:
         self._trajectory.write(
             f"{record.stamp} {number(x)} {number(y)} 0 {number(qx)} {number(qy)} "
             f"{number(qz)} {number(qw)}\n")
-        c = record.pose_covariance
-        self._cov_csv.writerow([record.stamp] + [number(v) for v in
-                                                 (c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2],
-                                                  c[2, 2])])
+        self._cov_csv.writerow(pose_covariance_row(record.stamp, record.pose_covariance))
         for row in record.associations:
             extra = row.extra
             self._assoc_csv.writerow([
@@ -131,6 +129,26 @@ class StepFiles:
         """Flush and close the files."""
         for handle in (self._trajectory, self._covariance, self._associations):
             handle.close()
+
+
+def pose_covariance_row(stamp: str, c: np.ndarray) -> list[str]:
+    """One ``pose_covariance.csv`` row: the stamp and the upper triangle of ``c`` ``(3, 3)``."""
+    return [stamp] + [number(v) for v in (c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2],
+                                          c[2, 2])]
+
+
+def write_pose_covariance_csv(path: str | Path, stamps: list[str],
+                              covariances: np.ndarray) -> None:
+    """``pose_covariance.csv`` for poses with timestamp texts ``stamps`` ``(K,)`` and
+    world-frame covariances ``(K, 3, 3)``, written atomically."""
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(POSE_COVARIANCE_COLUMNS)
+    for stamp, c in zip(stamps, covariances, strict=True):
+        writer.writerow(pose_covariance_row(stamp, c))
+    atomic_write_text(path, buffer.getvalue())
 
 
 def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:

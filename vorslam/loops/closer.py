@@ -49,6 +49,7 @@ import heapq
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -191,6 +192,20 @@ def relative_covariance(pose_a: np.ndarray, cov_a: np.ndarray, pose_b: np.ndarra
     return _spd(jac_a @ cov_a @ jac_a.T + jac_b @ cov_b @ jac_b.T)
 
 
+class LoopBackEnd(Protocol):
+    """What the loop closer needs of a back end that solves its loops."""
+
+    def close_loops(self, loops: list[tuple[int, int, np.ndarray, np.ndarray]]
+                    ) -> list[bool]:
+        """Add loops ``(scan a, scan b, b in a's frame (3,), covariance (3, 3))``, solve;
+        per loop whether it was kept."""
+        ...
+
+    def scan_pose(self, scan_index: int) -> np.ndarray:
+        """The current world pose ``(3,)`` of a processed scan."""
+        ...
+
+
 class LoopCloser:
     """Keyframes, place recognition and the pose-graph back end (see the module docstring).
 
@@ -223,8 +238,19 @@ class LoopCloser:
         self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
                         "accepted": 0, "events": 0, "optimizations": 0}
         self._failures = {reason: 0 for reason in FAILURE_REASONS}
+        # The run's factor graph (vorslam.backend.GraphBackend) when it has one: it then
+        # solves the loops and the keyframes take its poses; not part of the state.
+        self.back_end: LoopBackEnd | None = None
 
     # ------------------------------------------------------------------ public API
+
+    def sync_keyframe_poses(self) -> None:
+        """Set every keyframe's pose from the back end's estimate of its scan."""
+        if self.back_end is None:
+            return
+        for node, keyframe in enumerate(self._keyframes):
+            self.graph.set_pose(node, self.back_end.scan_pose(keyframe.index))
+        self._tree = None
 
     @property
     def num_keyframes(self) -> int:
@@ -804,7 +830,26 @@ class LoopCloser:
         edges = [self._add_edge(a.keyframe, current, a.relative, a.relative_cov, LOOP)
                  for a in accepted]
         corrections = optimized_pose = optimization = None
-        if cfg.optimize_on_loop:
+        if cfg.optimize_on_loop and self.back_end is not None:
+            before = self.graph.poses.copy()
+            kept = self.back_end.close_loops(
+                [(self._keyframes[a.keyframe].index, self._keyframes[current].index,
+                  a.relative, a.relative_cov) for a in accepted])
+            self._counts["optimizations"] += 1
+            for edge, ok in zip(edges, kept, strict=True):
+                if not ok:
+                    self.graph.deactivate(edge)
+                    self._unlink(edge)
+                    self._failures["rejected_by_graph"] += 1
+            accepted = [a for a, ok in zip(accepted, kept, strict=True) if ok]
+            self.sync_keyframe_poses()
+            if not accepted:
+                return None
+            after = self.graph.poses
+            corrections = {node: compose(after[node], inverse(before[node]))
+                           for node in range(len(after))}
+            optimized_pose = after[current].copy()
+        elif cfg.optimize_on_loop:
             before = self.graph.poses.copy()
             optimization = self.graph.optimize(cfg.graph_max_iterations)
             self._counts["optimizations"] += 1

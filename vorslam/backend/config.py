@@ -1,0 +1,56 @@
+"""Parameters of the estimator back end (one frozen dataclass, validated when built)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+from vorslam.params import check_section, param
+
+KINDS = ("graph", "ekf")
+LANDMARK_KERNELS = ("none", "huber", "cauchy")
+REANCHOR = ("step", "loops", "never")
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Which estimator gives the run's answer, and the factor graph's settings."""
+
+    kind: str = param(
+        "graph", unit="", choices=KINDS,
+        doc="'graph': one factor graph (GTSAM iSAM2) over every processed scan's pose and "
+            "the corner features holds every motion, corner association and loop, and gives "
+            "the final answer; 'ekf': the EKF alone (the paper's filter)")
+    reanchor: str = param(
+        "step", unit="", choices=REANCHOR,
+        doc="when the EKF's means are set from the graph: after every 'step' (the robot and "
+            "the features observed), only after 'loops' (every feature), or 'never'")
+    landmark_kernel: str = param(
+        "huber", unit="", choices=LANDMARK_KERNELS,
+        doc="robust kernel of the corner-association factors (a wrong association must not "
+            "bend the map as far as a right one straightens it)")
+    landmark_kernel_scale: float = param(
+        3.0, unit="sigma", min=0.1,
+        doc="the kernel's threshold on a corner factor's Mahalanobis residual")
+    relinearize_threshold: float = param(
+        0.01, unit="m or rad", min=1e-6,
+        doc="iSAM2 relinearizes a variable whose update exceeds this")
+    loop_iterations: int = param(
+        3, unit="updates", min=0,
+        doc="extra iSAM2 iterations after a loop factor (a metre-sized correction is not "
+            "linear enough for one Gauss-Newton step)")
+    final_solve: bool = param(
+        True, unit="",
+        doc="a batch Levenberg-Marquardt solve of the whole graph at the end of the run; "
+            "kept only when it lowers the graph's cost")
+    final_max_iterations: int = param(
+        100, unit="iterations", min=1, doc="iterations of the final batch solve")
+    prior_sigma: float = param(
+        1e-4, unit="m and rad", min=1e-9,
+        doc="standard deviation of the prior that holds the first pose (the world frame)")
+
+    # The paper's method is the EKF alone.
+    PAPER: ClassVar[dict] = {"kind": "ekf"}
+
+    def __post_init__(self) -> None:
+        check_section(self)

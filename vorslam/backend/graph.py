@@ -1,0 +1,508 @@
+"""The factor-graph back end: every measurement of the run in one graph (GTSAM, iSAM2).
+
+Variables (GTSAM ``Pose2``, world frame, m and rad):
+
+- ``X(n)``: the robot at the n-th processed scan (every processed scan is a node, so the
+  trajectory needs no interpolation and a corner factor joins the pose it was seen from);
+- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (DESIGN section 2).
+
+Factors, each with its own covariance:
+
+- a prior on ``X(0)`` (the world frame is the first pose);
+- a motion factor ``X(n-1) → X(n)`` per processed scan (wheel or laser odometry, the
+  covariance the EKF's prediction used);
+- a corner factor ``X(n) → L(f)`` per accepted association and per new feature, measuring
+  ``z = ⊖x_r ⊕ f`` with the corner's covariance (robust kernel ``landmark_kernel``);
+- a loop factor ``X(a) → X(b)`` per accepted loop closure, robust (the loop closer's kernel).
+
+GTSAM's residual of a between factor is ``Local(z, ⊖x_a ⊕ x_b)``, in the tangent space at
+the measurement, i.e. rotated by ``-z_theta`` with respect to the plain difference in which
+our covariances are written; :func:`tangent_covariance` rotates them (tested against
+GTSAM's own ``localCoordinates``).
+
+A loop is added in two stages, as in the earlier pose graph: first as a plain Gaussian
+factor, solved, then replaced by its robust version from that solution. A robust kernel
+alone cannot tell a right loop from a wrong one while both carry the whole drift of the
+loop as residual; from the least-squares solution a right loop agrees with the chain and
+the other loops and a wrong one stands out. A new loop left with a squared Mahalanobis
+residual above ``outlier_chi2`` is removed (``rejected_by_graph``).
+
+Every operation goes through :meth:`GraphBackend._apply` and is logged, so a saved state
+rebuilds the identical iSAM2 by replaying the log (``--save`` / ``--resume`` give the same
+numbers as an uninterrupted run).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from vorslam.backend.config import BackendConfig
+
+# Kinds of factor (``stats["factors"]`` keys).
+PRIOR = 0
+MOTION = 1
+LANDMARK = 2
+LOOP_GAUSSIAN = 3
+LOOP = 4
+FACTOR_NAMES = {PRIOR: "prior", MOTION: "motion", LANDMARK: "landmark",
+                LOOP_GAUSSIAN: "loop", LOOP: "loop"}
+
+# Logged operations.
+_OP_VALUE = 0
+_OP_FACTOR = 1
+_OP_REMOVE = 2
+_OP_UPDATE = 3
+
+
+def tangent_covariance(measured: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """The covariance ``(3, 3)`` of a between-factor residual in GTSAM's tangent space at
+    ``measured`` ``(3,)``, from a covariance ``(3, 3)`` of the measurement's plain
+    ``(x, y, theta)`` components (first order: the translation rotated by ``-theta``)."""
+    c, s = math.cos(float(measured[2])), math.sin(float(measured[2]))
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = rot @ np.asarray(covariance, dtype=float) @ rot.T
+    return 0.5 * (out + out.T)
+
+
+def _spd(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
+    """A symmetric matrix with eigenvalues of at least ``floor`` (GTSAM needs a finite
+    information)."""
+    sym = 0.5 * (covariance + covariance.T)
+    values, vectors = np.linalg.eigh(sym)
+    return (vectors * np.maximum(values, floor)) @ vectors.T
+
+
+@dataclass(frozen=True)
+class _Factor:
+    kind: int
+    key1: int
+    key2: int
+    measured: np.ndarray  # (3,)
+    covariance: np.ndarray  # (3, 3), tangent space
+
+
+class GraphBackend:
+    """Robot poses and corner landmarks in one iSAM2 factor graph (module docstring).
+
+    Args:
+        config: the back end's section.
+        loop_kernel: robust kernel of loop factors (``"dcs"``, ``"cauchy"``, ``"huber"``,
+            ``"none"``) and ``loop_kernel_scale`` its scale (Φ of dcs, c² of the others).
+        outlier_chi2: a new loop whose squared Mahalanobis residual after the robust
+            solve exceeds this is removed.
+    """
+
+    def __init__(self, config: BackendConfig | None = None, loop_kernel: str = "dcs",
+                 loop_kernel_scale: float = 5.0, outlier_chi2: float = 16.27) -> None:
+        self.config = config if config is not None else BackendConfig()
+        self.loop_kernel = loop_kernel
+        self.loop_kernel_scale = float(loop_kernel_scale)
+        self.outlier_chi2 = float(outlier_chi2)
+        self._new_isam()
+        self._log_int: list[tuple[int, int, int, int]] = []
+        self._log_float: list[np.ndarray] = []
+        self.node_scan: list[int] = []          # scan index of every pose node
+        self._scan_node: dict[int, int] = {}
+        self.landmarks: set[int] = set()
+        self._factors: dict[int, _Factor] = {}  # by iSAM2 factor index, active ones
+        self._removed: dict[int, _Factor] = {}
+        self._next_index = 0
+        self.update_ms: list[float] = []
+        self.counts = {"updates": 0, "loops_added": 0, "loops_rejected": 0,
+                       "final_solve_kept": 0, "final_solve_iterations": 0}
+        self.final: dict[int, np.ndarray] | None = None  # key -> pose after the final solve
+        self._final_graph_error: float | None = None
+
+    def _new_isam(self) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(params)
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._pending: list[_Factor] = []
+        self._remove: list[int] = []
+
+    # ------------------------------------------------------------------ building
+
+    @property
+    def num_nodes(self) -> int:
+        """Pose nodes so far."""
+        return len(self.node_scan)
+
+    def node_of(self, scan_index: int) -> int | None:
+        """The pose node of a processed scan, or None."""
+        return self._scan_node.get(int(scan_index))
+
+    def add_first_pose(self, scan_index: int, pose_world: np.ndarray) -> int:
+        """The first pose node ``X(0)`` at ``pose_world`` ``(3,)``, held by a tight prior."""
+        node = self._add_node(scan_index, pose_world)
+        sigma = self.config.prior_sigma
+        self._add_factor(PRIOR, X(node), X(node), pose_world, np.eye(3) * sigma**2)
+        return node
+
+    def add_motion(self, scan_index: int, increment: np.ndarray, covariance: np.ndarray,
+                   initial_world: np.ndarray) -> int:
+        """A new pose node for scan ``scan_index``, joined to the previous node by the motion
+        ``increment`` ``(3,)`` (previous robot frame) with ``covariance`` ``(3, 3)``;
+        ``initial_world`` ``(3,)`` is its initial estimate."""
+        node = self._add_node(scan_index, initial_world)
+        cov = tangent_covariance(increment, covariance) + np.diag([1e-10, 1e-10, 1e-12])
+        self._add_factor(MOTION, X(node - 1), X(node), increment, cov)
+        return node
+
+    def add_landmark(self, feature_id: int, initial_world: np.ndarray) -> None:
+        """A new corner landmark ``L(feature_id)`` with initial estimate ``(3,)``."""
+        self._apply_value(L(int(feature_id)), np.asarray(initial_world, dtype=float))
+        self.landmarks.add(int(feature_id))
+
+    def add_observation(self, node: int, feature_id: int, z: np.ndarray,
+                        covariance: np.ndarray) -> None:
+        """A corner factor: feature ``feature_id`` seen as ``z`` ``(3,)`` (robot frame of
+        pose node ``node``) with the corner's ``covariance`` ``(3, 3)``."""
+        self._add_factor(LANDMARK, X(int(node)), L(int(feature_id)), z,
+                         tangent_covariance(z, covariance))
+
+    def _add_node(self, scan_index: int, initial_world: np.ndarray) -> int:
+        node = len(self.node_scan)
+        self.node_scan.append(int(scan_index))
+        self._scan_node[int(scan_index)] = node
+        self._apply_value(X(node), np.asarray(initial_world, dtype=float))
+        return node
+
+    # ------------------------------------------------------------------ the log
+
+    def _apply_value(self, key: int, pose: np.ndarray) -> None:
+        self._log_int.append((_OP_VALUE, 0, key, 0))
+        self._log_float.append(np.concatenate((pose.reshape(3), np.zeros(9))))
+        self._values.insert(key, gtsam.Pose2(*map(float, pose)))
+
+    def _add_factor(self, kind: int, key1: int, key2: int, measured: np.ndarray,
+                    covariance: np.ndarray) -> None:
+        measured = np.asarray(measured, dtype=float).reshape(3)
+        covariance = _spd(np.asarray(covariance, dtype=float).reshape(3, 3))
+        self._log_int.append((_OP_FACTOR, kind, key1, key2))
+        self._log_float.append(np.concatenate((measured, covariance.ravel())))
+        self._push_factor(_Factor(kind, key1, key2, measured, covariance))
+
+    def _push_factor(self, factor: _Factor) -> None:
+        self._graph.add(self._gtsam_factor(factor))
+        self._pending.append(factor)
+
+    def _remove_factor(self, index: int) -> None:
+        self._log_int.append((_OP_REMOVE, 0, int(index), 0))
+        self._log_float.append(np.zeros(12))
+        self._remove.append(int(index))
+
+    def _gtsam_factor(self, factor: _Factor):
+        noise = gtsam.noiseModel.Gaussian.Covariance(factor.covariance)
+        if factor.kind == LANDMARK and self.config.landmark_kernel != "none":
+            noise = gtsam.noiseModel.Robust.Create(
+                _kernel(self.config.landmark_kernel, self.config.landmark_kernel_scale), noise)
+        elif factor.kind == LOOP and self.loop_kernel != "none":
+            noise = gtsam.noiseModel.Robust.Create(
+                _kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
+        pose = gtsam.Pose2(*map(float, factor.measured))
+        if factor.kind == PRIOR:
+            return gtsam.PriorFactorPose2(factor.key1, pose, noise)
+        return gtsam.BetweenFactorPose2(factor.key1, factor.key2, pose, noise)
+
+    def update(self, iterations: int = 0) -> None:
+        """Hand the pending factors and values to iSAM2 (one Gauss-Newton step), then
+        ``iterations`` more steps without new factors."""
+        self._log_int.append((_OP_UPDATE, 0, int(iterations), 0))
+        self._log_float.append(np.zeros(12))
+        self._run_update(iterations)
+
+    def _run_update(self, iterations: int) -> None:
+        start = time.perf_counter()
+        if self._remove:
+            params = gtsam.ISAM2UpdateParams()
+            params.removeFactorIndices = list(self._remove)
+            result = self.isam.update(self._graph, self._values, params)
+        else:
+            result = self.isam.update(self._graph, self._values)
+        indices = list(result.getNewFactorsIndices())
+        for index, factor in zip(indices, self._pending, strict=True):
+            self._factors[int(index)] = factor
+        for index in self._remove:
+            factor = self._factors.pop(index, None)
+            if factor is not None:
+                self._removed[index] = factor
+        for _ in range(iterations):
+            self.isam.update()
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._pending = []
+        self._remove = []
+        self.counts["updates"] += 1
+        self.update_ms.append((time.perf_counter() - start) * 1e3)
+
+    # ------------------------------------------------------------------ loops
+
+    def close_loops(self, loops: list[tuple[int, int, np.ndarray, np.ndarray]]) -> list[bool]:
+        """Add loop closures ``(scan a, scan b, pose of b in a's frame (3,), covariance
+        (3, 3))`` between processed scans; returns, per loop, whether it was kept (see the
+        module docstring for the two stages and the rejection)."""
+        if not loops:
+            return []
+        iterations = self.config.loop_iterations
+        first = self._next_factor_index()
+        for scan_a, scan_b, relative, covariance in loops:
+            node_a, node_b = self._scan_node[int(scan_a)], self._scan_node[int(scan_b)]
+            self._add_factor(LOOP_GAUSSIAN, X(node_a), X(node_b), relative,
+                             tangent_covariance(relative, covariance)
+                             + np.diag([1e-10, 1e-10, 1e-12]))
+        self.update(iterations)
+        gaussian = list(range(first, first + len(loops)))
+        robust_first = self._next_factor_index()
+        for index in gaussian:
+            factor = self._factors[index]
+            self._remove_factor(index)
+            self._add_factor(LOOP, factor.key1, factor.key2, factor.measured,
+                             factor.covariance)
+        self.update(iterations)
+        robust = list(range(robust_first, robust_first + len(loops)))
+        kept = []
+        for index in robust:
+            chi2 = self.factor_chi2(index)
+            ok = chi2 <= self.outlier_chi2
+            kept.append(ok)
+            if not ok:
+                self._remove_factor(index)
+        if not all(kept):
+            self.update(iterations)
+        self.counts["loops_added"] += sum(kept)
+        self.counts["loops_rejected"] += len(kept) - sum(kept)
+        return kept
+
+    def _next_factor_index(self) -> int:
+        """The iSAM2 index the next new factor gets (indices are handed out in order and
+        removed slots are not reused)."""
+        return self._next_index_after_pending()
+
+    def _next_index_after_pending(self) -> int:
+        used = max(self._factors.keys() | self._removed.keys(), default=-1) + 1
+        return used + len(self._pending)
+
+    def factor_chi2(self, index: int, estimate: gtsam.Values | None = None) -> float:
+        """The squared Mahalanobis residual of an active factor at the current estimate
+        (or at ``estimate``)."""
+        factor = self._factors[index]
+        values = estimate if estimate is not None else self._estimate_of(
+            (factor.key1, factor.key2))
+        residual = self._residual(factor, values)
+        return float(residual @ np.linalg.solve(factor.covariance, residual))
+
+    def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
+        plain = _Factor(MOTION, factor.key1, factor.key2, factor.measured, factor.covariance)
+        gfactor = self._gtsam_factor(plain) if factor.kind != PRIOR else \
+            self._gtsam_factor(factor)
+        return np.asarray(gfactor.unwhitenedError(values), dtype=float)
+
+    def _estimate_of(self, keys) -> gtsam.Values:
+        values = gtsam.Values()
+        for key in set(keys):
+            values.insert(key, self.isam.calculateEstimatePose2(key))
+        return values
+
+    # ------------------------------------------------------------------ estimates
+
+    def pose(self, node: int) -> np.ndarray:
+        """The current estimate ``(3,)`` of pose node ``node`` (world frame)."""
+        return _array(self._pose_of(X(int(node))))
+
+    def scan_pose(self, scan_index: int) -> np.ndarray:
+        """The current estimate ``(3,)`` of a processed scan's pose (world frame)."""
+        return self.pose(self._scan_node[int(scan_index)])
+
+    def landmark(self, feature_id: int) -> np.ndarray:
+        """The current estimate ``(3,)`` of landmark ``feature_id`` (world frame)."""
+        return _array(self._pose_of(L(int(feature_id))))
+
+    def _pose_of(self, key: int) -> gtsam.Pose2:
+        if self.final is not None and key in self.final:
+            return gtsam.Pose2(*self.final[key])
+        return self.isam.calculateEstimatePose2(key)
+
+    def poses(self) -> np.ndarray:
+        """Every pose node's estimate ``(N, 3)`` (world frame), node order."""
+        estimate = self._all()
+        return np.array([estimate[X(n)] for n in range(self.num_nodes)]).reshape(-1, 3)
+
+    def landmark_estimates(self, feature_ids: np.ndarray) -> np.ndarray:
+        """The estimates ``(n, 3)`` of landmarks ``feature_ids`` ``(n,)`` (world frame)."""
+        estimate = self._all()
+        return np.array([estimate[L(int(f))] for f in feature_ids]).reshape(-1, 3)
+
+    def _all(self) -> dict[int, np.ndarray]:
+        if self.final is not None:
+            return self.final
+        values = self.isam.calculateEstimate()
+        return _values_dict(values)
+
+    def pose_marginals(self) -> np.ndarray:
+        """The marginal covariance ``(N, 3, 3)`` of every pose node in its world-frame
+        ``(x, y, theta)`` components, from the graph after the last solve."""
+        marginals = self._marginals()
+        out = np.empty((self.num_nodes, 3, 3))
+        estimate = self._all()
+        for n in range(self.num_nodes):
+            out[n] = _world_covariance(estimate[X(n)], marginals.marginalCovariance(X(n)))
+        return out
+
+    def landmark_marginals(self, feature_ids: np.ndarray) -> np.ndarray:
+        """The marginal covariances ``(n, 3, 3)`` of landmarks ``feature_ids`` (world
+        frame ``(x, y, phi)`` components)."""
+        marginals = self._marginals()
+        estimate = self._all()
+        return np.array([_world_covariance(estimate[L(int(f))],
+                                           marginals.marginalCovariance(L(int(f))))
+                         for f in feature_ids]).reshape(-1, 3, 3)
+
+    def _marginals(self) -> gtsam.Marginals:
+        return gtsam.Marginals(self._active_graph(), self._as_values(self._all()))
+
+    # ------------------------------------------------------------------ final solve
+
+    def _active_graph(self) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        for index in sorted(self._factors):
+            graph.add(self._gtsam_factor(self._factors[index]))
+        return graph
+
+    @staticmethod
+    def _as_values(poses: dict[int, np.ndarray]) -> gtsam.Values:
+        values = gtsam.Values()
+        for key, pose in poses.items():
+            values.insert(key, gtsam.Pose2(*map(float, pose)))
+        return values
+
+    def finish(self) -> None:
+        """The final batch solve (Levenberg-Marquardt over the whole graph from iSAM2's
+        estimate, robust kernels included); kept only when it lowers the graph's cost."""
+        if self._pending or self._remove:
+            self.update()
+        if not self.node_scan:
+            return
+        incremental = self.isam.calculateEstimate()
+        graph = self._active_graph()
+        best = incremental
+        if self.config.final_solve:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.config.final_max_iterations)
+            params.setRelativeErrorTol(1e-9)
+            params.setAbsoluteErrorTol(1e-12)
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, incremental, params)
+            solved = optimizer.optimize()
+            self.counts["final_solve_iterations"] = int(optimizer.iterations())
+            if graph.error(solved) < graph.error(incremental):
+                best = solved
+                self.counts["final_solve_kept"] = 1
+        self._final_graph_error = float(graph.error(best))
+        self.final = _values_dict(best)
+
+    # ------------------------------------------------------------------ reporting
+
+    def stats(self) -> dict:
+        """For ``summary.json``: factors by type, updates, ms per update, loops."""
+        factors: dict[str, int] = {}
+        for factor in self._factors.values():
+            name = FACTOR_NAMES[factor.kind]
+            factors[name] = factors.get(name, 0) + 1
+        ms = np.asarray(self.update_ms) if self.update_ms else np.zeros(1)
+        return {"kind": "graph", "nodes": self.num_nodes, "landmarks": len(self.landmarks),
+                "factors": factors, "updates": self.counts["updates"],
+                "update_median_ms": float(np.median(ms)),
+                "update_p95_ms": float(np.percentile(ms, 95)),
+                "update_total_s": float(ms.sum() / 1e3),
+                "loops_added": self.counts["loops_added"],
+                "loops_rejected": self.counts["loops_rejected"],
+                "final_solve_kept": bool(self.counts["final_solve_kept"]),
+                "final_solve_iterations": self.counts["final_solve_iterations"],
+                "final_error": self._final_graph_error}
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The back end as plain arrays: the log of every operation (replayed on load)."""
+        if self._pending or self._remove:
+            raise RuntimeError("save the back end between updates, not with factors pending")
+        return {"log_int": np.asarray(self._log_int, dtype=np.int64).reshape(-1, 4),
+                "log_float": np.asarray(self._log_float, dtype=float).reshape(-1, 12),
+                "node_scan": np.asarray(self.node_scan, dtype=np.int64),
+                "landmarks": np.asarray(sorted(self.landmarks), dtype=np.int64),
+                "update_ms": np.asarray(self.update_ms, dtype=float),
+                "counts_names": np.asarray(list(self.counts)),
+                "counts_values": np.asarray(list(self.counts.values()), dtype=np.int64)}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, np.ndarray], config: BackendConfig | None = None,
+                        loop_kernel: str = "dcs", loop_kernel_scale: float = 5.0,
+                        outlier_chi2: float = 16.27) -> GraphBackend:
+        """The back end a saved :meth:`state_dict` describes, rebuilt by replaying its log
+        through a fresh iSAM2 (the same operations in the same order give the same
+        estimates)."""
+        backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2)
+        log_int = np.asarray(state["log_int"], dtype=np.int64).reshape(-1, 4)
+        log_float = np.asarray(state["log_float"], dtype=float).reshape(-1, 12)
+        for (op, kind, key1, key2), data in zip(log_int, log_float, strict=True):
+            op, kind, key1, key2 = int(op), int(kind), int(key1), int(key2)
+            if op == _OP_VALUE:
+                backend._values.insert(key1 if key1 else key2, gtsam.Pose2(*data[:3]))
+            elif op == _OP_FACTOR:
+                backend._push_factor(_Factor(kind, key1, key2, data[:3].copy(),
+                                             data[3:].reshape(3, 3).copy()))
+            elif op == _OP_REMOVE:
+                backend._remove.append(key2)
+            else:
+                backend._run_update(key2)
+        backend._log_int = [tuple(int(v) for v in row) for row in log_int]
+        backend._log_float = [row.copy() for row in log_float]
+        backend.node_scan = [int(v) for v in state["node_scan"]]
+        backend._scan_node = {s: n for n, s in enumerate(backend.node_scan)}
+        backend.landmarks = {int(v) for v in state["landmarks"]}
+        backend.update_ms = [float(v) for v in state["update_ms"]]
+        backend.counts = {str(k): int(v) for k, v in zip(state["counts_names"],
+                                                         state["counts_values"], strict=True)}
+        return backend
+
+
+def _kernel(name: str, scale: float, squared: bool = False):
+    """A GTSAM m-estimator; ``scale`` is in sigmas, or in squared sigmas when ``squared``
+    (the loop closer's convention: Φ of dcs, c² of Cauchy and Huber)."""
+    estimators = gtsam.noiseModel.mEstimator
+    if name == "dcs":
+        return estimators.DCS.Create(scale)
+    c = math.sqrt(scale) if squared else scale
+    if name == "cauchy":
+        return estimators.Cauchy.Create(c)
+    if name == "huber":
+        return estimators.Huber.Create(c)
+    raise ValueError(f"unknown robust kernel {name!r}")
+
+
+def _array(pose: gtsam.Pose2) -> np.ndarray:
+    return np.array([pose.x(), pose.y(), pose.theta()])
+
+
+def _values_dict(values: gtsam.Values) -> dict[int, np.ndarray]:
+    keys = list(values.keys())
+    poses = gtsam.utilities.extractPose2(values)
+    # extractPose2 lists the Pose2 values in key order, as values.keys() does.
+    return {int(k): poses[i].copy() for i, k in enumerate(sorted(keys))}
+
+
+def _world_covariance(pose: np.ndarray, tangent: np.ndarray) -> np.ndarray:
+    """GTSAM's Pose2 marginal (tangent space at the pose: body-frame translation) in the
+    world-frame ``(x, y, theta)`` components."""
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    out = rot @ np.asarray(tangent, dtype=float) @ rot.T
+    return 0.5 * (out + out.T)
