@@ -256,7 +256,7 @@ class SLAM:
 
             self.loops = LoopCloser(config.loops)
         # Every scan stepped (processed or skipped): (log index, timestamp text), for the
-        # smoothed trajectory written at the end.
+        # final trajectory written at the end.
         self.scan_indices: list[int] = []
         self.scan_stamps: list[str] = []
         # The motion and its covariance the last prediction used: the loop closer chains

@@ -26,9 +26,11 @@ class BackendConfig:
         doc="when the EKF's means are set from the graph: after every 'step' (the robot and "
             "the features observed), only after 'loops' (every feature), or 'never'")
     landmark_kernel: str = param(
-        "huber", unit="", choices=LANDMARK_KERNELS,
-        doc="robust kernel of the corner-association factors (a wrong association must not "
-            "bend the map as far as a right one straightens it)")
+        "none", unit="", choices=LANDMARK_KERNELS,
+        doc="robust kernel of the corner-association factors; none by default: at a "
+            "revisit the right re-observations carry the drift as residual and a kernel "
+            "turns them down (loop world, seed 7, laser odometry: final ATE 0.078 m plain, "
+            "0.118 m Huber 10σ, 0.263 m Huber 3σ, 0.386 m Cauchy 3σ)")
     landmark_kernel_scale: float = param(
         3.0, unit="sigma", min=0.1,
         doc="the kernel's threshold on a corner factor's Mahalanobis residual")

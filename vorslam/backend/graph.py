@@ -455,14 +455,14 @@ class GraphBackend:
         for (op, kind, key1, key2), data in zip(log_int, log_float, strict=True):
             op, kind, key1, key2 = int(op), int(kind), int(key1), int(key2)
             if op == _OP_VALUE:
-                backend._values.insert(key1 if key1 else key2, gtsam.Pose2(*data[:3]))
+                backend._values.insert(key1, gtsam.Pose2(*data[:3]))
             elif op == _OP_FACTOR:
                 backend._push_factor(_Factor(kind, key1, key2, data[:3].copy(),
                                              data[3:].reshape(3, 3).copy()))
             elif op == _OP_REMOVE:
-                backend._remove.append(key2)
+                backend._remove.append(key1)
             else:
-                backend._run_update(key2)
+                backend._run_update(key1)
         backend._log_int = [tuple(int(v) for v in row) for row in log_int]
         backend._log_float = [row.copy() for row in log_float]
         backend.node_scan = [int(v) for v in state["node_scan"]]

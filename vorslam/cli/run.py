@@ -106,9 +106,12 @@ def run(args: argparse.Namespace) -> int:
           f"{summary['wall_time_s']:.1f} s"
           + (f" (real-time factor {rtf:.1f})" if rtf else ""))
     loops = summary.get("loops") or {}
+    backend = summary.get("backend") or {}
     if loops.get("events"):
-        print(f"{loops['events']} loop closures; the pose graph's trajectory is in "
-              "trajectory_smoothed.tum")
+        print(f"{loops['events']} loop closures")
+    if backend.get("kind") == "graph":
+        print("trajectory.tum: the factor graph's final answer; trajectory_online.tum: "
+              "the estimate at each scan")
     bad = (summary.get("log_stats") or {}).get("bad_lines", 0)
     if bad:
         print(f"--lenient: {bad} bad lines skipped (each with its line in summary.json, "

@@ -175,7 +175,7 @@ class LoopConfig:
     update_filter: bool = param(
         True, unit="",
         doc="a loop also updates the EKF, as a re-observation of the feature its keyframe "
-            "is anchored to (SLAM runs; the pose graph answers trajectory_smoothed.tum)")
+            "is anchored to (SLAM runs)")
     filter_gate: float = param(
         0.0, unit="chi2(3)", min=0.0,
         doc="a loop is applied to the EKF only when its squared Mahalanobis distance from "
