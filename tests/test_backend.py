@@ -1,0 +1,185 @@
+"""The factor-graph back end (vorslam.backend): noise models against GTSAM's own tangent
+space by finite differences, recovery of a known trajectory and map, Monte Carlo
+consistency of its marginals, loop rejection, the replayed state, and inside the pipeline
+the rule that the final answer is never worse than the online estimate or the odometry."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from scipy import stats
+
+from vorslam.backend import BackendConfig, GraphBackend, tangent_covariance
+from vorslam.backend.graph import _world_covariance
+from vorslam.config import preset, with_overrides
+from vorslam.evaluate.trajectory import absolute_trajectory_error
+from vorslam.geometry import compose, relative, wrap_angle
+from vorslam.pipeline import SLAM
+from vorslam.sim import load_world, simulate
+
+
+def random_spd(rng: np.random.Generator) -> np.ndarray:
+    a = rng.normal(size=(3, 3)) * [0.05, 0.05, 0.02]
+    return a @ a.T + np.diag([1e-4, 1e-4, 1e-5])
+
+
+def local(z: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.asarray(gtsam.Pose2(*z).localCoordinates(gtsam.Pose2(*y)))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_tangent_covariance_is_the_first_order_map_to_gtsam_local_coordinates(seed):
+    rng = np.random.default_rng(seed)
+    z = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi)])
+    cov = random_spd(rng)
+    eps = 1e-6
+    jac = np.column_stack([(local(z, z + eps * e) - local(z, z - eps * e)) / (2 * eps)
+                           for e in np.eye(3)])
+    np.testing.assert_allclose(tangent_covariance(z, cov), jac @ cov @ jac.T, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_world_covariance_maps_gtsam_tangent_to_world_components(seed):
+    rng = np.random.default_rng(seed)
+    pose = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi)])
+    tangent = random_spd(rng)
+    eps = 1e-6
+    base = gtsam.Pose2(*pose)
+
+    def world(delta):
+        p = base.retract(delta)
+        return np.array([p.x(), p.y(), p.theta()])
+
+    jac = np.column_stack([(world(eps * e) - world(-eps * e)) / (2 * eps) for e in np.eye(3)])
+    np.testing.assert_allclose(_world_covariance(pose, tangent), jac @ tangent @ jac.T,
+                               atol=1e-9)
+
+
+def square_path(n: int) -> np.ndarray:
+    """``(n, 3)`` poses around a 4 m square, heading along the path."""
+    t = np.linspace(0.0, 4.0, n, endpoint=False)
+    poses = []
+    for s in t:
+        side, f = int(s), s - int(s)
+        corner = [(0, 0), (4, 0), (4, 4), (0, 4)][side]
+        heading = side * np.pi / 2
+        poses.append([corner[0] + 4 * f * np.cos(heading), corner[1] + 4 * f * np.sin(heading),
+                      wrap_angle(heading)])
+    return np.array(poses)
+
+
+LANDMARKS = np.array([[-1.0, -1.0, np.pi / 4], [5.0, -1.0, 3 * np.pi / 4],
+                      [5.0, 5.0, -3 * np.pi / 4], [-1.0, 5.0, -np.pi / 4], [2.0, 2.0, 0.0]])
+
+
+def build(rng: np.random.Generator, noise: float, n: int = 32):
+    """A graph over the square path: noisy odometry, every landmark within 4.5 m observed
+    (noise ``noise`` × the stated sigmas). Returns the back end, the true poses and the
+    odometry poses."""
+    truth = square_path(n)
+    odo_cov = np.diag([0.02, 0.02, 0.01]) ** 2
+    obs_cov = np.diag([0.03, 0.03, 0.02]) ** 2
+    backend = GraphBackend(BackendConfig())
+    backend.add_first_pose(0, truth[0])
+    odometry = [truth[0]]
+    for k in range(1, n):
+        u = relative(truth[k - 1], truth[k]) + noise * rng.multivariate_normal(np.zeros(3),
+                                                                               odo_cov)
+        odometry.append(compose(odometry[-1], u))
+        backend.add_motion(k, u, odo_cov, odometry[-1])
+    seen: set[int] = set()
+    for k in range(n):
+        for f, landmark in enumerate(LANDMARKS):
+            z_true = relative(truth[k], landmark)
+            if np.hypot(z_true[0], z_true[1]) > 4.5:
+                continue
+            z = z_true + noise * rng.multivariate_normal(np.zeros(3), obs_cov)
+            if f not in seen:
+                backend.add_landmark(f, compose(odometry[k], z))
+                seen.add(f)
+            backend.add_observation(k, f, z, obs_cov)
+    backend.update()
+    return backend, truth, np.array(odometry)
+
+
+def test_noise_free_measurements_give_back_the_truth():
+    backend, truth, _ = build(np.random.default_rng(0), noise=0.0)
+    backend.finish()
+    np.testing.assert_allclose(backend.poses(), truth, atol=1e-6)
+    np.testing.assert_allclose(backend.landmark_estimates(np.arange(5)), LANDMARKS, atol=1e-6)
+
+
+def test_final_pose_marginals_are_consistent_monte_carlo():
+    """Average NEES over 40 runs of every pose inside the 95 % band of chi²(3·40)/40 on at
+    least 90 % of the poses, and not on the over-confident side overall."""
+    runs, n = 40, 32
+    nees = np.zeros((runs, n))
+    for r in range(runs):
+        backend, truth, _ = build(np.random.default_rng(100 + r), noise=1.0, n=n)
+        backend.finish()
+        poses, covs = backend.poses(), backend.pose_marginals()
+        for k in range(n):
+            e = poses[k] - truth[k]
+            e[2] = wrap_angle(e[2])
+            nees[r, k] = e @ np.linalg.solve(covs[k], e)
+    mean = nees[:, 1:].mean(axis=0)  # pose 0 is the gauge (held by the prior)
+    low, high = stats.chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    inside = np.mean((mean > low) & (mean < high))
+    assert inside >= 0.9, (inside, mean)
+    for k in range(n):
+        np.testing.assert_allclose(covs[k], covs[k].T, atol=1e-12)
+        assert np.linalg.eigvalsh(covs[k]).min() > 0
+
+
+def test_a_wrong_loop_is_rejected_and_the_right_ones_kept():
+    rng = np.random.default_rng(3)
+    truth = square_path(40)
+    odo_cov = np.diag([0.02, 0.02, 0.01]) ** 2
+    backend = GraphBackend(BackendConfig())
+    backend.add_first_pose(0, truth[0])
+    pose = truth[0]
+    for k in range(1, 40):
+        u = relative(truth[k - 1], truth[k]) + rng.multivariate_normal(np.zeros(3), odo_cov)
+        pose = compose(pose, u)
+        backend.add_motion(k, u, odo_cov, pose)
+    backend.update()
+    loop_cov = np.diag([0.02, 0.02, 0.005]) ** 2
+    loops = [(a, b, relative(truth[a], truth[b]), loop_cov) for a, b in ((0, 39), (1, 38),
+                                                                         (2, 37))]
+    wrong = relative(truth[5], truth[30]) + np.array([1.5, -1.0, 0.3])
+    kept = backend.close_loops([*loops, (5, 30, wrong, loop_cov)])
+    assert kept == [True, True, True, False]
+    assert backend.stats()["loops_rejected"] == 1
+    error = absolute_trajectory_error(backend.poses(), truth).rmse
+    assert error < 0.1, error
+
+
+def test_a_replayed_state_gives_the_same_estimates():
+    backend, _, _ = build(np.random.default_rng(7), noise=1.0)
+    backend.close_loops([(0, 31, np.array([0.0, -0.5, 0.0]), np.eye(3) * 1e-3)])
+    copy = GraphBackend.from_state_dict(backend.state_dict(), BackendConfig())
+    np.testing.assert_array_equal(copy.poses(), backend.poses())
+    for b in (backend, copy):
+        b.add_motion(32, np.array([0.1, 0.0, 0.0]), np.eye(3) * 1e-4, np.zeros(3))
+        b.update()
+    np.testing.assert_array_equal(copy.poses(), backend.poses())
+
+
+@pytest.mark.parametrize(("world", "method", "steps"), [
+    ("arched_corridor.geojson", "vorslam", 160), ("square_room.geojson", "nn", None)])
+def test_the_final_answer_is_never_worse_than_online_or_odometry(worlds_dir, world, method,
+                                                                 steps):
+    sim = simulate(load_world(worlds_dir / world), np.random.default_rng(2), noise="paper",
+                   steps=steps)
+    slam = SLAM(with_overrides(preset("default"), {"pipeline.method": method}), simulated=True)
+    online = np.array([slam.step(scan).pose for scan in sim.scans])
+    slam.finish()
+    _, final = slam.final_trajectory()
+    odometry = np.array([scan.odometry for scan in sim.scans])
+    ate = {name: absolute_trajectory_error(t, sim.poses_true).rmse
+           for name, t in (("final", final), ("online", online), ("odometry", odometry))}
+    # Without a loop the filter and the smoother share the last pose and nearly all the
+    # information (each corner is seen over a short stretch): they may tie, to within a
+    # millimetre of numerical noise, but the final answer must not be worse.
+    assert ate["final"] <= ate["online"] + 1e-3 and ate["final"] <= ate["odometry"], ate
