@@ -18,6 +18,24 @@ on the other for about 90 m (about 500 steps of 0.18 m).
 ``loop``: corridors 2.75 m wide around a block inside a 24 m × 16 m rectangle; the block is
 drawn as a closed thin wall (a ``LineString``); door recesses and pilasters make the four
 sides different. The path is the corridor centreline, two laps, for loop closure.
+
+Three worlds for the back-end study (look-alike structure and loops, driven for 500-900 steps
+of 0.2 s):
+
+``pilaster_gallery``: a 28 m × 4 m gallery whose walls carry rectangular pilasters (0.5 m
+wide, 0.25 m deep) at a 2 m pitch, the south row staggered by half a pitch: look-alike
+corners (same kind and ``phi``) one pitch apart along each wall. A missing pilaster, a bay
+in the south wall and a door recess are the only differences. The path is a closed loop
+down one lane and back on the other (about 55 m), two laps.
+
+``office_loop``: a 30 m × 16 m office floor, a 2.4 m corridor ring around two blocks of
+rooms split by a cross corridor; closed room doors (recesses) on both sides of the ring and
+an open bay. The path is the ring's centreline (about 82 m), two laps: the second lap must
+close the loop on the first.
+
+``column_hall``: a 15 m × 12 m hall with a 4 × 3 grid of 0.4 m square columns at a 3 m
+pitch (every column alike); an entrance recess and an alcove. The path meanders through
+the four aisles between the rows (about 57 m) and comes back the same way.
 """
 
 from __future__ import annotations
@@ -32,6 +50,15 @@ from shapely.geometry.base import BaseGeometry
 
 WALL_THICKNESS = 0.3
 """Thickness of the outer walls drawn around a world's free space, m."""
+
+# The back-end study worlds' dimensions (m), shared with their tests.
+GALLERY_LENGTH, GALLERY_HALF_WIDTH = 28.0, 2.0
+GALLERY_PITCH, GALLERY_PILASTER_WIDTH, GALLERY_PILASTER_DEPTH = 2.0, 0.5, 0.25
+GALLERY_FIRST_NORTH, GALLERY_PILASTERS = 1.5, 13
+GALLERY_MISSING_NORTH = frozenset({8})
+OFFICE_WIDTH, OFFICE_HEIGHT, OFFICE_CORRIDOR, OFFICE_CROSS_WEST = 30.0, 16.0, 2.4, 13.8
+HALL_WIDTH, HALL_HEIGHT, HALL_PITCH, HALL_COLUMN = 15.0, 12.0, 3.0, 0.4
+HALL_COLUMNS_X, HALL_COLUMNS_Y = 4, 3
 
 # Coordinates are written to 0.1 mm (the files stay readable; far below the sensor's noise).
 _DIGITS = 4
@@ -145,7 +172,123 @@ def loop() -> dict:
                       "centreline.", features)
 
 
-BUILDERS = {"arched_corridor": arched_corridor, "square_room": square_room, "loop": loop}
+def pilaster_gallery() -> dict:
+    """The pilaster gallery world (see the module docstring)."""
+    length, half_width = GALLERY_LENGTH, GALLERY_HALF_WIDTH
+    pitch, width, depth = GALLERY_PITCH, GALLERY_PILASTER_WIDTH, GALLERY_PILASTER_DEPTH
+    hall = box(0.0, -half_width, length, half_width)
+    # A bay in the south wall between two pilasters and a door recess at the north-east end:
+    # the few places that are not one pitch away from a look-alike.
+    bay = box(13.15, -half_width - 0.8, 14.35, -half_width + 0.01)
+    door = box(26.4, half_width - 0.01, 27.4, half_width + 0.2)
+    free = shapely.unary_union([hall, bay, door])
+    features = [_feature(_round(_shell(free)), "wall", name="gallery walls")]
+    for k in range(GALLERY_PILASTERS):
+        x0 = GALLERY_FIRST_NORTH + k * pitch
+        if k not in GALLERY_MISSING_NORTH:
+            north = box(x0, half_width - depth, x0 + width, half_width + 0.1)
+            features.append(_feature(_round(north), "wall", name=f"pilaster N{k}"))
+        # The south row is staggered by half a pitch: a corner every pitch on each wall,
+        # and every half pitch along the gallery.
+        x0 = GALLERY_FIRST_NORTH + (k + 0.5) * pitch
+        south = box(x0, -half_width - 0.1, x0 + width, -half_width + depth)
+        features.append(_feature(_round(south), "wall", name=f"pilaster S{k}"))
+    lane, end = 0.7, 1.0
+    path = LineString([(end, -lane), (length - end, -lane), (length - end, lane),
+                       (end, lane), (end, -lane)])
+    features.append(_feature(path, "path", speed=0.18, laps=2))
+    return collection(
+        "pilaster_gallery",
+        f"{length:g} m x {2 * half_width:g} m gallery, rectangular pilasters ({width:g} m wide, "
+        f"{depth:g} m deep) every {pitch:g} m on both walls, the south row staggered by half "
+        "a pitch; a missing pilaster, a bay and a door recess. Path: a closed loop down one "
+        "lane and back on the other (about 55 m), two laps.",
+        features,
+    )
+
+
+def office_loop() -> dict:
+    """The office loop world (see the module docstring)."""
+    width, height, corridor = OFFICE_WIDTH, OFFICE_HEIGHT, OFFICE_CORRIDOR
+    recess = 0.2
+    outer_doors = [  # door recesses of the offices along the outer walls (x or y range)
+        box(4.0, -recess, 5.0, 0.01), box(11.5, -recess, 12.5, 0.01),
+        box(21.0, -recess, 22.0, 0.01),
+        *(box(x, height - 0.01, x + 1.0, height + recess) for x in (7.0, 16.8, 19.5, 23.0)),
+        box(width - 0.01, 9.0, width + recess, 10.0),
+        box(width - 0.01, 12.0, width + recess, 13.0),
+        *(box(-recess, y, 0.01, y + 1.0) for y in (3.0, 5.5, 10.0)),
+    ]
+    outer = shapely.unary_union([box(0.0, 0.0, width, height), *outer_doors])
+    features = [_feature(_round(_shell(outer)), "wall", name="outer walls")]
+    # Two blocks of rooms, split by a cross corridor: the ring is one loop of the floor,
+    # the cross corridor a second, shorter one (never driven, only looked into).
+    a, b = corridor, height - corridor
+    cross_west, cross_east = OFFICE_CROSS_WEST, OFFICE_CROSS_WEST + corridor
+    blocks = {
+        "west": box(corridor, a, cross_west, b),
+        "east": box(cross_east, a, width - corridor, b),
+    }
+    # Room doors in the block faces (recessed, closed) and one open bay (a kitchenette).
+    cut = {
+        "west": [box(5.5, a - 0.01, 6.5, a + recess), box(9.0, a - 0.01, 10.0, a + recess),
+                 box(4.0, b - recess, 5.0, b + 0.01), box(10.5, b - recess, 11.5, b + 0.01),
+                 box(corridor - 0.01, 7.5, corridor + recess, 8.5)],
+        "east": [box(19.0, a - 0.01, 20.0, a + recess),
+                 box(24.5, a - 0.01, 25.5, a + recess),
+                 box(21.0, b - 1.6, 24.0, b + 0.01),
+                 box(width - corridor - recess, 5.0, width - corridor + 0.01, 6.0)],
+    }
+    for name, block in blocks.items():
+        rooms = block.difference(shapely.unary_union(cut[name]))
+        features.append(_feature(_round(rooms), "wall", name=f"{name} block of rooms"))
+    m = corridor / 2.0
+    path = LineString([(m, m), (width - m, m), (width - m, height - m), (m, height - m),
+                       (m, m)])
+    features.append(_feature(path, "path", speed=0.22, laps=2))
+    return collection(
+        "office_loop",
+        f"Office floor {width:g} m x {height:g} m: a {corridor:g} m corridor ring around two "
+        "blocks of rooms split by a cross corridor; door recesses on both sides, an open bay. "
+        "Path: the ring's centreline (about 82 m), two laps.",
+        features,
+    )
+
+
+def column_hall() -> dict:
+    """The column hall world (see the module docstring)."""
+    width, height, pitch, side = HALL_WIDTH, HALL_HEIGHT, HALL_PITCH, HALL_COLUMN
+    hall = shapely.unary_union([
+        box(0.0, 0.0, width, height),
+        box(6.5, -0.3, 8.0, 0.01),                    # entrance recess, south wall
+        box(width - 0.01, 8.0, width + 1.0, 10.0),    # alcove, east wall
+    ])
+    features = [_feature(_round(_shell(hall)), "wall", name="hall walls")]
+    for i in range(1, HALL_COLUMNS_X + 1):
+        for j in range(1, HALL_COLUMNS_Y + 1):
+            x, y = i * pitch, j * pitch
+            column = box(x - side / 2, y - side / 2, x + side / 2, y + side / 2)
+            features.append(_feature(_round(column), "wall", name=f"column {i},{j}"))
+    # A serpentine through the aisles between the rows of columns, then back (open path).
+    m = pitch / 2.0
+    waypoints = []
+    for row in range(HALL_COLUMNS_Y + 1):
+        y = m + row * pitch
+        ends = [m, width - m] if row % 2 == 0 else [width - m, m]
+        waypoints += [(ends[0], y), (ends[1], y)]
+    features.append(_feature(LineString(waypoints), "path", speed=0.18, laps=2))
+    return collection(
+        "column_hall",
+        f"{width:g} m x {height:g} m hall with a {HALL_COLUMNS_X} x {HALL_COLUMNS_Y} grid of "
+        f"{side:g} m square columns at a {pitch:g} m pitch; an entrance recess and an alcove. "
+        "Path: a serpentine through the aisles (about 57 m) and back.",
+        features,
+    )
+
+
+BUILDERS = {"arched_corridor": arched_corridor, "square_room": square_room, "loop": loop,
+            "pilaster_gallery": pilaster_gallery, "office_loop": office_loop,
+            "column_hall": column_hall}
 
 
 def data_worlds_dir() -> Path:
