@@ -43,3 +43,49 @@ def test_association_experiment_on_a_custom_world(tmp_path) -> None:
                       cwd=tmp_path)
     rows = [line for line in out.splitlines() if line.startswith("| ") and "method" not in line]
     assert {row.split("|")[1].strip() for row in rows} == {"nn", "jcbb", "vorslam"}
+
+
+
+def test_backend_study_scores_odometry_online_and_final(tmp_path) -> None:
+    import csv
+
+    from vorslam.evaluate.trajectory import absolute_trajectory_error
+    from vorslam.io.tum import read_tum
+    from vorslam.sim import load_world, simulate
+
+    # A world that cannot be loaded fails its own simulation, not the study.
+    (tmp_path / "broken.geojson").write_text("{not json", encoding="utf-8")
+    args = ["--seeds", "1", "--steps", "60", "--methods", "nn", "vorslam", "--jobs", "2",
+            "--out", "study"]
+    env = dict(os.environ, MPLBACKEND="Agg", OPENBLAS_NUM_THREADS="1")
+    done = subprocess.run([sys.executable, str(REPO / "examples" / "backend_study.py"),
+                           "--worlds", "square_room", "broken.geojson", *args], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 1, done.stderr[-2000:]
+    out = done.stdout
+    assert "- simulate broken-default-s1-n60: WorldFormatError" in out
+    assert "- broken-default-s1-n60-default-nn: no simulation" in out
+    rows = [line for line in out.splitlines() if line.startswith("| square_room")]
+    assert [row.split("|")[4].strip() for row in rows] == ["nn", "vorslam"]
+    assert (tmp_path / "study" / "table.md").read_text().strip() == out.strip()
+    with open(tmp_path / "study" / "runs.csv", encoding="utf-8") as handle:
+        runs = list(csv.DictReader(handle))
+    assert len(runs) == 2
+    # The errors are those of the files, computed here without the script: the seeded
+    # simulation's odometry, and the run's final trajectory, against the truth.
+    sim = simulate(load_world(REPO / "data" / "worlds" / "square_room.geojson"), 1, steps=60,
+                   noise="default")
+    odometry = absolute_trajectory_error(sim.poses_odometry, sim.poses_true).rmse
+    for run in runs:
+        assert int(run["poses"]) == 60
+        assert float(run["odometry_m"]) == pytest.approx(odometry, abs=1e-5)
+        final = read_tum(tmp_path / "study" / "runs" / run["run"] / run["final_file"]).poses
+        assert float(run["final_m"]) == pytest.approx(
+            absolute_trajectory_error(final, sim.poses_true).rmse, rel=1e-9)
+        assert 0 < float(run["online_m"]) < 1.0
+    # A finished run is not redone: the second invocation only remakes the table.
+    scores = sorted((tmp_path / "study" / "runs").glob("*/score.json"))
+    stamps = [path.stat().st_mtime_ns for path in scores]
+    again = run_example("backend_study.py", "--worlds", "square_room", *args, cwd=tmp_path)
+    assert [line for line in again.splitlines() if line.startswith("| square_room")] == rows
+    assert [path.stat().st_mtime_ns for path in scores] == stamps
