@@ -76,7 +76,7 @@ ONLINE, FINAL, SMOOTHED = "trajectory_online.tum", "trajectory.tum", "trajectory
 SCORE, FAILED = "score.json", "failed.json"
 CSV_FIELDS = ("world", "noise", "seed", "steps", "config", "method", "metric", "odometry_m",
               "online_m", "final_m", "online_file", "final_file", "poses", "scans", "loops",
-              "features", "wall_s", "run")
+              "features", "backend", "wall_s", "run")
 
 
 @dataclass(frozen=True)
@@ -407,7 +407,10 @@ def write_csv(rows: list[dict], path: Path) -> None:
         writer.writeheader()
         for row in sorted(rows, key=lambda r: (r["world"], r["noise"], r["config_label"],
                                                r["method"], r["seed"])):
-            writer.writerow({**row, "config": row["config_label"], "run": row["name"]})
+            backend = row.get("backend")
+            writer.writerow({**row, "config": row["config_label"], "run": row["name"],
+                             "backend": backend.get("kind", "") if isinstance(backend, dict)
+                             else ""})
 
 
 # ----------------------------------------------------------------------------- main
@@ -451,8 +454,16 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [job for job in plan(args) if not (out / "runs" / job.name / SCORE).is_file()]
 
     def report(label: str, error: str | None) -> None:
-        print(f"{label}: {'failed: ' + error if error else 'done'}", file=sys.stderr,
-              flush=True)
+        score = out / "runs" / label / SCORE
+        if error:
+            text = f"failed: {error}"
+        elif score.is_file():
+            row = json.loads(score.read_text())
+            text = (f"odometry {row['odometry_m']:.3f}, online {row['online_m']:.3f}, final "
+                    f"{row['final_m']:.3f} m ({row['metric']}), {row['wall_s']:.0f} s")
+        else:
+            text = "done"
+        print(f"{label}: {text}", file=sys.stderr, flush=True)
 
     errors: dict[str, str] = {}
     timeout = args.timeout or None

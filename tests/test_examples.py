@@ -89,3 +89,31 @@ def test_backend_study_scores_odometry_online_and_final(tmp_path) -> None:
     again = run_example("backend_study.py", "--worlds", "square_room", *args, cwd=tmp_path)
     assert [line for line in again.splitlines() if line.startswith("| square_room")] == rows
     assert [path.stat().st_mtime_ns for path in scores] == stamps
+
+
+@pytest.fixture(scope="module")
+def backend_study():
+    """``examples/backend_study.py`` as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("backend_study",
+                                                  REPO / "examples" / "backend_study.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclass looks its module up while defined
+    spec.loader.exec_module(module)
+    yield module
+    sys.modules.pop(spec.name, None)
+
+
+@pytest.mark.parametrize(("files", "online", "final"), [
+    (("trajectory.tum",), "trajectory.tum", "trajectory.tum"),  # EKF only, no loops closed
+    (("trajectory.tum", "trajectory_smoothed.tum"), "trajectory.tum",
+     "trajectory_smoothed.tum"),  # before the graph back end: the pose graph's answer
+    (("trajectory.tum", "trajectory_online.tum"), "trajectory_online.tum",
+     "trajectory.tum"),  # the graph back end's contract
+])
+def test_backend_study_reads_the_online_and_final_files_of_either_contract(
+        tmp_path, backend_study, files, online, final) -> None:
+    for name in files:
+        (tmp_path / name).write_text("", encoding="utf-8")
+    assert backend_study.trajectory_files(tmp_path) == (online, final)
