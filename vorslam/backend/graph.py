@@ -120,10 +120,7 @@ class GraphBackend:
         self._final_graph_error: float | None = None
 
     def _new_isam(self) -> None:
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
-        params.relinearizeSkip = 1
-        self.isam = gtsam.ISAM2(params)
+        self.isam = _isam(self.config.relinearize_threshold)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending: list[_Factor] = []
@@ -366,8 +363,12 @@ class GraphBackend:
                                            marginals.marginalCovariance(L(int(f))))
                          for f in feature_ids]).reshape(-1, 3, 3)
 
-    def _marginals(self) -> gtsam.Marginals:
-        return gtsam.Marginals(self._active_graph(), self._as_values(self._all()))
+    def _marginals(self) -> gtsam.ISAM2:
+        """A Bayes tree of the whole graph linearized at the current answer, for marginal
+        covariances (iSAM2 by QR: ``gtsam.Marginals`` only factorizes by Cholesky)."""
+        isam = _isam(self.config.relinearize_threshold)
+        isam.update(self._active_graph(), self._as_values(self._all()))
+        return isam
 
     # ------------------------------------------------------------------ final solve
 
@@ -399,6 +400,7 @@ class GraphBackend:
             params.setMaxIterations(self.config.final_max_iterations)
             params.setRelativeErrorTol(1e-9)
             params.setAbsoluteErrorTol(1e-12)
+            params.setLinearSolverType("MULTIFRONTAL_QR")  # see _isam
             optimizer = gtsam.LevenbergMarquardtOptimizer(graph, incremental, params)
             solved = optimizer.optimize()
             self.counts["final_solve_iterations"] = int(optimizer.iterations())
@@ -472,6 +474,18 @@ class GraphBackend:
         backend.counts = {str(k): int(v) for k, v in zip(state["counts_names"],
                                                          state["counts_values"], strict=True)}
         return backend
+
+
+def _isam(relinearize_threshold: float) -> gtsam.ISAM2:
+    """An iSAM2 that factorizes by QR: with Cholesky, a simulated corner's information
+    (σ ≈ 0.3 mm: 1e7) beside the odometry's (1e4) was declared an indeterminate system on
+    two of the first simulated runs tried (office loop seed 1, loop world seed 3); QR solved
+    both, at 0.21 ms per update median on the loop world."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = 1
+    params.setFactorization("QR")
+    return gtsam.ISAM2(params)
 
 
 def _kernel(name: str, scale: float, squared: bool = False):
