@@ -66,9 +66,9 @@ def test_a_reused_directory_keeps_only_the_new_runs_files(rooms, tmp_path) -> No
     assert run(log, "-o", str(out), "--stop-after", "10", "--method", "nn") == 0
     left = sorted(p.name for p in out.iterdir())
     for name in ("eval.json", "partition.png", "partition.svg", "partition_vsvb.png",
-                 "trajectory_smoothed.tum", "trajectory_online.tum", "segments.csv",
-                 ".summary.json.x1y2.tmp"):
+                 "trajectory_smoothed.tum", "segments.csv", ".summary.json.x1y2.tmp"):
         assert name not in left, name
+    assert rows(out / "trajectory_online.tum") == 10  # this run's, not the old text
     assert (out / "notes.txt").read_text() == "the user's own file\n"
     assert len(read_tum(out / "trajectory.tum")) == 10
     assert json.loads((out / "summary.json").read_text())["scans"] == 10
@@ -150,7 +150,9 @@ def test_disk_full_says_so_and_keeps_what_was_written(rooms, tmp_path, capsys,
     out = tmp_path / "o"
     assert run(str(rooms[0] / "log.clf"), "-o", str(out), "--method", "nn") == 1
     assert f"no space left on {out}" in one_line_error(capsys)
-    assert rows(out / "trajectory.tum") == 12  # the steps written before the disk filled
+    # the steps written before the disk filled; the final answer covers every step done
+    assert rows(out / "trajectory_online.tum") == 12
+    assert rows(out / "trajectory.tum") == 13
     summary = json.loads((out / "summary.json").read_text())
     assert "no space left" in summary["error"]
     assert (out / "features.csv").is_file() and (out / "config.toml").is_file()

@@ -24,7 +24,7 @@ from vorslam.io.results import default_file_mode
 
 FORMAT = "vorslam-state"
 VERSION = 1
-RUN_FILES = ("trajectory.tum", "pose_covariance.csv", "associations.csv")
+RUN_FILES = ("trajectory_online.tum", "pose_covariance.csv", "associations.csv")
 DIGEST_SCANS = 20
 """Scans of the log that go into its digest: enough to tell two logs apart, cheap to read."""
 

@@ -74,7 +74,7 @@ def _check_run_rows(run_dir: Path) -> None:
         raise VorSLAMError(f"{summary_path}: not a run summary (damaged JSON)") from None
     if not isinstance(scans, int):
         return
-    for name in ("trajectory.tum", SMOOTHED):
+    for name in ("trajectory.tum", "trajectory_online.tum", SMOOTHED):
         path = run_dir / name
         if not path.is_file():
             continue
