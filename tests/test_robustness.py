@@ -312,7 +312,8 @@ def test_sigterm_mid_run_leaves_valid_outputs(tmp_path: Path, worlds_dir: Path) 
          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 60
-        trajectory = out / "trajectory.tum"
+        # the per-scan file (trajectory.tum, the final answer, comes only at the end)
+        trajectory = out / "trajectory_online.tum"
         while not (trajectory.is_file() and trajectory.stat().st_size > 0):
             assert process.poll() is None, process.communicate()
             assert time.monotonic() < deadline, "no trajectory rows within 60 s"
