@@ -301,7 +301,7 @@ def test_long_standstill_is_skipped(tmp_path: Path, room: Simulation) -> None:
 
 def test_sigterm_mid_run_leaves_valid_outputs(tmp_path: Path, worlds_dir: Path) -> None:
     """``vorslam run`` as a subprocess on a 600-scan simulated log; SIGTERM once the first
-    rows reach trajectory.tum. Exit 130 without a traceback; every file valid, the rows
+    rows reach trajectory_online.tum. Exit 130 without a traceback; every file valid, the rows
     match the processed scans, and summary.json says interrupted."""
     sim = simulate(load_world(worlds_dir / "square_room.geojson"), 4, steps=600)
     log = write_log(tmp_path / "log.clf", sim, sim.scans)
