@@ -34,7 +34,10 @@ def describe_os_error(error: OSError, where: str | Path) -> str:
     if error.errno == errno.EEXIST or error.errno == errno.ENOTDIR:
         return f"{target}: exists and is not a directory"
     if error.errno == errno.ENOENT:
-        return f"{target}: no such directory"
+        parent = Path(target).parent
+        if not parent.is_dir():
+            return f"{target}: the folder {parent} does not exist"
+        return f"{target}: no such file or directory"
     return f"{target}: {error.strerror or error}"
 
 
