@@ -259,6 +259,8 @@ def test_a_log_without_scans_is_an_error(tmp_path, capsys) -> None:
                    + "".join(f"ODOM {0.1 * k} 0 0 0 0 0 {k}.0 x {k}.0\n" for k in range(5)))
     assert run(str(log), "-o", str(tmp_path / "o")) == 1
     assert "no laser scans" in one_line_error(capsys)
+    assert main(["corners", str(log), "-o", str(tmp_path / "c.csv")]) == 1
+    assert "no laser scans" in one_line_error(capsys)
 
 
 def _restamped(log: Path, target: Path, stamp) -> Path:

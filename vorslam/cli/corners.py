@@ -81,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
                 out.write(row + "\n")
     elapsed = time.perf_counter() - started
     scans = len(per_scan)
+    if scans == 0:
+        from vorslam.errors import LogFormatError
+
+        raise LogFormatError(str(args.log), 0, "no laser scans in the log")
     total = int(sum(per_scan))
     median = float(np.median(per_scan)) if scans else 0.0
     mean = total / scans if scans else 0.0
