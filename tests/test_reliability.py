@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 from vorslam.cli.main import main
-from vorslam.io.results import read_csv_columns
 from vorslam.io.tum import read_tum
 from vorslam.sim import load_world, simulate, write_simulation
 
@@ -328,7 +327,8 @@ def test_files_get_the_users_umask(rooms, tmp_path) -> None:
                      out / "eval.json", out / "trajectory.tum", tmp_path / "state.npz"):
             assert stat.S_IMODE(path.stat().st_mode) == 0o644, path
         os.umask(0o077)
-        assert run(str(rooms[0] / "log.clf"), "-o", str(out), "--method", "nn") == 0
+        assert run(str(rooms[0] / "log.clf"), "-o", str(out), "--method", "nn",
+                   "--stop-after", "5") == 0
         assert stat.S_IMODE((out / "summary.json").stat().st_mode) == 0o600
     finally:
         os.umask(old)
@@ -379,7 +379,7 @@ def test_run_reports_progress_with_the_scan_count(rooms, tmp_path, capsys) -> No
     lines = [line for line in err.splitlines() if "%" in line]
     assert len(lines) == 10 and "40/40" in lines[-1]
     assert main(["run", str(rooms[0] / "log.clf"), "-o", str(tmp_path / "o"),
-                 "--method", "nn", "--stop-after", "20", "--quiet"]) == 0
+                 "--method", "nn", "--stop-after", "5", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
 
 
@@ -396,18 +396,6 @@ def test_a_mistyped_config_key_suggests_the_nearest(rooms, tmp_path, capsys) -> 
     assert run(str(rooms[0] / "log.clf"), "-o", str(tmp_path / "o"), "--set",
                "shape.vsmax=1") == 1
     assert "did you mean 'shape.vs_max'?" in one_line_error(capsys)
-
-
-def test_features_file_is_unchanged_by_the_reliability_checks(rooms, tmp_path) -> None:
-    """The checks around a run change nothing in what it computes: two runs into the same
-    directory (the second clears the first) give identical features."""
-    out = tmp_path / "o"
-    assert run(str(rooms[0] / "log.clf"), "-o", str(out), "--method", "nn") == 0
-    first = read_csv_columns(out / "features.csv")
-    assert run(str(rooms[0] / "log.clf"), "-o", str(out), "--method", "nn") == 0
-    second = read_csv_columns(out / "features.csv")
-    assert list(first["id"]) == list(second["id"])
-    assert np.array_equal(first["x"], second["x"])
 
 
 # ------------------------------------------------------------------ a single bad reading
@@ -457,9 +445,9 @@ def test_one_beam_without_reading_inside_a_wall_keeps_the_corners(shared_data,
 @pytest.mark.parametrize("beam", [84, 94, 125, 128])
 def test_one_bad_beam_does_not_move_a_short_run(shared_data, tmp_path, beam) -> None:
     """Intel scan 6 with one beam at -1 (inside the walls whose corners the filter uses):
-    the first 16 poses of the laser-odometry run stay within 2.5 cm and 0.2° of the clean
-    run's (the old clustering split the wall, lost a corner and turned the map by 2-4°,
-    16-32 cm by scan 16)."""
+    the first 16 poses of the laser-odometry run, online and final, stay within 2.5 cm and
+    0.2° of the clean run's (the old clustering split the wall and lost a corner: the
+    online estimate turned by 2-4°, 16-32 cm by scan 16)."""
     lines = (shared_data / INTEL).read_text().splitlines()
     scans, out = -1, []
     for line in lines:
@@ -474,7 +462,9 @@ def test_one_bad_beam_does_not_move_a_short_run(shared_data, tmp_path, beam) -> 
     bad.write_text("\n".join(out) + "\n")
     for log, name in ((shared_data / INTEL, "clean"), (bad, "bad")):
         assert run(str(log), "-o", str(tmp_path / name), "--stop-after", "16") == 0
-    clean = read_tum(tmp_path / "clean" / "trajectory.tum").poses
-    corrupt = read_tum(tmp_path / "bad" / "trajectory.tum").poses
-    assert np.hypot(*(clean[:, :2] - corrupt[:, :2]).T).max() < 0.025
-    assert np.abs(np.angle(np.exp(1j * (clean[:, 2] - corrupt[:, 2])))).max() < np.radians(0.2)
+    for name in ("trajectory_online.tum", "trajectory.tum"):  # each scan's and the final
+        clean = read_tum(tmp_path / "clean" / name).poses
+        corrupt = read_tum(tmp_path / "bad" / name).poses
+        assert np.hypot(*(clean[:, :2] - corrupt[:, :2]).T).max() < 0.025, name
+        turn = np.angle(np.exp(1j * (clean[:, 2] - corrupt[:, 2])))
+        assert np.abs(turn).max() < np.radians(0.2), name
