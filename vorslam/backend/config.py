@@ -34,6 +34,12 @@ class BackendConfig:
     landmark_kernel_scale: float = param(
         3.0, unit="sigma", min=0.1,
         doc="the kernel's threshold on a corner factor's Mahalanobis residual")
+    corner_floor_xy: float = param(
+        0.0, unit="m", min=0.0,
+        doc="standard deviation added in quadrature to a corner factor's x and y")
+    corner_floor_phi: float = param(
+        0.0, unit="rad", min=0.0,
+        doc="standard deviation added in quadrature to a corner factor's bisector direction")
     relinearize_threshold: float = param(
         0.01, unit="m or rad", min=1e-6,
         doc="iSAM2 relinearizes a variable whose update exceeds this")

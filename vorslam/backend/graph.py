@@ -163,8 +163,11 @@ class GraphBackend:
                         covariance: np.ndarray) -> None:
         """A corner factor: feature ``feature_id`` seen as ``z`` ``(3,)`` (robot frame of
         pose node ``node``) with the corner's ``covariance`` ``(3, 3)``."""
+        cfg = self.config
+        floor = np.diag([cfg.corner_floor_xy**2, cfg.corner_floor_xy**2,
+                         cfg.corner_floor_phi**2])
         self._add_factor(LANDMARK, X(int(node)), L(int(feature_id)), z,
-                         tangent_covariance(z, covariance))
+                         tangent_covariance(z, np.asarray(covariance) + floor))
 
     def _add_node(self, scan_index: int, initial_world: np.ndarray) -> int:
         node = len(self.node_scan)
