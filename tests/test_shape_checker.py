@@ -422,3 +422,60 @@ def test_revisit_rule_keeps_a_jointly_compatible_set() -> None:
                              [[int(s)] for s in visible], step=500)
     assert np.array_equal(out, visible)
     assert slam.counters["revisits"] == 1 and slam.counters["revisit_jc_failed"] == 0
+
+
+# ---------------------------------------------------------------- the joint policy
+def associate(slam: SLAM, obs: Observations, scan: np.ndarray, step: int = 1):
+    """Run the vorslam association stage on one scan: (matched, unmatched, rows)."""
+    rows = rows_of(obs)
+    matched, unmatched = slam._associate(obs, rows, None, scan, step)
+    return matched, unmatched, rows
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_joint_policy_without_shape_evidence_is_jcbb(seed) -> None:
+    """No local maps: every check is unknown, so the policy is JCBB's test alone, and it
+    finds the truth where NN is wrong on the 1 m pitch."""
+    features, truth, visible, obs = pitch_walls(seed)
+    slam = slam_on(features, LocalMaps(), truth + [0.6, 0.0, 0.0],
+                   np.diag([0.4**2, 0.03**2, np.deg2rad(1.0) ** 2]))
+    matched, unmatched, rows = associate(slam, obs, np.zeros((0, 2)))
+    assert matched == {j: int(s) for j, s in enumerate(visible)}
+    assert len(unmatched) == 0
+    assert all(r.check == UNKNOWN for r in rows)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_joint_policy_prefers_the_better_shape_among_equal_hypotheses(seed) -> None:
+    """The corridor end: both single-pair hypotheses are jointly compatible (the robot is
+    uncertain by more than a pitch) and both pass the loose veto; the right pair's shape
+    scores are better, so it is chosen, not NN's proposal."""
+    slam, obs, scan, last = end_of_corridor(seed)
+    matched, _, rows = associate(slam, obs, scan)
+    assert rows[0].nn == last - 2
+    assert matched == {0: last}
+    # With a veto between the two pairs' VS the wrong one cannot even enter a hypothesis.
+    slam, obs, scan, last = end_of_corridor(seed, vs_max=3.0)
+    matched, _, rows = associate(slam, obs, scan)
+    assert matched == {0: last}
+
+
+def test_icp_fitness_runs_only_where_visibility_does_not_decide() -> None:
+    segments, corners, local_maps, ids, rng = scene(0)
+    robot = np.array([-1.0, 1.2, -0.3])
+    scan = raycast(segments, robot, rng)
+    slot = slot_at(corners, -0.15)
+    obs = observe(robot, corners, [slot])
+    cov = np.diag([0.02**2, 0.02**2, np.deg2rad(0.5) ** 2])  # one candidate in the gate
+    for last_seen, runs in [(9, 0), (3, 1), (-200, 1)]:
+        slam = slam_on(corners, local_maps, robot, cov, last_seen=last_seen)
+        slam.last_index = 9  # the previous scan: a feature seen there is a continuing track
+        matched, _, rows = associate(slam, obs, scan, step=10)
+        assert matched == {0: slot}
+        assert slam.counters["icp_fitness_runs"] == runs
+        assert np.isfinite(rows[0].extra["icp_outlier"]) == bool(runs)
+    # shape.icp_on_tracks restores the ICP fitness on every pair.
+    slam = slam_on(corners, local_maps, robot, cov, last_seen=9, icp_on_tracks=True)
+    slam.last_index = 9
+    associate(slam, obs, scan, step=10)
+    assert slam.counters["icp_fitness_runs"] == 1

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -27,7 +27,7 @@ from vorslam.association import (
     jcbb,
     nearest_neighbour,
 )
-from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
+from vorslam.association.check import FAIL, PASS, UNKNOWN, PairScore, ShapeChecker
 from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import (
     compose,
@@ -604,13 +604,15 @@ class SLAM:
 
     # ------------------------------------------------------------------ 5. check shapes
     def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray, z_cov: np.ndarray,
-               use_icp: bool | None = None) -> PairScore:
+               use_icp: bool | None = None, count: bool = True,
+               cache: dict | None = None) -> PairScore:
         start = 3 + 3 * int(slot)
         feature_cov = self.ekf.P[start : start + 3, start : start + 3]
         score = self.shape_checker.score(self.local_maps, self.ekf.features(), self.ekf.ids,
                                          int(slot), points_robot, z, use_icp, z_cov,
-                                         feature_cov)
-        self.counters[f"check_{score.verdict}"] += 1
+                                         feature_cov, cache)
+        if count:
+            self.counters[f"check_{score.verdict}"] += 1
         return score
 
     @staticmethod
@@ -634,7 +636,8 @@ class SLAM:
                        gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:
         """VorSLAM's association (DESIGN step 5): NN proposes, the shapes decide.
 
-        With ``shape.choice = "veto"`` only NN's proposal is scored and a failed check
+        ``shape.choice = "joint"`` (the default) is :meth:`_joint_shape_checked`. With
+        ``"veto"`` only NN's proposal is scored and a failed check
         rejects the observation; with ``"nearest"`` the gated candidates are scored in D²
         order and the first that passes wins; with ``"best"`` the passing candidate with
         the best ICP fitness (or VS without ICP) wins. A nearest candidate whose sides are
@@ -644,6 +647,8 @@ class SLAM:
         features last seen long ago must be jointly compatible.
         """
         cfg = self.config.shape
+        if cfg.choice == "joint":
+            return self._joint_shape_checked(observations, rows, gating, points_robot, step)
         m = len(observations)
         assigned = -np.ones(m, dtype=int)
         assigned_d2 = np.full(m, np.inf)
@@ -682,6 +687,88 @@ class SLAM:
                     assigned[j] = -1
                     rows[j].reason = "lost_conflict"
         return self._revisit_test(observations, rows, gating, assigned, passed, step)
+
+    def _joint_shape_checked(self, observations: Observations, rows: list[AssociationRow],
+                             gating: Gating, points_robot: np.ndarray, step: int
+                             ) -> np.ndarray:
+        """Joint compatibility with shape evidence (``shape.choice = "joint"``).
+
+        Every gated candidate (the ``max_candidates`` nearest) gets VS/VB; the ICP fitness
+        only where VS/VB does not already decide (:meth:`_needs_icp`). A pair enters a
+        hypothesis only if no check vetoes it; JCBB then chooses the scan's pairs jointly,
+        the largest jointly compatible set, ties broken by the summed shape cost
+        (:meth:`_shape_cost`) and then the joint NIS. An observation all of whose
+        candidates fail is rejected (it neither updates nor creates a feature); one with
+        passing candidates left out of the hypothesis is ``not_jointly_compatible``.
+        Returns the feature slot ``(m,)`` of every observation or -1.
+        """
+        cfg = self.config.shape
+        m = len(observations)
+        z, cov = observations.z, observations.cov
+        candidates = [[int(c) for c in gating.candidates[j][: cfg.max_candidates]]
+                      for j in range(m)]
+        scores: dict[tuple[int, int], PairScore] = {}
+        sides: dict = {}  # the map and scan sides, shared by the pairs of this stage
+        for j in range(m):
+            for c in candidates[j]:
+                scores[(j, c)] = self._score(c, points_robot, z[j], cov[j], use_icp=False,
+                                             count=False, cache=sides)
+        passed = [[c for c in candidates[j] if scores[(j, c)].verdict != FAIL]
+                  for j in range(m)]
+        if cfg.icp_fitness:
+            wanted = Counter(c for ok in passed for c in ok)
+            for j in range(m):
+                for c in passed[j]:
+                    if (scores[(j, c)].verdict == PASS
+                            and self._needs_icp(c, len(passed[j]), wanted[c], step)):
+                        scores[(j, c)] = self._score(c, points_robot, z[j], cov[j],
+                                                     use_icp=True, count=False, cache=sides)
+                        self.counters["icp_fitness_runs"] += 1
+            passed = [[c for c in passed[j] if scores[(j, c)].verdict != FAIL]
+                      for j in range(m)]
+        for score in scores.values():
+            self.counters[f"check_{score.verdict}"] += 1
+        restricted = Gating([np.array(ok, dtype=int) for ok in passed],
+                            [np.zeros(len(ok)) for ok in passed])
+        cost = {pair: self._shape_cost(score) for pair, score in scores.items()}
+        result = jcbb(self.ekf, observations, restricted, self.config.association, cost)
+        if result.truncated:
+            self.counters["jcbb_truncated"] += 1
+        assigned = result.assigned
+        for j in range(m):
+            if assigned[j] >= 0:
+                self._log_score(rows[j], scores[(j, int(assigned[j]))])
+            elif candidates[j]:
+                first = scores[(j, candidates[j][0])]
+                self._log_score(rows[j], first)
+                rows[j].reason = ("not_jointly_compatible" if passed[j]
+                                  else "shape_check_failed:" + first.reason)
+        return assigned
+
+    def _needs_icp(self, slot: int, passing: int, contested: int, step: int) -> bool:
+        """Whether a pair that passed VS/VB also needs the ICP fitness: when its observation
+        has another passing candidate (``passing`` > 1), when another observation also
+        wants the feature (``contested`` > 1), when the feature is a revisit (last seen more
+        than ``revisit_steps`` ago) or was not matched at the previous scan (a track
+        starting or resuming); a continuing, unambiguous track is decided by VS/VB."""
+        if passing > 1 or contested > 1:
+            return True
+        info = self.features[int(self.ekf.ids[slot])]
+        if step - info.last_seen > self.config.shape.revisit_steps:
+            return True
+        return info.last_seen != self.last_index or self.config.shape.icp_on_tracks
+
+    def _shape_cost(self, score: PairScore) -> float:
+        """A pair's shape cost for JCBB's ties (smaller is better): VS, VB and (where
+        computed) the ICP outlier fraction, each over its veto threshold; 2 for a pair
+        whose sides are too thin to compare (no evidence ranks below weak evidence)."""
+        cfg = self.config.shape
+        if score.verdict == UNKNOWN:
+            return 2.0
+        cost = score.vs / max(cfg.vs_max, 1e-9) + score.vb / max(cfg.vb_max, 1e-9)
+        if np.isfinite(score.icp_outlier):
+            cost += score.icp_outlier / max(cfg.icp_outlier_max, 1e-9)
+        return float(cost)
 
     def _revisit_test(self, observations: Observations, rows: list[AssociationRow],
                       gating: Gating, assigned: np.ndarray, passed: list[list[int]],

@@ -88,11 +88,19 @@ class ShapeCheckConfig:
     max_candidates: int = param(3, unit="candidates", min=1,
                                 doc="gated candidates checked per observation, nearest first")
     choice: str = param(
-        "veto", unit="", choices=("veto", "nearest", "best"),
-        doc="which candidate an observation gets: 'veto' = NN's proposal unless its check "
-            "fails (then none), 'nearest' = the nearest candidate (D²) that passes, "
-            "'best' = the passing candidate with the best score (DESIGN's wording); the "
-            "study measured 'best' accepting more wrong pairs than NN alone")
+        "joint", unit="", choices=("joint", "veto", "nearest", "best"),
+        doc="which candidate an observation gets: 'joint' = the scan's pairs chosen jointly "
+            "(JCBB's test) among the candidates that pass, ties in size broken by the "
+            "shape scores, a corner with two passing candidates the joint test cannot "
+            "tell apart deferred; 'veto' = NN's proposal unless its check fails (then "
+            "none), 'nearest' = the nearest candidate (D²) that passes, 'best' = the "
+            "passing candidate with the best score (DESIGN's wording); the study measured "
+            "'best' accepting more wrong pairs than NN alone")
+    icp_on_tracks: bool = param(
+        False, unit="",
+        doc="choice 'joint': also run the ICP fitness on a pair whose VS/VB already "
+            "decides it: the feature's only passing candidate, uncontested, matched at the "
+            "previous scan (a continuing track; the ICP fitness costs ~9 ms a pair)")
     icp_every_method: bool = param(
         False, unit="",
         doc="methods nn and jcbb: also compute the ICP fitness of their NN pairs (VS and VB "
@@ -175,24 +183,37 @@ class ShapeChecker:
     def score(self, local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray,
               slot: int, points_robot: np.ndarray, corner_robot: np.ndarray,
               use_icp: bool | None = None, corner_cov: np.ndarray | None = None,
-              feature_cov: np.ndarray | None = None) -> PairScore:
+              feature_cov: np.ndarray | None = None, cache: dict | None = None) -> PairScore:
         """Score the pair (feature in ``slot``, observed corner ``corner_robot (3,)``) with the
         scan's points ``points_robot (N, 2)``; VS/VB always, ICP fitness if enabled (its
         correction normalised by ``corner_cov`` (robot frame) and ``feature_cov`` (world
-        frame) when both are given)."""
+        frame) when both are given). ``cache`` (a dict the caller owns) keeps each side and
+        its profile for the next pair that shares it: valid only while the map and the
+        scan stay the same (one association stage)."""
         cfg = self.config
         paper = cfg.mode == "paper"
-        map_points = map_side(local_maps, features_world, ids, slot, cfg.radius,
+        cache = {} if cache is None else cache
+        key_map = ("map", int(slot))
+        if key_map not in cache:
+            points = map_side(local_maps, features_world, ids, slot, cfg.radius,
                               with_neighbours=not paper)
-        obs_points = observation_side(points_robot, corner_robot, cfg.radius)
-        if paper and len(obs_points):
-            obs_points = obs_points[_in_cell(obs_points, features_world, slot)]
-        if len(map_points) < cfg.min_side_points:
+            cache[key_map] = (points, visibility_profile(points, cfg.bins, cfg.r_min, cfg.gap)
+                              if len(points) >= cfg.min_side_points else None)
+        map_points, profile_map = cache[key_map]
+        # The paper's variant clips the observation to the candidate's cell: per pair.
+        key_obs = ("obs", tuple(np.asarray(corner_robot, dtype=float)),
+                   int(slot) if paper else -1)
+        if key_obs not in cache:
+            points = observation_side(points_robot, corner_robot, cfg.radius)
+            if paper and len(points):
+                points = points[_in_cell(points, features_world, slot)]
+            cache[key_obs] = (points, visibility_profile(points, cfg.bins, cfg.r_min, cfg.gap)
+                              if len(points) >= cfg.min_side_points else None)
+        obs_points, profile_obs = cache[key_obs]
+        if profile_map is None:
             return PairScore.unknown("map_side_empty")
-        if len(obs_points) < cfg.min_side_points:
+        if profile_obs is None:
             return PairScore.unknown("observation_side_empty")
-        profile_map = visibility_profile(map_points, cfg.bins, cfg.r_min, cfg.gap)
-        profile_obs = visibility_profile(obs_points, cfg.bins, cfg.r_min, cfg.gap)
         visibility = compare_profiles(profile_map, profile_obs, self._front if paper else None)
         outliers = shift = d2 = float("nan")
         failed = []

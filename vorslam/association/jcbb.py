@@ -97,32 +97,39 @@ def jcbb(
     observations: Observations,
     gating: Gating,
     config: AssociationConfig,
+    cost: dict[tuple[int, int], float] | None = None,
 ) -> JCBBResult:
-    """The largest jointly compatible set of pairings (ties: smallest joint NIS).
+    """The largest jointly compatible set of pairings (ties: smallest total ``cost``, then
+    smallest joint NIS).
 
-    Observations are explored in order of increasing number of candidates, which prunes
-    earlier; a branch is cut when even pairing every remaining observation could not beat
-    the best hypothesis found. Each feature pairs with at most one observation.
+    ``cost`` maps a pair ``(observation j, feature slot)`` to a non-negative score, smaller
+    better (VorSLAM: its shape scores); a pair without one costs 0. Observations are
+    explored in order of increasing number of candidates, which prunes earlier; a branch
+    is cut when even pairing every remaining observation could not beat the best
+    hypothesis found. Each feature pairs with at most one observation.
     """
+    costs = cost or {}
     m = len(observations)
     joint = JointCompatibility(ekf, observations)
     order = sorted(range(m), key=lambda j: len(gating.candidates[j]))
     order = [j for j in order if len(gating.candidates[j])]
     gates = [0.0] + [config.joint_gate(3 * k) for k in range(1, len(order) + 1)]
     best_pairs: list[tuple[int, int]] = []
-    best_nis = float("inf")
+    best_key = (float("inf"), float("inf"))  # (total cost, joint NIS) of the best
     nodes = 0
     truncated = False
 
-    def search(level: int, pairs: list[tuple[int, int]], used: set[int], nis: float) -> None:
-        nonlocal best_pairs, best_nis, nodes, truncated
+    def search(level: int, pairs: list[tuple[int, int]], used: set[int], nis: float,
+               total: float) -> None:
+        nonlocal best_pairs, best_key, nodes, truncated
         if nodes >= config.jcbb_max_nodes:
             truncated = True
             return
         nodes += 1
         if level == len(order):
-            if len(pairs) > len(best_pairs) or (len(pairs) == len(best_pairs) and nis < best_nis):
-                best_pairs, best_nis = list(pairs), nis
+            if len(pairs) > len(best_pairs) or (len(pairs) == len(best_pairs)
+                                                and (total, nis) < best_key):
+                best_pairs, best_key = list(pairs), (total, nis)
             return
         j = order[level]
         for slot in gating.candidates[j]:
@@ -132,13 +139,15 @@ def jcbb(
             trial = pairs + [(j, slot)]
             trial_nis = joint.nis(trial)
             if trial_nis < gates[len(trial)]:
-                search(level + 1, trial, used | {slot}, trial_nis)
+                search(level + 1, trial, used | {slot}, trial_nis,
+                       total + costs.get((j, slot), 0.0))
         # Leaving j unpaired only helps if the rest could still match the best (ties are
-        # explored: they may have a smaller joint NIS).
+        # explored: they may have a smaller cost or joint NIS).
         if len(pairs) + (len(order) - level - 1) >= len(best_pairs):
-            search(level + 1, pairs, used, nis)
+            search(level + 1, pairs, used, nis, total)
 
-    search(0, [], set(), 0.0)
+    search(0, [], set(), 0.0, 0.0)
+    best_nis = best_key[1]
     assigned = -np.ones(m, dtype=int)
     for j, slot in best_pairs:
         assigned[j] = slot

@@ -24,7 +24,7 @@ from functools import cached_property
 
 import numpy as np
 
-from vorslam.geometry import inverse_transform_points, relative, transform_points
+from vorslam.geometry import inverse_transform_points, relative
 from vorslam.voronoi import LocalMaps
 
 TWO_PI = 2.0 * np.pi
@@ -187,7 +187,7 @@ def map_side(local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray,
                                        features_world[:, 1] - feature[1]) <= radius)
     else:
         near = np.array([slot])
-    chunks = []
+    chunks, owners = [], []
     for k in near:
         fid = int(ids[k])
         if fid not in local_maps:
@@ -195,12 +195,19 @@ def map_side(local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray,
         points = local_maps.points(fid)
         if len(points) == 0:
             continue
-        if k != slot:
-            points = transform_points(relative(feature, features_world[k]), points)
         chunks.append(points)
+        owners.append(k)
     if not chunks:
         return np.zeros((0, 2))
+    # Every neighbour's map into F_fi at once: one relative pose per neighbour, repeated
+    # over its points (a Python-level transform per neighbour was most of the VS/VB cost).
+    frames = relative(feature, features_world[np.array(owners)])
+    counts = np.fromiter((len(c) for c in chunks), dtype=np.int64, count=len(chunks))
     points = np.concatenate(chunks)
+    x, y, th = (frames[:, i].repeat(counts) for i in range(3))
+    c, s = np.cos(th), np.sin(th)
+    px, py = points[:, 0], points[:, 1]
+    points = np.column_stack((x + c * px - s * py, y + s * px + c * py))
     return points[np.hypot(points[:, 0], points[:, 1]) <= radius]
 
 
