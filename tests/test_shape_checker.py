@@ -26,7 +26,8 @@ from vorslam.association.check import (
 )
 from vorslam.config import Config
 from vorslam.ekf import EKF
-from vorslam.pipeline import SLAM, AssociationRow, FeatureInfo
+from vorslam.evaluate.association import association_accuracy
+from vorslam.pipeline import DEFERRED, SLAM, AssociationRow, FeatureInfo
 from vorslam.voronoi import LocalMaps
 
 PITCH, HALF, DEPTH, WIDTH = 2.0, 0.15, 0.25, 2.4  # m: pilaster pitch, half width, depth
@@ -479,3 +480,84 @@ def test_icp_fitness_runs_only_where_visibility_does_not_decide() -> None:
     slam.last_index = 9
     associate(slam, obs, scan, step=10)
     assert slam.counters["icp_fitness_runs"] == 1
+
+
+# ---------------------------------------------------------------- deferral
+def periodic_views(seed: int, xs: list[float], robot_std: float):
+    """The periodic corridor seen from the truth (the estimate is right) by a robot
+    whose x is uncertain by ``robot_std``: observations of the corners at ``xs``."""
+    segments, corners, local_maps, ids, rng = scene(seed)
+    robot = np.array([-1.0, 1.2, -0.3])
+    scan = raycast(segments, robot, rng)
+    slots = [slot_at(corners, x) for x in xs]
+    slam = slam_on(corners, local_maps, robot,
+                   np.diag([robot_std**2, 0.02**2, np.deg2rad(0.5) ** 2]), last_seen=0)
+    return slam, observe(robot, corners, slots), scan, slots
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_corner_between_look_alikes_is_deferred(seed) -> None:
+    """The robot is uncertain by more than a pitch: the corner's gate holds the same
+    corner of three pilasters, all pass and each alone is jointly compatible. Neither a
+    match nor a new feature: deferred, naming its rivals."""
+    slam, obs, scan, slots = periodic_views(seed, [-0.15], robot_std=1.0)
+    matched, unmatched, rows = associate(slam, obs, scan)
+    assert matched == {} and len(unmatched) == 0
+    assert rows[0].decision == DEFERRED and rows[0].reason.startswith("deferred:")
+    rivals = {int(i) for i in rows[0].reason.split(":")[1].split(",")}
+    assert slots[0] in rivals and rivals <= {slots[0] - 2, slots[0], slots[0] + 2}
+    assert slam.counters["deferred"] == 1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_certain_robot_decides_the_same_corner(seed) -> None:
+    """The same corner seen again with the robot certain to a few centimetres (later,
+    from where it is unambiguous): only the right feature is in the gate, it is matched."""
+    slam, obs, scan, slots = periodic_views(seed, [-0.15], robot_std=0.05)
+    matched, _, rows = associate(slam, obs, scan)
+    assert matched == {0: slots[0]} and rows[0].decision != DEFERRED
+    assert slam.counters["deferred"] == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_whole_scan_shifted_by_a_pitch_is_deferred(seed) -> None:
+    """Two corners of the periodic stretch: the hypothesis shifted by one pitch is jointly
+    compatible as a whole (a single swap is not) and its shapes are as good: both
+    corners are deferred rather than matched by a coin flip."""
+    slam, obs, scan, slots = periodic_views(seed, [-0.15, 1.85], robot_std=1.0)
+    matched, _, rows = associate(slam, obs, scan)
+    assert matched == {}
+    assert [r.decision for r in rows] == [DEFERRED, DEFERRED]
+    assert slam.counters["deferred"] == 2
+
+
+def test_shape_evidence_settles_what_joint_compatibility_cannot() -> None:
+    """At the corridor end the rival is jointly compatible too, but its shapes are worse
+    by more than ``defer_margin``: matched, not deferred; with a margin wider than that
+    difference the same corner is deferred."""
+    slam, obs, scan, last = end_of_corridor(0)
+    matched, _, rows = associate(slam, obs, scan)
+    assert matched == {0: last} and slam.counters["deferred"] == 0
+    slam, obs, scan, last = end_of_corridor(0, defer_margin=5.0)
+    matched, _, rows = associate(slam, obs, scan)
+    assert matched == {} and rows[0].decision == DEFERRED
+
+
+def test_accuracy_counts_deferred_corners_and_what_became_of_nn_wrong_proposals() -> None:
+    """Step 0 makes features 0 and 1 of true corners 10 and 11; at step 1 NN proposes
+    the wrong feature 1 for three observations of corner 10: one run matches it (still
+    wrong), one defers it, one re-pairs it with feature 0 (caught); a fourth observation,
+    of corner 11, is deferred although NN was right."""
+    steps = np.array([0, 0, 1, 1, 1, 1])
+    labels = np.array([10, 11, 10, 10, 10, 11])
+    nn = np.array([-1, -1, 1, 1, 1, 1])
+    chosen = np.array([0, 1, 1, -1, 0, -1])
+    decision = np.array(["new", "new", "matched", "deferred", "matched", "deferred"])
+    acc = association_accuracy(steps, labels, nn, chosen, decision).as_dict()
+    assert acc["deferred"] == 2 and acc["right_but_deferred"] == 2
+    assert acc["nn_wrong"] == 3 and acc["wrong_accepted"] == 1 and acc["correct"] == 1
+    assert acc["recall"] == pytest.approx(1 / 4)
+    # Steps, so each outcome at most once per step here.
+    assert acc["nn_wrong_accepted_steps"] == [1]
+    assert acc["nn_wrong_deferred_steps"] == [1]
+    assert acc["nn_wrong_caught_steps"] == [1]

@@ -49,6 +49,9 @@ from vorslam.voronoi import LocalMaps, partition_scan
 MATCHED = "matched"
 NEW = "new"
 REJECTED = "rejected"
+# A corner whose gate holds two or more features that pass every check and that the joint
+# test cannot tell apart: neither matched nor made a feature (decided by a later scan).
+DEFERRED = "deferred"
 
 
 @dataclass(frozen=True)
@@ -562,6 +565,8 @@ class SLAM:
         """Steps 4-5: fill ``nn`` (and the shape scores) of every row; return matched
         ``{obs: feature id}`` and the observations without candidate (they may become
         features)."""
+        # Every run's summary counts deferred corners, 0 included (counts.deferred).
+        self.counters["deferred"] += 0
         m = len(observations)
         if m == 0:
             return {}, np.zeros(0, dtype=int)
@@ -697,7 +702,9 @@ class SLAM:
         only where VS/VB does not already decide (:meth:`_needs_icp`). A pair enters a
         hypothesis only if no check vetoes it; JCBB then chooses the scan's pairs jointly,
         the largest jointly compatible set, ties broken by the summed shape cost
-        (:meth:`_shape_cost`) and then the joint NIS. An observation all of whose
+        (:meth:`_shape_cost`) and then the joint NIS; a chosen pair with a rival the
+        joint test and the shapes cannot tell from it is ``deferred``
+        (:meth:`_ambiguous`). An observation all of whose
         candidates fail is rejected (it neither updates nor creates a feature); one with
         passing candidates left out of the hypothesis is ``not_jointly_compatible``.
         Returns the feature slot ``(m,)`` of every observation or -1.
@@ -731,12 +738,21 @@ class SLAM:
         restricted = Gating([np.array(ok, dtype=int) for ok in passed],
                             [np.zeros(len(ok)) for ok in passed])
         cost = {pair: self._shape_cost(score) for pair, score in scores.items()}
-        result = jcbb(self.ekf, observations, restricted, self.config.association, cost)
+        result = jcbb(self.ekf, observations, restricted, self.config.association, cost,
+                      cfg.defer_margin)
         if result.truncated:
             self.counters["jcbb_truncated"] += 1
         assigned = result.assigned
+        rivals = self._ambiguous(observations, passed, cost, assigned)
+        self.counters["deferred"] += len(rivals)
         for j in range(m):
-            if assigned[j] >= 0:
+            if j in rivals:
+                self._log_score(rows[j], scores[(j, int(assigned[j]))])
+                rows[j].decision = DEFERRED
+                rows[j].reason = "deferred:" + ",".join(
+                    str(int(self.ekf.ids[s])) for s in (int(assigned[j]), *rivals[j]))
+                assigned[j] = -1
+            elif assigned[j] >= 0:
                 self._log_score(rows[j], scores[(j, int(assigned[j]))])
             elif candidates[j]:
                 first = scores[(j, candidates[j][0])]
@@ -744,6 +760,40 @@ class SLAM:
                 rows[j].reason = ("not_jointly_compatible" if passed[j]
                                   else "shape_check_failed:" + first.reason)
         return assigned
+
+    def _ambiguous(self, observations: Observations, passed: list[list[int]],
+                   cost: dict[tuple[int, int], float], assigned: np.ndarray
+                   ) -> dict[int, list[int]]:
+        """The observations of the chosen hypothesis to defer, each with its rival slots.
+
+        An observation is deferred when a jointly compatible hypothesis of the same size
+        pairs it with another of its passing candidates and its total shape cost is within
+        ``shape.defer_margin`` of the chosen one's: neither the scan's geometry nor the
+        shapes can tell the features apart (look-alike pilasters one pitch apart, alone
+        or the whole scan shifted by a pitch). A later scan that sees the corner from where
+        it is unambiguous associates it as usual; one that never does leaves it unmatched.
+        """
+        cfg = self.config
+        chosen = [(j, int(s)) for j, s in enumerate(assigned) if s >= 0]
+        total = sum(cost.get(pair, 0.0) for pair in chosen)
+        out: dict[int, list[int]] = {}
+        for j, slot in chosen:
+            others = [c for c in passed[j] if c != slot]
+            if not others:
+                continue
+            # The best hypothesis in which j takes a rival.
+            trial = Gating([np.array(others if k == j else ok, dtype=int)
+                            for k, ok in enumerate(passed)],
+                           [np.zeros(len(others if k == j else ok))
+                            for k, ok in enumerate(passed)])
+            result = jcbb(self.ekf, observations, trial, cfg.association, cost,
+                          cfg.shape.defer_margin)
+            rival = int(result.assigned[j])
+            pairs = [(k, int(s)) for k, s in enumerate(result.assigned) if s >= 0]
+            if (rival >= 0 and len(pairs) == len(chosen)
+                    and sum(cost.get(p, 0.0) for p in pairs) - total <= cfg.shape.defer_margin):
+                out[j] = [rival]
+        return out
 
     def _needs_icp(self, slot: int, passing: int, contested: int, step: int) -> bool:
         """Whether a pair that passed VS/VB also needs the ICP fitness: when its observation

@@ -96,6 +96,13 @@ class ShapeCheckConfig:
             "none), 'nearest' = the nearest candidate (D²) that passes, 'best' = the "
             "passing candidate with the best score (DESIGN's wording); the study measured "
             "'best' accepting more wrong pairs than NN alone")
+    defer_margin: float = param(
+        0.5, unit="", min=0.0,
+        doc="choice 'joint': a corner is deferred when a rival passing candidate fits the "
+            "scan jointly as well and its shape cost (VS, VB, ICP outliers, each over its "
+            "threshold, summed) is at most this much worse than the chosen one's; a "
+            "rival worse by more loses (set on constructed corridor cases: a corridor "
+            "end separates by ~1.2, look-alike pilasters by < 0.1)")
     icp_on_tracks: bool = param(
         False, unit="",
         doc="choice 'joint': also run the ICP fitness on a pair whose VS/VB already "

@@ -98,12 +98,16 @@ def jcbb(
     gating: Gating,
     config: AssociationConfig,
     cost: dict[tuple[int, int], float] | None = None,
+    cost_margin: float = 0.0,
 ) -> JCBBResult:
     """The largest jointly compatible set of pairings (ties: smallest total ``cost``, then
     smallest joint NIS).
 
     ``cost`` maps a pair ``(observation j, feature slot)`` to a non-negative score, smaller
-    better (VorSLAM: its shape scores); a pair without one costs 0. Observations are
+    better (VorSLAM: its shape scores); a pair without one costs 0. Two hypotheses of one
+    size whose total costs differ by no more than ``cost_margin`` count as equally good
+    shapes: the smaller joint NIS wins (each candidate is compared with the best so far).
+    Observations are
     explored in order of increasing number of candidates, which prunes earlier; a branch
     is cut when even pairing every remaining observation could not beat the best
     hypothesis found. Each feature pairs with at most one observation.
@@ -128,7 +132,7 @@ def jcbb(
         nodes += 1
         if level == len(order):
             if len(pairs) > len(best_pairs) or (len(pairs) == len(best_pairs)
-                                                and (total, nis) < best_key):
+                                                and _better(total, nis, best_key)):
                 best_pairs, best_key = list(pairs), (total, nis)
             return
         j = order[level]
@@ -145,6 +149,11 @@ def jcbb(
         # explored: they may have a smaller cost or joint NIS).
         if len(pairs) + (len(order) - level - 1) >= len(best_pairs):
             search(level + 1, pairs, used, nis, total)
+
+    def _better(total: float, nis: float, best: tuple[float, float]) -> bool:
+        if abs(total - best[0]) > cost_margin:
+            return total < best[0]
+        return nis < best[1]
 
     search(0, [], set(), 0.0, 0.0)
     best_nis = best_key[1]

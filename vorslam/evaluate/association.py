@@ -59,6 +59,8 @@ class AssociationAccuracy:
     new: int = 0
     rejected: int = 0
     right_but_rejected: int = 0
+    deferred: int = 0
+    right_but_deferred: int = 0
     unknown_checks: int = 0
     duplicate_features: int = 0
     features: int = 0
@@ -67,6 +69,11 @@ class AssociationAccuracy:
     nn_wrong: int = 0
     wrong_steps: list[int] = field(default_factory=list)
     nn_wrong_steps: list[int] = field(default_factory=list)
+    # What the run did with NN's wrong proposals: still a wrong match, deferred, or
+    # caught (rejected, re-paired right, or left unmatched), by step.
+    nn_wrong_accepted_steps: list[int] = field(default_factory=list)
+    nn_wrong_deferred_steps: list[int] = field(default_factory=list)
+    nn_wrong_caught_steps: list[int] = field(default_factory=list)
 
     @property
     def precision(self) -> float:
@@ -87,12 +94,16 @@ class AssociationAccuracy:
             "correct": self.correct, "wrong_accepted": self.wrong,
             "unlabelled_accepted": self.unlabelled, "new": self.new,
             "rejected": self.rejected, "right_but_rejected": self.right_but_rejected,
+            "deferred": self.deferred, "right_but_deferred": self.right_but_deferred,
             "unknown_checks": self.unknown_checks, "features": self.features,
             "duplicate_features": self.duplicate_features, "precision": self.precision,
             "recall": self.recall, "recall_base": self.recall_base,
             "nn_proposals": self.nn_proposals, "nn_wrong": self.nn_wrong,
             "wrong_steps": sorted(set(self.wrong_steps)),
             "nn_wrong_steps": sorted(set(self.nn_wrong_steps)),
+            "nn_wrong_accepted_steps": sorted(set(self.nn_wrong_accepted_steps)),
+            "nn_wrong_deferred_steps": sorted(set(self.nn_wrong_deferred_steps)),
+            "nn_wrong_caught_steps": sorted(set(self.nn_wrong_caught_steps)),
         }
 
 
@@ -107,8 +118,8 @@ def association_accuracy(
     """Accuracy of one run's association rows (all ``(M,)``, in step order).
 
     ``labels`` are the observations' true corners (:func:`label_observations`),
-    ``decision`` is ``matched``/``new``/``rejected``, ``check`` (optional) the shape check
-    outcome ``pass``/``fail``/``unknown``/empty.
+    ``decision`` is ``matched``/``new``/``rejected``/``deferred``, ``check`` (optional) the
+    shape check outcome ``pass``/``fail``/``unknown``/empty.
     """
     steps = np.asarray(steps, dtype=int)
     labels = np.asarray(labels, dtype=int)
@@ -131,14 +142,17 @@ def association_accuracy(
             label = labels[r]
             if label >= 0 and label in labels_with_feature:
                 acc.recall_base += 1
+            nn_wrong = False
             if nn[r] >= 0:
                 acc.nn_proposals += 1
                 nn_label = feature_label.get(int(nn[r]), -1)
                 if not (label >= 0 and nn_label == label) and not (label < 0 and nn_label < 0):
                     acc.nn_wrong += 1
                     acc.nn_wrong_steps.append(int(step))
+                    nn_wrong = True
             if check is not None and str(check[r]) == "unknown":
                 acc.unknown_checks += 1
+            matched_wrong = False
             if decision[r] == "matched":
                 acc.accepted += 1
                 feat_label = feature_label.get(int(chosen[r]), -1)
@@ -149,10 +163,20 @@ def association_accuracy(
                 else:
                     acc.wrong += 1
                     acc.wrong_steps.append(int(step))
+                    matched_wrong = True
             elif decision[r] == "rejected":
                 acc.rejected += 1
                 if label >= 0 and label in labels_with_feature:
                     acc.right_but_rejected += 1
+            elif decision[r] == "deferred":
+                acc.deferred += 1
+                if label >= 0 and label in labels_with_feature:
+                    acc.right_but_deferred += 1
+            if nn_wrong:
+                outcome = (acc.nn_wrong_accepted_steps if matched_wrong
+                           else acc.nn_wrong_deferred_steps if decision[r] == "deferred"
+                           else acc.nn_wrong_caught_steps)
+                outcome.append(int(step))
         for r in rows:
             if decision[r] == "new":
                 acc.new += 1
