@@ -186,3 +186,4 @@ def test_demo_command_runs_the_whole_system(tmp_path, capsys):
         assert (tmp_path / "demo" / name).is_file(), name
     out = capsys.readouterr().out
     assert str(png) in out and "trajectory error (ATE)" in out and "precision" in out
+    assert "deferred" in out and "caught by the checks" in out

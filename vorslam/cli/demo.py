@@ -58,7 +58,8 @@ def figure_stage(run: DemoRun) -> list[str]:
 
 
 def slam_stage(run: DemoRun) -> list[str]:
-    """Run the full method (vorslam: NN + shape checks + local maps) on the simulated log."""
+    """Run the full method (vorslam: joint compatibility with shape checks, deferred
+    decisions, local maps) on the simulated log."""
     from vorslam.config import preset
     from vorslam.runner import run_log
 
@@ -83,8 +84,12 @@ def evaluate_stage(run: DemoRun) -> list[str]:
     return [f"trajectory error (ATE) {t['ate_rmse_m']:.3f} m, final {t['final_error_m']:.3f} m"
             + (f", robot NEES {nees:.2f} (3 expected)" if nees is not None else ""),
             f"associations: {a['accepted']} accepted, {a['wrong_accepted']} wrong, "
-            f"precision {a['precision']:.4f}, recall {a['recall']:.4f}, "
-            f"{a['duplicate_features']} duplicate features"]
+            f"{a['deferred']} deferred, precision {a['precision']:.4f}, "
+            f"recall {a['recall']:.4f}, {a['duplicate_features']} duplicate features",
+            f"NN proposed {a['nn_wrong']} wrong pairs: "
+            f"{len(a['nn_wrong_accepted_steps'])} steps with one accepted, "
+            f"{len(a['nn_wrong_deferred_steps'])} deferred, "
+            f"{len(a['nn_wrong_caught_steps'])} caught by the checks"]
 
 
 def partition_stage(run: DemoRun) -> list[str]:
@@ -99,7 +104,8 @@ def partition_stage(run: DemoRun) -> list[str]:
     written += save_figure(vsvb(run_dir, str(sim_dir)), [run.out_dir / "vsvb.png"])
     run.written += written
     return [f"drew the Voronoi partition -> {written[0]}",
-            f"drew VS/VB over the steps (the paper's Fig. 7) -> {written[1]}"]
+            f"drew VS/VB over the steps (the paper's Fig. 7, NN's wrong pairs marked "
+            f"accepted / deferred / caught) -> {written[1]}"]
 
 
 STAGES: list[tuple[str, Callable[[DemoRun], list[str]]]] = [

@@ -31,7 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vsvb", action="store_true",
                         help="also draw the paper's Fig. 7: VS and 0.5·VB (and the ICP "
                              "outlier fraction) over the steps with their thresholds, the "
-                             "steps where NN's proposal was wrong marked (needs --truth), "
+                             "steps where NN's proposal was wrong marked with what the run "
+                             "did with it: accepted, deferred or caught (needs --truth), "
                              "to <FILE>_vsvb.png/.svg")
     parser.set_defaults(func=run)
 
@@ -51,14 +52,18 @@ def vsvb(run_dir: Path, truth_dir: str | None):
         thresholds = {k: float(shape[k]) for k in ("vs_max", "vb_max", "icp_outlier_max")
                       if k in shape}
     wrong: list[int] = []
+    outcomes = None
     if truth_dir:
         from vorslam.evaluate.run import evaluate_truth
 
-        wrong = evaluate_truth(run_dir, truth_dir)["association"]["nn_wrong_steps"]
+        association = evaluate_truth(run_dir, truth_dir)["association"]
+        wrong = association["nn_wrong_steps"]
+        outcomes = {name: association.get(f"nn_wrong_{name}_steps", [])
+                    for name in ("accepted", "deferred", "caught")}
     icp = floats(cols["icp_outlier"]) if "icp_outlier" in cols else np.full(len(cols["step"]),
                                                                              np.nan)
     return vsvb_figure(ints(cols["step"]), floats(cols["vs"]), floats(cols["vb"]), icp,
-                       thresholds, wrong)
+                       thresholds, wrong, outcomes=outcomes)
 
 
 def run(args: argparse.Namespace) -> int:
