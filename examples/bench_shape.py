@@ -85,10 +85,12 @@ class PairTimer:
         self.verdicts: dict[str, int] = defaultdict(int)
         slam._score = self
 
-    def __call__(self, slot, points_robot, z, z_cov, use_icp=None):
+    def __call__(self, slot, points_robot, z, z_cov, use_icp=None, **options):
         index = self.calls
         self.calls += 1
-        result = self.score(slot, points_robot, z, z_cov, use_icp)
+        # The pipeline's options (count, the stage's side cache) pass through; the timed
+        # repetitions below compute every side afresh.
+        result = self.score(slot, points_robot, z, z_cov, use_icp, **options)
         if index in self.chosen:
             self._time(int(slot), points_robot, z, z_cov, use_icp)
             self.verdicts[result.verdict] += 1

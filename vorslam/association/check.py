@@ -115,7 +115,9 @@ class ShapeCheckConfig:
     revisit_steps: int = param(
         100, unit="steps", min=1,
         doc="a pair is a revisit when its feature was last seen more than this many steps "
-            "ago; a set of pairs with a revisit must also be jointly compatible")
+            "ago; choices veto/nearest/best: a set of pairs with a revisit must also be "
+            "jointly compatible; 'joint' (which tests every scan jointly): a revisit gets "
+            "the ICP fitness")
 
     PAPER = {"mode": "paper", "vs_max": 0.2, "vb_max": float(np.pi / 6), "icp_fitness": False,
              "choice": "nearest"}
