@@ -561,3 +561,24 @@ def test_accuracy_counts_deferred_corners_and_what_became_of_nn_wrong_proposals(
     assert acc["nn_wrong_accepted_steps"] == [1]
     assert acc["nn_wrong_deferred_steps"] == [1]
     assert acc["nn_wrong_caught_steps"] == [1]
+
+
+def test_jcbb_breaks_ties_in_size_by_cost_then_by_nis() -> None:
+    """One corner between two look-alike features, both in the gate: the cheaper shape
+    wins over the smaller NIS; within ``cost_margin`` the costs tie and NIS decides."""
+    from vorslam.association import AssociationConfig, jcbb
+
+    features = np.array([[2.0, 1.0, -np.pi / 2], [3.0, 1.0, -np.pi / 2]])
+    slam = slam_on(features, LocalMaps(), np.array([0.1, 0.0, 0.0]),
+                   np.diag([0.6**2, 0.02**2, np.deg2rad(0.5) ** 2]))
+    obs = observe(np.array([0.0, 0.0, 0.0]), features, [0])  # truly feature 0
+    cfg = AssociationConfig()
+    gating = individual_compatibility(slam.ekf, obs, *(np.array(["concave"] * 2),
+                                                       np.full(2, np.pi / 2)), cfg)
+    assert sorted(gating.candidates[0].tolist()) == [0, 1]
+    nearest = int(gating.candidates[0][0])
+    other = 1 - nearest
+    assert jcbb(slam.ekf, obs, gating, cfg).assigned[0] == nearest
+    cost = {(0, nearest): 1.0, (0, other): 0.2}
+    assert jcbb(slam.ekf, obs, gating, cfg, cost).assigned[0] == other
+    assert jcbb(slam.ekf, obs, gating, cfg, cost, cost_margin=1.0).assigned[0] == nearest
