@@ -582,3 +582,30 @@ def test_jcbb_breaks_ties_in_size_by_cost_then_by_nis() -> None:
     cost = {(0, nearest): 1.0, (0, other): 0.2}
     assert jcbb(slam.ekf, obs, gating, cfg, cost).assigned[0] == other
     assert jcbb(slam.ekf, obs, gating, cfg, cost, cost_margin=1.0).assigned[0] == nearest
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_corner_mapped_twice_is_matched_not_deferred(seed) -> None:
+    """The same corner twice in the map, 3 cm apart (a duplicate feature): both pass and
+    both fit jointly, but they are one place, so the corner is matched (to either);
+    counted as look-alikes (duplicate_distance 0) the same corner would be deferred."""
+    segments, corners, _, _, rng = scene(seed)
+    robot = np.array([-1.0, 1.2, -0.3])
+    scan = raycast(segments, robot, rng)
+    true_slot = slot_at(corners, -0.15)
+    twin = corners[true_slot] + [0.03, 0.0, 0.0]
+    mapped_corners = np.vstack([corners, twin])
+    local_maps, _ = mapped(mapped_corners, sample(segments, 0.02, rng))
+    obs = observe(robot, corners, [true_slot])
+    cov = np.diag([0.05**2, 0.02**2, np.deg2rad(0.5) ** 2])
+    for distance, deferred in [(0.15, False), (0.0, True)]:
+        slam = slam_on(mapped_corners, local_maps, robot, cov, duplicate_distance=distance)
+        kinds, angles, var = slam._descriptor_arrays()
+        gating = individual_compatibility(slam.ekf, obs, kinds, angles,
+                                          slam.config.association, feature_angle_var=var)
+        assert sorted(gating.candidates[0].tolist()) == [true_slot, len(corners)]
+        matched, _, rows = associate(slam, obs, scan)
+        if deferred:
+            assert matched == {} and rows[0].decision == DEFERRED
+        else:
+            assert matched[0] in (true_slot, len(corners)) and rows[0].decision != DEFERRED

@@ -859,15 +859,22 @@ class SLAM:
         pairs it with another of its passing candidates and its total shape cost is within
         ``shape.defer_margin`` of the chosen one's: neither the scan's geometry nor the
         shapes can tell the features apart (look-alike pilasters one pitch apart, alone
-        or the whole scan shifted by a pitch). A later scan that sees the corner from where
-        it is unambiguous associates it as usual; one that never does leaves it unmatched.
+        or the whole scan shifted by a pitch); a rival within ``shape.duplicate_distance``
+        of the chosen feature is the same corner mapped twice and does not count. A later
+        scan that sees the corner from where it is unambiguous associates it as usual; one
+        that never does leaves it unmatched.
         """
         cfg = self.config
         chosen = [(j, int(s)) for j, s in enumerate(assigned) if s >= 0]
         total = sum(cost.get(pair, 0.0) for pair in chosen)
         out: dict[int, list[int]] = {}
+        positions = self.ekf.features()[:, :2]
         for j, slot in chosen:
-            others = [c for c in passed[j] if c != slot]
+            # A rival at the chosen feature's vertex is that corner mapped twice (a
+            # duplicate feature): either is the right place, deferring would only lose it.
+            others = [c for c in passed[j] if c != slot
+                      and np.hypot(*(positions[c] - positions[slot]))
+                      >= cfg.shape.duplicate_distance]
             if not others:
                 continue
             # The best hypothesis in which j takes a rival.

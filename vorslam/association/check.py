@@ -103,6 +103,12 @@ class ShapeCheckConfig:
             "threshold, summed) is at most this much worse than the chosen one's; a "
             "rival worse by more loses (set on constructed corridor cases: a corridor "
             "end separates by ~1.2, look-alike pilasters by < 0.1)")
+    duplicate_distance: float = param(
+        0.15, unit="m", min=0.0,
+        doc="choice 'joint': a rival whose vertex is nearer than this to the chosen "
+            "feature's is the same corner mapped twice, not a look-alike: no deferral (on "
+            "the corridor every deferral was such a pair, 2-6 cm apart; look-alikes are a "
+            "pitch apart, >= 0.3 m)")
     icp_on_tracks: bool = param(
         False, unit="",
         doc="choice 'joint': also run the ICP fitness on a pair whose VS/VB already "
