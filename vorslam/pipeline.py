@@ -600,6 +600,14 @@ class SLAM:
                                np.asarray(self.scan_indices), side="right") - 1
         return self.scan_stamps, poses[np.maximum(rows, 0)]
 
+    def loop_events(self) -> int:
+        """Loop closures accepted so far."""
+        return 0 if self.loops is None else int(self.loops.stats["events"])
+
+    def backend_stats(self) -> dict:
+        """The back end's figures for ``summary.json`` (the graph's, or ``kind: ekf``)."""
+        return {"kind": "ekf"} if self.back_end is None else self.back_end.stats()
+
     def final_pose_covariances(self) -> np.ndarray | None:
         """The graph's marginal covariance ``(K, 3, 3)`` of every scan stepped (world-frame
         ``x, y, theta``), or None without a graph or when the graph cannot give them."""

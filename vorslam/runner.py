@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from vorslam._version import __version__
+from vorslam.backend.protocol import Estimator
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
 from vorslam.io.logs import open_log
 from vorslam.io.maps import (
@@ -64,7 +65,7 @@ class RunResult:
 
     out_dir: Path
     summary: dict[str, Any]
-    slam: SLAM
+    slam: Estimator
 
 
 def _versions() -> dict[str, str]:
@@ -104,9 +105,12 @@ def _poses_by_stamp(trajectory_text: str) -> dict[str, np.ndarray]:
     return poses
 
 
-def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None):
-    """The filter of the configured method: :class:`SLAM` (EKF methods) or a particle
-    filter (``fastslam2``, ``ufastslam``); both take scans through ``step(scan)``."""
+def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None
+              ) -> Estimator:
+    """The estimator of the configured method: :class:`SLAM` (the EKF methods, with the
+    factor graph unless ``backend.kind = "ekf"``) or a particle filter (``fastslam2``,
+    ``ufastslam``); the run needs only their :class:`~vorslam.backend.protocol.Estimator`
+    interface."""
     if config.pipeline.method in PARTICLE_METHODS:
         from vorslam.fastslam import FastSLAM
 
@@ -207,10 +211,8 @@ def run_log(
             first_stamp = scan.timestamp if first_stamp is None else first_stamp
             last_stamp = scan.timestamp
             if progress is not None:
-                loops = getattr(slam, "loops", None)
                 progress(Progress(slam.steps_done, record.features,
-                                  time.perf_counter() - started,
-                                  0 if loops is None else loops.stats["events"]))
+                                  time.perf_counter() - started, slam.loop_events()))
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
     except Exception as exc:
@@ -258,7 +260,7 @@ def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
     return grid
 
 
-def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
+def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float],
             interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config,
             drawn_poses: dict[int, np.ndarray] | None,
@@ -268,7 +270,7 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
-    final = slam.final_trajectory() if hasattr(slam, "final_trajectory") else None
+    final = slam.final_trajectory()
     map_source = "online"
     grid_indices: list[int] = []
     grid_poses = np.zeros((0, 3))
@@ -329,14 +331,10 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
         "cpu_time_s": cpu,
         "real_time_factor_cpu": duration / cpu if cpu > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
-        "predict_source": getattr(slam, "predict_source", None),
+        "predict_source": slam.predict_source,
         "map_source": map_source if grid is not None else None,
-        "backend": (slam.back_end.stats() if getattr(slam, "back_end", None) is not None
-                    else {"kind": "ekf" if config.pipeline.method not in PARTICLE_METHODS
-                          else config.pipeline.method}),
-        **getattr(slam, "registrations", {
-            kind: {"attempted": 0, "succeeded": 0, "failures": {}}
-            for kind in ("icp", "odometry", "loops")}),
+        "backend": slam.backend_stats(),
+        **slam.registrations,
         "config": config_to_dict(config),
         "versions": _versions(),
     }

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vorslam.association import Observations
+from vorslam.errors import VorSLAMError
 from vorslam.fastslam.config import FastSLAMConfig
 from vorslam.fastslam.evolution import evolve
 from vorslam.fastslam.gaussian import (
@@ -673,6 +674,44 @@ class FastSLAM:
     # ------------------------------------------------------------------ results
     def finish(self) -> None:
         """End of the run: nothing to do (the particle filters keep no local maps)."""
+
+    def final_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """The run's answer: the final best particle's own path at every scan stepped (its
+        pose at a skipped scan's time), with the scans' timestamp texts; the online file
+        holds each step's best particle, a patchwork of lineages."""
+        records = self.best_records()
+        if not records:
+            return None
+        return [r.stamp for r in records], np.array([r.pose for r in records]).reshape(-1, 3)
+
+    def final_pose_covariances(self) -> np.ndarray | None:
+        """None: the particle spread of each step (the online file's) is all there is."""
+        return None
+
+    def loop_events(self) -> int:
+        """0: the particle filters close no loops by registration."""
+        return 0
+
+    def backend_stats(self) -> dict:
+        """The estimator for ``summary.json``: the particle filter and its particle count."""
+        return {"kind": self.method, "particles": self.particles}
+
+    @property
+    def scan_indices(self) -> list[int]:
+        """Log index of every scan stepped."""
+        return [entry.index for entry in self._history]
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Not available: a particle filter's state is not saved."""
+        raise VorSLAMError(f"--save/--resume/--localize are not available for {self.method}")
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Not available (see :meth:`state_dict`)."""
+        self.state_dict()
+
+    def start_localization(self) -> None:
+        """Not available (see :meth:`state_dict`)."""
+        self.state_dict()
 
     @property
     def num_features(self) -> int:
