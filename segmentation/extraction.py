@@ -296,12 +296,24 @@ def _gap_positions(ranges: np.ndarray, usable: np.ndarray, low: float,
     return np.cumsum(~bridged) - 1
 
 
-def _span(index: np.ndarray, first: np.ndarray, stop: np.ndarray) -> np.ndarray:
-    """Beams of the scan from the first to the last usable beam of ``[first, stop)``
-    ``(K,)``: the usable beams plus the bridged ones between them."""
+def _span(index: np.ndarray, first: np.ndarray, stop: np.ndarray,
+          cluster: np.ndarray | None = None) -> np.ndarray:
+    """Beams of the scan that ``[first, stop)`` ``(K,)`` of the usable beams stand for:
+    its usable beams, the bridged ones between them and, given the ``cluster`` of every
+    usable beam, the bridged ones between its ends and its neighbours in the cluster (a
+    beam without a reading next to a wall's end is as much the wall's as its neighbour)."""
     if len(first) == 0:
         return np.zeros(0, dtype=np.intp)
-    return np.abs(index[stop - 1] - index[first]) + 1
+    low, high = index[first], index[stop - 1]
+    if cluster is not None:
+        n = len(index)
+        before = np.maximum(first - 1, 0)
+        after = np.minimum(stop, n - 1)
+        inner = (first > 0) & (cluster[before] == cluster[first])
+        low = np.where(inner, index[before] + 1, low)
+        inner = (stop < n) & (cluster[after] == cluster[stop - 1])
+        high = np.where(inner, index[after] - 1, high)
+    return np.abs(high - low) + 1
 
 
 def _segments_and_corners(beams: Beams, index: np.ndarray, first: np.ndarray,
@@ -317,7 +329,7 @@ def _segments_and_corners(beams: Beams, index: np.ndarray, first: np.ndarray,
         beams, a, b, 1 + config.breakpoint_trim, config.ambiguity_sigmas)
     fit_first = a + drop_first
     fit_stop = b + 1 - drop_last
-    enough = ((_span(index, fit_first, fit_stop) >= config.min_segment_points)
+    enough = ((_span(index, fit_first, fit_stop, cluster) >= config.min_segment_points)
               & ((fit_stop - fit_first) >= 2))
     if not np.any(enough):
         return _empty_segments(), _empty_corners()
