@@ -442,6 +442,24 @@ def test_one_beam_without_reading_inside_a_wall_keeps_the_corners(shared_data,
 
 
 @pytest.mark.data
+@pytest.mark.parametrize("value", [-1.0, 0.0])
+def test_a_bad_last_beam_of_a_short_wall_keeps_its_corner(shared_data, value) -> None:
+    """Intel scan 6, beam 90: the last beam before the vertex of a wall of five fitted
+    beams (86-90). Without it the wall had four, below ``min_segment_points``, and the
+    convex corner at 2.65 m was lost; the beam without a reading still stands for the wall."""
+    from segmentation import extract
+    from vorslam.config import Config
+    from vorslam.io.logs import open_log
+
+    config = Config().segmentation
+    scan = next(s for s in open_log(shared_data / INTEL) if s.index == 6)
+    clean = extract(scan, config).corners
+    corrupt = extract(_without_reading(scan, 90, value), config).corners
+    assert len(clean) == 2 and len(corrupt) == 2
+    assert np.allclose(corrupt.xy, clean.xy, atol=0.01)
+
+
+@pytest.mark.data
 @pytest.mark.parametrize("beam", [84, 94, 125, 128])
 def test_one_bad_beam_does_not_move_a_short_run(shared_data, tmp_path, beam) -> None:
     """Intel scan 6 with one beam at -1 (inside the walls whose corners the filter uses):
