@@ -128,6 +128,7 @@ def test_a_bad_configuration_value_is_reported_before_any_job(tmp_path) -> None:
 
 
 # ------------------------------------------------------------------ in-process
+@pytest.mark.slow
 def test_failures_are_recorded_and_a_rerun_skips_completed_jobs(tmp_path) -> None:
     plan_path = write_plan(tmp_path, SMALL_PLAN + """
         [[logs]]
@@ -183,6 +184,7 @@ def test_a_changed_plan_reruns_the_jobs_it_changed(tmp_path) -> None:
     assert {r["scans"] for r in read_rows(out / "results.csv")} == {"10"}
 
 
+@pytest.mark.slow
 def test_an_interrupted_batch_loses_only_the_job_in_flight(tmp_path) -> None:
     out = tmp_path / "out"
     plan = load_plan(write_plan(tmp_path, SMALL_PLAN), out)
@@ -223,6 +225,7 @@ def test_oracle_jobs_get_the_simulations_truth(tmp_path) -> None:
 
 
 # ------------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_cli_help_dry_run_and_in_process(tmp_path, capsys) -> None:
     with pytest.raises(SystemExit):
         main(["batch", "--help"])

@@ -66,6 +66,7 @@ def test_corners_on_a_simulated_log(simulated_log: Path, tmp_path: Path,
     assert {r["kind"] for r in rows} == {"concave", "convex"}  # room corners and the pillar
 
 
+@pytest.mark.slow
 def test_corners_on_a_real_log(shared_data: Path, tmp_path: Path,
                                capsys: pytest.CaptureFixture) -> None:
     log = shared_data / "intel" / "intel-910scans-odom.clf"

@@ -256,12 +256,14 @@ class TestConsistency:
         low, high = chi2.ppf([0.025, 0.975], 3 * self.RUNS)
         return low / self.RUNS, high / self.RUNS
 
+    @pytest.mark.slow
     def test_consistent_with_the_true_noise(self) -> None:
         mean_nees = run_monte_carlo(1.0, self.RUNS, self.STEPS, seed=20)
         low, high = self.band()
         inside = np.mean((mean_nees > low) & (mean_nees < high))
         assert inside >= 0.9, f"average NEES inside the 95% band for only {inside:.0%} of steps"
 
+    @pytest.mark.slow
     def test_too_small_q_is_detected(self) -> None:
         mean_nees = run_monte_carlo(0.3, self.RUNS, self.STEPS, seed=21)
         low, high = self.band()

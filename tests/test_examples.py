@@ -21,12 +21,14 @@ def run_example(name: str, *args: str, cwd: Path) -> str:
     return done.stdout
 
 
+@pytest.mark.slow
 def test_process_log_and_plot_the_map(tmp_path) -> None:
     out = run_example("process_log.py", str(SAMPLE / "log.clf"), "--out", "map.png",
                       "--method", "nn", cwd=tmp_path)
     assert "features" in out and (tmp_path / "map.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_plot_a_partition(tmp_path) -> None:
     from vorslam.cli.main import main
 

@@ -227,6 +227,7 @@ def test_linearised_proposal_is_the_exact_posterior_when_nearly_linear() -> None
     assert np.all(np.linalg.eigvalsh(proposal.cov[0]) > 0)
 
 
+@pytest.mark.slow
 def test_iterated_unscented_proposal_relinearises_where_the_observation_puts_the_pose() -> None:
     """A wide heading prior (strongly nonlinear) and a precise corner: iterating the
     sigma-point update brings the proposal mean to the brute-force posterior mean, the

@@ -89,6 +89,7 @@ TREND_MARGINS = (("fastslam2", 1.3, 1.04), ("ufastslam", 1.3, 1.02))
 
 
 @pytest.mark.parametrize("method,margin_10,margin_50", TREND_MARGINS)
+@pytest.mark.slow
 def test_more_particles_give_a_smaller_mean_pose_error(room_runs, method, margin_10,
                                                        margin_50) -> None:
     """Oracle association, twenty seeds of the square room: the error of the weighted

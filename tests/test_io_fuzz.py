@@ -120,6 +120,7 @@ def carmen_lines(tmp_path_factory) -> list[str]:
     return _valid_carmen_lines(tmp_path_factory.mktemp("seed"))
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_mutated_carmen_lines(tmp_path: Path, carmen_lines: list[str], data) -> None:

@@ -412,6 +412,7 @@ def test_overrides_and_restamping(ros1_bag: Path) -> None:
     assert [s.timestamp for s in scans] == [0.25 * k for k in range(NUM_SCANS)]
 
 
+@pytest.mark.slow
 def test_reading_streams(tmp_path: Path) -> None:
     """Memory while reading stays far below the bag's size: messages are read one at a time
     (one ROS 1 chunk at a time), not all at once."""
@@ -586,6 +587,7 @@ def small_bags(tmp_path_factory) -> dict[str, bytes]:
     return bags
 
 
+@pytest.mark.slow
 @FUZZ
 @given(kind=st.sampled_from(["ros1", "ros1-lz4", "ros2.db3", "ros2.mcap"]),
        edits=st.lists(_edit, min_size=1, max_size=4))
@@ -616,6 +618,7 @@ def test_small_format_1_2_bag(tmp_path: Path, small_v12_bag: bytes) -> None:
     assert len(list(reader)) == 10 and reader.stats.bad_lines == 0
 
 
+@pytest.mark.slow
 @pytest.mark.data
 @FUZZ
 @given(edits=st.lists(_edit, min_size=1, max_size=4))

@@ -44,6 +44,7 @@ def corridor(worlds_dir):
     return load_world(worlds_dir / "arched_corridor.geojson")
 
 
+@pytest.mark.slow
 def test_oracle_and_true_poses_give_maps_on_the_walls(corridor) -> None:
     # Odometry without noise and a filter that knows it: the robot poses are the true ones,
     # so what is tested is the local maps (partition, frames, voxel means, cells).
@@ -61,6 +62,7 @@ def test_oracle_and_true_poses_give_maps_on_the_walls(corridor) -> None:
     assert mean_distance < 0.02, f"mean distance to the walls {mean_distance:.4f} m"
 
 
+@pytest.mark.slow
 def test_nn_with_estimated_poses_keeps_points_in_their_cells(corridor) -> None:
     sim = simulate(corridor, 6, noise="default")
     slam = run(sim, "nn")

@@ -117,6 +117,7 @@ def corridor(worlds_dir):
 # ---------------------------------------------------------------- place recognition
 
 
+@pytest.mark.slow
 def test_loops_are_closed_on_the_second_lap(loop_world, loop_run):
     truth = loop_world.poses_true
     lap = len(truth) // 2
@@ -136,6 +137,7 @@ def test_loops_are_closed_on_the_second_lap(loop_world, loop_run):
         assert math.hypot(gap[0], gap[1]) < 0.05 and abs(gap[2]) < math.radians(1.0), gap
 
 
+@pytest.mark.slow
 def test_back_end_beats_the_odometry(loop_world, loop_run):
     truth = loop_world.poses_true
     smoothed = loop_run.closer.smoothed_poses(np.arange(len(truth)))
@@ -207,6 +209,7 @@ def test_smoothed_poses_of_a_chain_without_loops_are_the_odometry():
         late.smoothed_poses([4])
 
 
+@pytest.mark.slow
 def test_smoothing_spreads_a_correction_without_jumps(loop_world, loop_run):
     smoothed = loop_run.closer.smoothed_poses(np.arange(len(loop_world.poses_true)))
     true_steps = relative(loop_world.poses_true[:-1], loop_world.poses_true[1:])
@@ -250,6 +253,7 @@ def test_anchored_keyframes_follow_their_feature():
 # ---------------------------------------------------------------- state
 
 
+@pytest.mark.slow
 def test_state_round_trip_continues_exactly(loop_world, tmp_path):
     config = LoopConfig()
     middle = 560  # inside the second lap, after the first loops

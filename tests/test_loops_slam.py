@@ -55,6 +55,7 @@ def occupied_on_walls(grid, world, tolerance: float = 0.1) -> float:
     return float(np.mean(distance < tolerance))
 
 
+@pytest.mark.slow
 def test_run_writes_the_smoothed_trajectory_and_its_map(loop_run, worlds_dir):
     sim, result = loop_run
     smoothed = read_tum(result.out_dir / "trajectory_smoothed.tum")
@@ -79,6 +80,7 @@ def test_run_writes_the_smoothed_trajectory_and_its_map(loop_run, worlds_dir):
     assert pgm.endswith(map_smoothed.image.tobytes())
 
 
+@pytest.mark.slow
 def test_smoothed_trajectory_closes_the_loop(loop_slam):
     sim, slam, filtered = loop_slam
     stats = slam.registrations["loops"]
@@ -92,6 +94,7 @@ def test_smoothed_trajectory_closes_the_loop(loop_slam):
     assert after < 0.2, after
 
 
+@pytest.mark.slow
 def test_loops_reach_the_filter_and_keep_it_consistent(loop_slam):
     _, slam, _ = loop_slam
     stats = slam.registrations["loops"]

@@ -127,6 +127,7 @@ def test_standing_still_changes_nothing(range_noise: bool) -> None:
         np.testing.assert_allclose(odometry.pose, np.zeros(3), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_without_odometry_constant_velocity_tracks() -> None:
     simulation = simulate(standard_world("loop"), 5, steps=200, noise="default")
     poses, results = run(simulation.scans, use_odometry=False)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from vorslam.cli.main import main
 from vorslam.geometry import compose, relative, wrap_angle
@@ -28,6 +29,7 @@ def corrected_log(path, steps: int = 3000) -> np.ndarray:
     return np.array(poses)
 
 
+@pytest.mark.slow
 def test_noise_has_the_models_size_and_the_reference_is_exact(tmp_path) -> None:
     poses = corrected_log(tmp_path / "corrected.clf")
     noise = ProportionalNoise()
@@ -77,8 +79,6 @@ def test_cli_on_a_corrected_real_log(tmp_path, shared_data, capsys) -> None:
 def test_reference_paired_by_order_for_a_restamped_log(tmp_path) -> None:
     """A log with constant timestamps runs restamped (--time-from-index): its reference
     keeps the constant stamps, so the ATE pairs the poses in order."""
-    import pytest
-
     from vorslam.errors import VorSLAMError
     from vorslam.evaluate.run import evaluate_reference
     from vorslam.io.tum import write_tum

@@ -267,6 +267,7 @@ def test_flaser_beam_count_changing_mid_log(tmp_path: Path) -> None:
 STANDSTILL = 1000
 
 
+@pytest.mark.slow
 def test_long_standstill_is_skipped(tmp_path: Path, room: Simulation) -> None:
     """10 scans of driving, then the last one 1000 more times (same odometry, time going
     on). With the standstill thresholds set (their default, 0, processes every scan) the
@@ -299,6 +300,7 @@ def test_long_standstill_is_skipped(tmp_path: Path, room: Simulation) -> None:
 # --------------------------------------------------------------------------- SIGTERM
 
 
+@pytest.mark.slow
 def test_sigterm_mid_run_leaves_valid_outputs(tmp_path: Path, worlds_dir: Path) -> None:
     """``vorslam run`` as a subprocess on a 600-scan simulated log; SIGTERM once the first
     rows reach trajectory.tum. Exit 130 without a traceback; every file valid, the rows

@@ -28,6 +28,7 @@ LOGS = {
 
 
 @pytest.mark.parametrize("name", sorted(LOGS))
+@pytest.mark.slow
 def test_real_log_corners_are_well_formed(shared_data: Path, name: str) -> None:
     relative, sensor = LOGS[name]
     counts = []
@@ -49,6 +50,7 @@ def test_real_log_corners_are_well_formed(shared_data: Path, name: str) -> None:
     assert sum(counts) > 0.2 * len(counts)
 
 
+@pytest.mark.slow
 def test_intel_corners_are_reobserved_where_gmapping_puts_them(shared_data: Path) -> None:
     poses = np.loadtxt(shared_data / "intel" / "intel-910scans-gmapping-poses.txt")
     world = []

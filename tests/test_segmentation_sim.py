@@ -83,6 +83,7 @@ def runs(worlds_dir: Path) -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_recall_and_false_detections(runs: dict) -> None:
     config = SegmentationConfig()
     report = {}
@@ -112,6 +113,7 @@ def test_recall_and_false_detections(runs: dict) -> None:
         assert false_rate <= 0.02, (name, report)
 
 
+@pytest.mark.slow
 def test_corner_covariance_is_honest(runs: dict) -> None:
     """Over the ~1400 noisy scans of the three runs (one per true pose)."""
     config = SegmentationConfig()

@@ -174,6 +174,7 @@ def test_simulate_command_errors(tmp_path, capsys):
     assert "absent.geojson: cannot read" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_demo_command_runs_the_whole_system(tmp_path, capsys):
     # The README's first command; a shortened corridor keeps the suite quick.
     assert main(["demo", "-o", str(tmp_path / "demo"), "--steps", "120"]) == 0

@@ -42,6 +42,7 @@ def assert_same_run(a, b) -> None:
 
 
 @pytest.mark.parametrize("method", ["vorslam", "nn"])
+@pytest.mark.slow
 def test_resume_equals_a_single_run(room, tmp_path, method) -> None:
     run(str(room), "-o", str(tmp_path / "whole"), "--method", method)
     state = tmp_path / "state.npz"
@@ -51,6 +52,7 @@ def test_resume_equals_a_single_run(room, tmp_path, method) -> None:
     assert_same_run(tmp_path / "whole", tmp_path / "resumed")
 
 
+@pytest.mark.slow
 def test_resume_of_a_real_log_with_laser_odometry(shared_data, tmp_path) -> None:
     log = str(shared_data / "intel" / "intel-910scans-odom.clf")
     run(log, "-o", str(tmp_path / "whole"), "--method", "nn", "--stop-after", "80")
