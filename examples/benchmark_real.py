@@ -12,12 +12,13 @@ public logs of ``../shared/data``, scored against their references.
   by scan order.
 
 Every run goes through :func:`vorslam.runner.run_log` (the files of ``vorslam run``, one
-folder per run under ``OUT/runs``) and is scored twice: the filtered trajectory
-(``trajectory.tum``, written as the run goes) and, when the loop closer closed loops, the
-pose graph's ``trajectory_smoothed.tum``. Each run's row is appended to
-``OUT/results.jsonl`` as soon as it is scored (a re-run skips the rows already there); the
-markdown table is written to ``OUT/benchmark_real.md`` and printed. ``--figures DIR``
-draws the occupancy grid of the vorslam run of each log with its trajectory (PNG).
+folder per run under ``OUT/runs``) and is scored twice: its final answer
+(``trajectory.tum``) and, when the run wrote one, the online estimate
+(``trajectory_online.tum``: each scan's pose as estimated at that scan). Each run's row is
+appended to ``OUT/results.jsonl`` as soon as it is scored (a re-run skips the rows already
+there); the markdown table is written to ``OUT/benchmark_real.md`` and printed.
+``--figures DIR`` draws the occupancy grid of the vorslam run of each log with its
+trajectories (PNG).
 
     python examples/benchmark_real.py --out out/real                      # everything
     python examples/benchmark_real.py --out out/real --logs intel csail --figures examples/figures
@@ -37,10 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
+from vorslam.cli.eval import evaluate_run_reference, evaluate_run_relations
 from vorslam.config import preset, with_overrides
-from vorslam.evaluate.run import SMOOTHED, evaluate_reference, evaluate_relations
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
+from vorslam.io.runs import ONLINE_TRAJECTORY, TRAJECTORY
 from vorslam.io.tum import read_tum, write_tum
 from vorslam.runner import run_log
 
@@ -109,15 +111,16 @@ def score(kind: str, reference: Path, run_dir: Path, trajectory: str, by_order: 
     """The error of a run's trajectory file against the log's reference (``vorslam eval``'s
     functions, condensed to the table's figures)."""
     if kind == "relations":
-        error = evaluate_relations(run_dir, reference, MATCH_TOLERANCE, trajectory)
+        error = evaluate_run_relations(run_dir, reference, MATCH_TOLERANCE,
+                                       trajectory).as_dict()
         return {"error_m": error["all"]["translational_m"]["mean"],
                 "error_std_m": error["all"]["translational_m"]["std"],
                 "consecutive_m": error["consecutive"]["translational_m"]["mean"],
                 "long_m": error["long"]["translational_m"]["mean"],
                 "error_deg": error["all"]["rotational_deg"]["mean"],
                 "used": error["all"]["translational_m"]["count"]}
-    ate = evaluate_reference(run_dir, reference, MATCH_TOLERANCE, trajectory,
-                             pair_by_order=by_order)
+    ate = evaluate_run_reference(run_dir, reference, MATCH_TOLERANCE, trajectory,
+                                 pair_by_order=by_order).as_dict()
     return {"error_m": ate["ate_rmse_m"], "error_max_m": ate["ate_max_m"],
             "used": ate["matched"]}
 
@@ -146,15 +149,23 @@ def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
            "ms_per_scan": 1e3 * wall / max(summary["scans"], 1),
            "stage_median_ms": {k: v.get("median_ms") for k, v in stages.items()},
            "loops": summary["loops"].get("events", 0),
-           "filtered": score(kind, reference, out, "trajectory.tum", time_step is not None)}
-    if (out / SMOOTHED).exists():
-        row["smoothed"] = score(kind, reference, out, SMOOTHED, time_step is not None)
+           "final": score(kind, reference, out, TRAJECTORY, time_step is not None)}
+    if (out / ONLINE_TRAJECTORY).exists():
+        row["online"] = score(kind, reference, out, ONLINE_TRAJECTORY, time_step is not None)
     return row
+
+
+def errors(row: dict) -> tuple[float | None, float]:
+    """The online and final errors of a row (m). Rows of the earlier output layout hold
+    ``filtered`` (the filter as it ran: online) and, after loops, ``smoothed`` (final)."""
+    if "final" in row:
+        return row.get("online", {}).get("error_m"), row["final"]["error_m"]
+    return row["filtered"]["error_m"], row.get("smoothed", row["filtered"])["error_m"]
 
 
 def table(rows: list[dict]) -> str:
     """The markdown table: one row per log and method, mean ± std over seeds."""
-    lines = ["| log | method | runs | scans | filtered error m | smoothed error m | "
+    lines = ["| log | method | runs | scans | online error m | final error m | "
              "loops | real-time factor | RTF on CPU time | ms/scan | peak MB |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["log"], r["method"]) for r in rows},
@@ -169,16 +180,13 @@ def table(rows: list[dict]) -> str:
 
     for log, method in keys:
         group = [r for r in rows if r["log"] == log and r["method"] == method]
-        filtered = [r["filtered"]["error_m"] for r in group]
-        # A run of a method with loop closure that closed none has no smoothed trajectory:
-        # its answer is the filtered one (counting only runs with loops would flatter it).
-        smoothed = ([r.get("smoothed", r["filtered"])["error_m"] for r in group]
-                    if any("smoothed" in r for r in group) else [])
+        online = [e for e in (errors(r)[0] for r in group) if e is not None]
+        final = [errors(r)[1] for r in group]
         metric = "relations" if LOGS[log][1] == "relations" else "ATE"
         cpu_factor = [r["real_time_factor_cpu"] for r in group if r.get("real_time_factor_cpu")]
         lines.append(
             f"| {log} ({metric}) | {method} | {len(group)} | {group[0]['scans']} | "
-            f"{stat(filtered)} | {stat(smoothed)} | {stat([r['loops'] for r in group], 0)} | "
+            f"{stat(online)} | {stat(final)} | {stat([r['loops'] for r in group], 0)} | "
             f"{stat([r['real_time_factor'] for r in group], 1)} | "
             f"{stat(cpu_factor, 1)} | "
             f"{stat([r['ms_per_scan'] for r in group], 1)} | "
@@ -187,7 +195,7 @@ def table(rows: list[dict]) -> str:
 
 
 def draw_map(run_dir: Path, target: Path, title: str) -> None:
-    """The occupancy grid of a run with its trajectories (filtered, smoothed), as PNG."""
+    """The occupancy grid of a run with its trajectories (online, final), as PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -211,13 +219,12 @@ def draw_map(run_dir: Path, target: Path, title: str) -> None:
     extent = (origin[0], origin[0] + width * resolution, origin[1],
               origin[1] + height * resolution)
     ax.imshow(image, cmap="gray", extent=extent, origin="upper")
-    filtered = read_tum(run_dir / "trajectory.tum").poses
-    ax.plot(filtered[:, 0], filtered[:, 1], lw=0.6, color="tab:blue", label="filtered")
-    smoothed_path = run_dir / "trajectory_smoothed.tum"
-    if smoothed_path.exists():
-        smoothed = read_tum(smoothed_path).poses
-        ax.plot(smoothed[:, 0], smoothed[:, 1], lw=0.6, color="tab:red",
-                label="smoothed (pose graph)")
+    if (run_dir / ONLINE_TRAJECTORY).exists():
+        online = read_tum(run_dir / ONLINE_TRAJECTORY).poses
+        ax.plot(online[:, 0], online[:, 1], lw=0.6, color="tab:blue",
+                label="online (as estimated at each scan)")
+    final = read_tum(run_dir / TRAJECTORY).poses
+    ax.plot(final[:, 0], final[:, 1], lw=0.6, color="tab:red", label="final")
     ax.set_title(title)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -271,9 +278,9 @@ def main() -> None:
             rows.append(row)
             with open(results, "a", encoding="utf-8") as handle:
                 handle.write(json.dumps(row) + "\n")
-            smoothed = row.get("smoothed", {}).get("error_m")
-            print(f"{name} s{seed} {method}: filtered {row['filtered']['error_m']:.3f} m, "
-                  f"smoothed {'–' if smoothed is None else f'{smoothed:.3f}'} m, "
+            online, final = errors(row)
+            print(f"{name} s{seed} {method}: final {final:.3f} m, "
+                  f"online {'–' if online is None else f'{online:.3f}'} m, "
                   f"{row['loops']} loops, RTF {row['real_time_factor']:.1f} "
                   f"({row['real_time_factor_cpu']:.1f} on CPU time)", flush=True)
     if args.figures is not None and "vorslam" in args.methods:

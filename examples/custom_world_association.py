@@ -69,7 +69,7 @@ def main() -> None:
                                                 {"pipeline.method": method})
                 run_dir = tmp / f"run{seed}-{method}"
                 vorslam.run_log(sim_dir / "log.clf", run_dir, config)
-                report = vorslam.evaluate_truth(run_dir, sim_dir)
+                report = vorslam.evaluate_run_truth(run_dir, sim_dir).as_dict()
                 a = report["association"]
                 print(f"| {method} | {seed} | {a['precision']:.3f} | {a['recall']:.3f} | "
                       f"{a['wrong_accepted']} | {report['trajectory']['ate_rmse_m']:.3f} |")

@@ -38,11 +38,11 @@ import numpy as np
 from vorslam.evaluate.trajectory import (
     absolute_trajectory_error,
     match_times,
-    read_relations,
     relations_error,
 )
 from vorslam.geometry import compose, compose_jacobians, relative
 from vorslam.io.logs import open_log
+from vorslam.io.runs import read_relations
 from vorslam.io.tum import write_tum
 from vorslam.loops import LoopCloser, LoopConfig
 from vorslam.odometry import LaserOdometry, LaserOdometryConfig
@@ -108,7 +108,7 @@ def run_laser_loops(scans: list, odometry_config: LaserOdometryConfig,
 def score(name: str, kind: str, reference: Path, times: np.ndarray, poses: np.ndarray) -> dict:
     """The error of ``poses`` ``(N, 3)`` at ``times`` ``(N,)`` against the log's reference."""
     if kind == "relations":
-        return relations_error(times, poses, read_relations(str(reference)),
+        return relations_error(times, poses, read_relations(reference),
                                MATCH_TOLERANCE).as_dict()
     if kind == "carmen":
         ref = list(open_log(reference))

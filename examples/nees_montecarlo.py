@@ -21,9 +21,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from vorslam.batch.report import read_results_csv
-from vorslam.evaluate.run import read_trajectory
 from vorslam.evaluate.trajectory import match_times, pose_nees
 from vorslam.io.results import read_pose_covariance
+from vorslam.io.tum import read_tum
 
 
 def job_nees(job_dir: Path) -> np.ndarray:
@@ -31,11 +31,11 @@ def job_nees(job_dir: Path) -> np.ndarray:
     the pose covariance is singular, as at the known start)."""
     record = json.loads((job_dir / "job.json").read_text(encoding="utf-8"))
     sim_dir = Path(record["job"]["sim"]["sim_dir"])
-    stamps, poses = read_trajectory(job_dir / "trajectory.tum")
+    run = read_tum(job_dir / "trajectory.tum")
     _, covariances = read_pose_covariance(job_dir / "pose_covariance.csv")
-    true_stamps, true_poses = read_trajectory(sim_dir / "groundtruth.tum")
-    i_run, i_true = match_times(np.array([float(s) for s in stamps]),
-                                np.array([float(s) for s in true_stamps]), 1e-6)
+    truth = read_tum(sim_dir / "groundtruth.tum")
+    poses, true_poses = run.poses, truth.poses
+    i_run, i_true = match_times(run.timestamps, truth.timestamps, 1e-6)
     nees = np.full(len(true_poses), np.nan)
     nees[i_true] = pose_nees(poses[i_run], covariances[i_run], true_poses[i_true])
     return nees

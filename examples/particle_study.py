@@ -4,7 +4,7 @@ and ``vorslam``, on simulated runs of the arched corridor and the loop world (de
 odometry noise), and the Kümmerle relations error on the Intel log.
 
 Every run goes through :func:`vorslam.runner.run_log` (the files of ``vorslam run``) and is
-evaluated with :func:`vorslam.evaluate.run.evaluate_truth` (or ``evaluate_relations``).
+evaluated with :func:`vorslam.cli.eval.evaluate_run_truth` (or ``evaluate_run_relations``).
 A particle filter writes the *best particle of each step* as it goes; its final best
 particle's own path and associations (``FastSLAM.best_records``) are evaluated too
 (column "final"), since lineage switches make the online trajectory a patchwork. Each
@@ -39,8 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vorslam.cli.eval import evaluate_run_relations, evaluate_run_truth
 from vorslam.config import Config, with_overrides
-from vorslam.evaluate.run import evaluate_relations, evaluate_truth
 from vorslam.io.results import StepFiles
 from vorslam.runner import run_log
 from vorslam.sim import load_world, simulate, write_simulation
@@ -329,13 +329,13 @@ def main() -> None:
                 relations = INTEL / "intel.relations"
 
                 def evaluate(run_dir, relations=relations):
-                    return relation_metrics(evaluate_relations(run_dir, relations))
+                    return relation_metrics(evaluate_run_relations(run_dir, relations).as_dict())
             else:
                 sim_dir = sims[(dataset, seed)]
                 log = sim_dir / "log.clf"
 
                 def evaluate(run_dir, sim_dir=sim_dir):
-                    return truth_metrics(evaluate_truth(run_dir, sim_dir))
+                    return truth_metrics(evaluate_run_truth(run_dir, sim_dir).as_dict())
             row = {"dataset": dataset, "seed": seed, "method": label, "particles": particles}
             row.update(run_one(log, out / "runs" / name, config, evaluate, args.keep_runs))
             rows.append(row)

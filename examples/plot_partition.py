@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from vorslam.io.maps import read_run_maps, read_sim_truth
+from vorslam.io.runs import read_run_maps, read_sim_truth
 from vorslam.plot.partition import partition_figure
 
 

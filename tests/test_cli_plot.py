@@ -10,7 +10,8 @@ from matplotlib.collections import PathCollection
 
 from vorslam import geometry as g
 from vorslam.cli.main import main
-from vorslam.io.maps import read_run_maps, read_sim_truth, write_cells_geojson
+from vorslam.io.maps import write_cells_geojson
+from vorslam.io.runs import read_run_maps, read_sim_truth
 from vorslam.plot.partition import output_paths, partition_figure
 
 FEATURES = np.array([[1.0, 1.0, 0.8], [4.0, 1.5, 2.4], [2.5, 4.0, -1.6]])

@@ -116,33 +116,3 @@ def test_paper_configuration_has_no_loop_closer(worlds_dir):
     slam.finish()
     assert slam.smoothed_trajectory() is None
     assert slam.registrations["loops"]["attempted"] == 0
-
-
-def test_eval_scores_the_smoothed_trajectory_beside_the_filtered(tmp_path, capsys):
-    import argparse
-
-    from vorslam.cli.eval import run as eval_run
-    from vorslam.io.tum import write_tum
-
-    rng = np.random.default_rng(1)
-    stamps = [f"{0.2 * k:.6f}" for k in range(50)]
-    truth = np.column_stack((np.linspace(0, 5, 50), np.zeros(50), np.zeros(50)))
-    filtered = truth + rng.normal(0.0, 0.3, truth.shape) * [1, 1, 0]
-    smoothed = truth + rng.normal(0.0, 0.01, truth.shape) * [1, 1, 0]
-    write_tum(tmp_path / "reference.tum", stamps, truth)
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    write_tum(run_dir / "trajectory.tum", stamps, filtered)
-    write_tum(run_dir / "trajectory_smoothed.tum", stamps, smoothed)
-    args = argparse.Namespace(run_dir=str(run_dir), truth=None, relations=None,
-                              reference=str(tmp_path / "reference.tum"), max_dt=1e-3,
-                              json=False)
-    assert eval_run(args) == 0
-    import json
-
-    report = json.loads((run_dir / "eval.json").read_text())
-    expect_filtered = absolute_trajectory_error(filtered, truth).rmse
-    expect_smoothed = absolute_trajectory_error(smoothed, truth).rmse
-    assert report["reference"]["ate_rmse_m"] == pytest.approx(expect_filtered)
-    assert report["reference_smoothed"]["ate_rmse_m"] == pytest.approx(expect_smoothed)
-    assert "smoothed (trajectory_smoothed.tum)" in capsys.readouterr().out

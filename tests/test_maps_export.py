@@ -1,5 +1,5 @@
-"""Map exports: local_maps.npz, cells.geojson, map.pgm/map.yaml (DESIGN section 5), and the
-readers of run and simulation directories."""
+"""Map exports: local_maps.npz, cells.geojson, map.pgm/map.yaml, the occupancy grid they
+are drawn from (vorslam.mapping), and the readers of run and simulation directories."""
 
 from __future__ import annotations
 
@@ -13,21 +13,23 @@ from shapely.geometry import shape
 from vorslam import geometry as g
 from vorslam.errors import LogFormatError
 from vorslam.io.maps import (
+    read_cells_geojson,
+    read_local_maps_npz,
+    read_map_yaml,
+    read_pgm,
+    write_cells_geojson,
+    write_local_maps_npz,
+    write_map_pgm_yaml,
+)
+from vorslam.io.runs import read_feature_table
+from vorslam.io.tum import read_tum
+from vorslam.mapping import (
     PGM_FREE,
     PGM_OCCUPIED,
     PGM_UNKNOWN,
     OccupancyGridBuilder,
     map_bounds,
     occupancy_grid,
-    read_cells_geojson,
-    read_feature_table,
-    read_local_maps_npz,
-    read_map_yaml,
-    read_pgm,
-    read_tum,
-    write_cells_geojson,
-    write_local_maps_npz,
-    write_map_pgm_yaml,
 )
 from vorslam.voronoi import LocalMapConfig, LocalMaps
 
@@ -317,9 +319,9 @@ def test_read_tum_and_errors(tmp_path) -> None:
     q = g.yaw_to_quaternion(np.array([0.3, -2.0]))
     path.write_text(f"# comment\n0.5 1 2 0 {' '.join(map(str, q[0]))}\n"
                     f"1.0 3 4 0 {' '.join(map(str, q[1]))}\n")
-    stamps, poses = read_tum(path)
-    assert stamps.tolist() == [0.5, 1.0]
-    np.testing.assert_allclose(poses, [[1, 2, 0.3], [3, 4, -2.0]], atol=1e-12)
+    trajectory = read_tum(path)
+    assert trajectory.timestamps.tolist() == [0.5, 1.0]
+    np.testing.assert_allclose(trajectory.poses, [[1, 2, 0.3], [3, 4, -2.0]], atol=1e-12)
     path.write_text("0.5 1 2 0 0 0 0\n")
-    with pytest.raises(LogFormatError, match=r"trajectory\.tum:1: expected 8 fields"):
+    with pytest.raises(LogFormatError, match=r"trajectory\.tum:1: expected 8 columns"):
         read_tum(path)

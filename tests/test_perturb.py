@@ -79,8 +79,8 @@ def test_cli_on_a_corrected_real_log(tmp_path, shared_data, capsys) -> None:
 def test_reference_paired_by_order_for_a_restamped_log(tmp_path) -> None:
     """A log with constant timestamps runs restamped (--time-from-index): its reference
     keeps the constant stamps, so the ATE pairs the poses in order."""
+    from vorslam.cli.eval import evaluate_run_reference as evaluate_reference
     from vorslam.errors import VorSLAMError
-    from vorslam.evaluate.run import evaluate_reference
     from vorslam.io.tum import write_tum
 
     rng = np.random.default_rng(5)
@@ -92,8 +92,8 @@ def test_reference_paired_by_order_for_a_restamped_log(tmp_path) -> None:
     write_tum(run / "trajectory.tum", [f"{0.1 * k:.1f}" for k in range(40)], shifted)
     write_tum(tmp_path / "ref.tum", ["1000.0"] * 40, truth)
     ate = evaluate_reference(run, tmp_path / "ref.tum", pair_by_order=True)
-    assert ate["matched"] == 40 and 0.05 < ate["ate_rmse_m"] <= 0.1 + 1e-9
-    with pytest.raises(VorSLAMError, match="no timestamp"):
+    assert ate.matched == 40 and 0.05 < ate.error.rmse <= 0.1 + 1e-9
+    with pytest.raises(VorSLAMError, match="no reference timestamp"):
         evaluate_reference(run, tmp_path / "ref.tum")  # by time: nothing within 1 ms
     write_tum(tmp_path / "short.tum", ["1000.0"] * 39, truth[:39])
     with pytest.raises(VorSLAMError, match="cannot pair them by order"):

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from vorslam.cli.eval import evaluate_run_truth
 from vorslam.cli.main import main
 from vorslam.config import Config, with_overrides
 from vorslam.evaluate.association import label_observations
-from vorslam.evaluate.run import evaluate_truth
 from vorslam.io.results import ASSOCIATION_COLUMNS, read_csv_columns
 from vorslam.io.tum import read_tum
 from vorslam.pipeline import SLAM
@@ -97,9 +97,9 @@ def test_oracle_association_is_exact(room_sim, tmp_path) -> None:
 
     config = with_overrides(Config(), {"pipeline.method": "oracle"})
     run_log(sim_dir / "log.clf", tmp_path / "oracle", config, oracle=oracle)
-    result = evaluate_truth(tmp_path / "oracle", sim_dir)["association"]
-    assert result["wrong_accepted"] == 0 and result["duplicate_features"] == 0
-    assert result["recall"] == 1.0
+    result = evaluate_run_truth(tmp_path / "oracle", sim_dir).association
+    assert result.wrong == 0 and result.duplicate_features == 0
+    assert result.recall == 1.0
 
 
 def test_method_oracle_needs_truth() -> None:

@@ -13,7 +13,12 @@ light and the command line can pin BLAS threads before numpy loads)::
     table = slam.feature_table()                            # the map: ids, (x, y, phi), std
 
     result = vorslam.run_log("log.clf", "out", config)      # all the files of `vorslam run`
-    report = vorslam.evaluate_truth("out", "sim")           # ATE, NEES, association accuracy
+    report = vorslam.evaluate_run_truth("out", "sim")       # ATE, NEES, association accuracy
+    print(report.trajectory.rmse, report.as_dict())         # a result object; JSON form
+
+The scores themselves are pure functions on arrays (``vorslam.evaluate_truth``,
+``evaluate_relations``, ``evaluate_reference``); ``evaluate_run_*`` read the files of a
+run directory for them, as ``vorslam eval`` does.
 """
 
 from __future__ import annotations
@@ -48,6 +53,9 @@ _EXPORTS = {
     "evaluate_truth": "vorslam.evaluate.run",
     "evaluate_relations": "vorslam.evaluate.run",
     "evaluate_reference": "vorslam.evaluate.run",
+    "evaluate_run_truth": "vorslam.cli.eval",
+    "evaluate_run_relations": "vorslam.cli.eval",
+    "evaluate_run_reference": "vorslam.cli.eval",
     "save_state": "vorslam.state",
     "load_state": "vorslam.state",
     "VorSLAMError": "vorslam.errors",

@@ -1,4 +1,5 @@
-"""Run SLAM over a whole log and write the result files (DESIGN section 5, ``vorslam run``).
+"""Run SLAM over a whole log and write the result files (``vorslam run``; the files are
+listed in the README).
 
 A long run never loses finished work: the per-scan files are appended as scans are
 processed, and the map files and ``summary.json`` are written when the run ends — also
@@ -22,16 +23,11 @@ import numpy as np
 from vorslam._version import __version__
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
 from vorslam.io.logs import open_log
-from vorslam.io.maps import (
-    OccupancyGridBuilder,
-    map_bounds,
-    write_cells_geojson,
-    write_local_maps_npz,
-    write_map_pgm_yaml,
-)
+from vorslam.io.maps import write_cells_geojson, write_local_maps_npz, write_map_pgm_yaml
 from vorslam.io.options import LogOptions
 from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
-from vorslam.io.tum import write_tum
+from vorslam.io.tum import read_tum, write_tum
+from vorslam.mapping import OccupancyGridBuilder, map_bounds
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
 from vorslam.state import load_state, save_state
@@ -82,20 +78,6 @@ def _peak_memory_mb() -> float:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Linux reports kilobytes, macOS bytes.
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
-
-
-def _poses_by_stamp(trajectory_text: str) -> dict[str, np.ndarray]:
-    """The poses of a TUM text by their timestamp token."""
-    from vorslam.geometry import quaternion_to_yaw
-
-    poses = {}
-    for line in trajectory_text.splitlines():
-        tokens = line.split()
-        if len(tokens) == 8:
-            q = np.array([float(t) for t in tokens[4:8]])
-            poses[tokens[0]] = np.array([float(tokens[1]), float(tokens[2]),
-                                         float(quaternion_to_yaw(q))])
-    return poses
 
 
 def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None):
@@ -157,7 +139,9 @@ def run_log(
     if resume:
         for name, text in saved.files.items():
             atomic_write_text(out / name, text)
-        earlier_poses = _poses_by_stamp(saved.files["trajectory.tum"])
+        # The saved run's trajectory, just restored into out/: its poses by timestamp.
+        earlier = read_tum(out / "trajectory.tum")
+        earlier_poses = dict(zip(earlier.stamps, earlier.poses, strict=True))
     files = StepFiles(out, append=bool(resume))
     interrupted = False
     first_stamp: float | None = None

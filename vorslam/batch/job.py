@@ -101,10 +101,12 @@ def simulation_oracle(sim_dir: str | Path):  # -> vorslam.pipeline.Oracle
     corner (:func:`vorslam.evaluate.association.label_observations`, from the simulation's
     ``groundtruth.tum`` and ``corners.csv``)."""
     from vorslam.evaluate.association import label_observations
-    from vorslam.evaluate.run import read_trajectory, read_true_corners
+    from vorslam.io.runs import read_feature_table, read_sim_truth, require_file
 
-    _, poses_true = read_trajectory(Path(sim_dir) / "groundtruth.tum")
-    corner_ids, corner_xy = read_true_corners(Path(sim_dir) / "corners.csv")
+    poses_true = read_sim_truth(sim_dir).poses
+    corners = read_feature_table(require_file(Path(sim_dir) / "corners.csv",
+                                              "true corners of the simulation"))
+    corner_ids, corner_xy = corners.ids, corners.features_world[:, :2]
 
     def oracle(step: int, corners_robot: np.ndarray) -> np.ndarray:
         return label_observations(np.full(len(corners_robot), step), corners_robot,
@@ -193,19 +195,25 @@ def metrics_from(summary: dict[str, Any], evaluation: dict[str, Any]) -> dict[st
 
 def _evaluate(job: Job, run_dir: Path) -> dict[str, Any]:
     """Evaluate a run as ``vorslam eval`` does and write ``eval.json``; returns it."""
-    from vorslam.evaluate.run import evaluate_reference, evaluate_relations, evaluate_truth
+    from vorslam.cli.eval import (
+        evaluate_run_reference,
+        evaluate_run_relations,
+        evaluate_run_truth,
+    )
     from vorslam.io.results import atomic_write_json
 
     report: dict[str, Any] = {}
     if job.truth and job.sim is not None:
-        truth = evaluate_truth(run_dir, job.sim.sim_dir)
-        truth.pop("_nees", None)
-        truth["truth_dir"] = job.sim.sim_dir
-        report["truth"] = truth
+        truth = evaluate_run_truth(run_dir, job.sim.sim_dir).as_dict()
+        report["truth"] = {**truth, "truth_dir": job.sim.sim_dir}
     if job.relations:
-        report["relations"] = evaluate_relations(run_dir, job.relations, job.max_dt)
+        relations = evaluate_run_relations(run_dir, job.relations, job.max_dt)
+        report["relations"] = {**relations.as_dict(), "max_dt_s": job.max_dt,
+                               "relations_file": str(job.relations)}
     if job.reference:
-        report["reference"] = evaluate_reference(run_dir, job.reference, job.max_dt)
+        reference = evaluate_run_reference(run_dir, job.reference, job.max_dt)
+        report["reference"] = {**reference.as_dict(),
+                               "reference_file": str(job.reference)}
     if report:
         atomic_write_json(run_dir / "eval.json", report)
     return report

@@ -72,11 +72,10 @@ def slam_stage(run: DemoRun) -> list[str]:
 
 def evaluate_stage(run: DemoRun) -> list[str]:
     """Evaluate the run against the simulation's truth (also written to eval.json)."""
-    from vorslam.evaluate.run import evaluate_truth
+    from vorslam.cli.eval import evaluate_run_truth
     from vorslam.io.results import atomic_write_json
 
-    report = evaluate_truth(run.results["run_dir"], run.results["sim_dir"])
-    report.pop("_nees", None)
+    report = evaluate_run_truth(run.results["run_dir"], run.results["sim_dir"]).as_dict()
     atomic_write_json(run.results["run_dir"] / "eval.json", {"truth": report})
     t, a = report["trajectory"], report["association"]
     nees = report.get("consistency", {}).get("nees_mean")
@@ -90,7 +89,7 @@ def evaluate_stage(run: DemoRun) -> list[str]:
 def partition_stage(run: DemoRun) -> list[str]:
     """Draw the Voronoi partition with the local maps, and the paper's Fig. 7."""
     from vorslam.cli.plot import vsvb
-    from vorslam.io.maps import read_run_maps, read_sim_truth
+    from vorslam.io.runs import read_run_maps, read_sim_truth
     from vorslam.plot.partition import partition_figure, save_figure
 
     run_dir, sim_dir = run.results["run_dir"], run.results["sim_dir"]

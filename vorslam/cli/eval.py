@@ -1,10 +1,108 @@
-"""``vorslam eval RUN_DIR``: trajectory error, consistency and association accuracy."""
+"""``vorslam eval RUN_DIR``: trajectory error, consistency and association accuracy.
+
+The functions ``evaluate_run_*`` read a run directory and what it is scored against
+(:mod:`vorslam.io.runs`) and call the pure scores of :mod:`vorslam.evaluate.run`; the
+command prints their results and writes them to ``RUN_DIR/eval.json``. A run is scored on
+``trajectory.tum`` (its final answer) and, when it wrote one, also on
+``trajectory_online.tum`` (each scan's pose as estimated at that scan): the ``online``
+section of ``eval.json``.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from vorslam.io.runs import ONLINE_TRAJECTORY, TRAJECTORY
+
+if TYPE_CHECKING:  # the command imports the library when it runs, so --help stays quick
+    from vorslam.evaluate.run import ReferenceEvaluation, TruthEvaluation
+    from vorslam.evaluate.trajectory import RelationsError
+
+SECTIONS = ("truth", "relations", "reference")
+
+
+def _retag(error: Exception, where: Path | str) -> Exception:
+    """The evaluation's error with the file it is about in front (one line for the user)."""
+    from vorslam.errors import VorSLAMError
+
+    return VorSLAMError(f"{where}: {error}")
+
+
+def evaluate_run_truth(run_dir: str | Path, sim_dir: str | Path,
+                       trajectory: str = TRAJECTORY) -> TruthEvaluation:
+    """Score a run directory (its ``trajectory`` file, default ``trajectory.tum``, with
+    ``pose_covariance.csv`` and ``associations.csv`` when present) against the truth of a
+    ``vorslam simulate`` directory: ATE, robot-pose NEES, association accuracy."""
+    from vorslam.evaluate.run import AssociationRows, EvaluationError, evaluate_truth
+    from vorslam.io.results import floats, ints
+    from vorslam.io.runs import (
+        read_feature_table,
+        read_run_estimate,
+        read_sim_truth,
+        require_file,
+    )
+
+    run_dir, sim_dir = Path(run_dir), Path(sim_dir)
+    run = read_run_estimate(run_dir, trajectory)
+    truth = read_sim_truth(sim_dir)
+    estimate = run.trajectory
+    covariances = run.covariances
+    if covariances is not None and len(covariances) != len(estimate):
+        raise _retag(EvaluationError(f"{len(covariances)} rows, {trajectory} has "
+                                     f"{len(estimate)}: files of different runs?"),
+                     run_dir / "pose_covariance.csv")
+    rows = ids = corners_xy = None
+    if run.associations is not None and trajectory == TRAJECTORY:
+        cols = run.associations
+        rows = AssociationRows(ints(cols["step"]),
+                               np.column_stack((floats(cols["x"]), floats(cols["y"]))),
+                               ints(cols["nn"]), ints(cols["chosen"]), cols["decision"],
+                               cols.get("check"))
+        corners = read_feature_table(require_file(sim_dir / "corners.csv",
+                                                  "true corners of the simulation"))
+        ids, corners_xy = corners.ids, corners.features_world[:, :2]
+    try:
+        return evaluate_truth(estimate.timestamps, estimate.poses, truth.trajectory.timestamps,
+                              truth.poses, covariances=covariances, associations=rows,
+                              true_corner_ids=ids, true_corners_xy=corners_xy)
+    except EvaluationError as error:
+        raise _retag(error, run_dir / trajectory) from None
+
+
+def evaluate_run_relations(run_dir: str | Path, relations_path: str | Path,
+                           max_dt: float = 0.001, trajectory: str = TRAJECTORY
+                           ) -> RelationsError:
+    """The Kümmerle et al. (2009) relative error of a run directory's ``trajectory`` file
+    against a relations file (ends matched within ``max_dt`` s)."""
+    from vorslam.evaluate.run import evaluate_relations
+    from vorslam.io.runs import read_relations, read_run_estimate
+
+    estimate = read_run_estimate(run_dir, trajectory).trajectory
+    return evaluate_relations(estimate.timestamps, estimate.poses,
+                              read_relations(relations_path), max_dt)
+
+
+def evaluate_run_reference(run_dir: str | Path, reference_path: str | Path,
+                           max_dt: float = 0.001, trajectory: str = TRAJECTORY,
+                           pair_by_order: bool = False) -> ReferenceEvaluation:
+    """ATE of a run directory's ``trajectory`` file against a reference trajectory (TUM or
+    ``t x y theta``), matched by timestamp within ``max_dt`` s or in order
+    (``pair_by_order``)."""
+    from vorslam.evaluate.run import EvaluationError, evaluate_reference
+    from vorslam.io.runs import read_reference, read_run_estimate
+
+    estimate = read_run_estimate(run_dir, trajectory).trajectory
+    reference = read_reference(reference_path)
+    try:
+        return evaluate_reference(estimate.timestamps, estimate.poses, reference.timestamps,
+                                  reference.poses, max_dt, pair_by_order)
+    except EvaluationError as error:
+        raise _retag(error, reference_path) from None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -12,7 +110,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval", help="evaluate a run against simulator truth, benchmark relations or a "
                      "reference trajectory",
         description="Print the evaluation of RUN_DIR and write it to RUN_DIR/eval.json "
-                    "(sections truth / relations / reference are kept from earlier calls).")
+                    "(sections truth / relations / reference are kept from earlier calls). "
+                    "The run is scored on trajectory.tum (its final answer) and, when it "
+                    "has one, on trajectory_online.tum (the poses as estimated scan by "
+                    "scan: the 'online' section).")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by 'vorslam run'")
     parser.add_argument("--truth", metavar="SIM_DIR",
                         help="a folder written by 'vorslam simulate' (ATE, NEES, associations)")
@@ -59,14 +160,24 @@ def _print_reference(result: dict) -> None:
           f"{result['run_poses']} poses")
 
 
+def _sections(args: argparse.Namespace, run_dir: Path, trajectory: str) -> dict[str, Any]:
+    """The sections asked for on the command line, scored on ``trajectory``."""
+    out: dict[str, Any] = {}
+    if args.truth:
+        truth = evaluate_run_truth(run_dir, args.truth, trajectory).as_dict()
+        out["truth"] = {**truth, "truth_dir": str(args.truth)}
+    if args.relations:
+        relations = evaluate_run_relations(run_dir, args.relations, args.max_dt, trajectory)
+        out["relations"] = {**relations.as_dict(), "max_dt_s": args.max_dt,
+                            "relations_file": str(args.relations)}
+    if args.reference:
+        reference = evaluate_run_reference(run_dir, args.reference, args.max_dt, trajectory)
+        out["reference"] = {**reference.as_dict(), "reference_file": str(args.reference)}
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from vorslam.errors import VorSLAMError
-    from vorslam.evaluate.run import (
-        SMOOTHED,
-        evaluate_reference,
-        evaluate_relations,
-        evaluate_truth,
-    )
     from vorslam.io.results import atomic_write_json
 
     run_dir = Path(args.run_dir)
@@ -75,44 +186,38 @@ def run(args: argparse.Namespace) -> int:
     if not (args.truth or args.relations or args.reference):
         raise VorSLAMError("give --truth SIM_DIR, --relations FILE or --reference TRAJ")
     eval_path = run_dir / "eval.json"
-    report = {}
+    report: dict[str, Any] = {}
     if eval_path.is_file():
         try:
-            report = json.loads(eval_path.read_text())
-        except json.JSONDecodeError:
+            report = json.loads(eval_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError):
             report = {}
-    if args.truth:
-        truth = evaluate_truth(run_dir, args.truth)
-        truth.pop("_nees", None)
-        truth["truth_dir"] = str(args.truth)
-        report["truth"] = truth
-    smoothed = (run_dir / SMOOTHED).is_file()
-    if not smoothed:  # an earlier eval of a run since re-made without loops
-        report.pop("relations_smoothed", None)
-        report.pop("reference_smoothed", None)
-    if args.relations:
-        report["relations"] = evaluate_relations(run_dir, args.relations, args.max_dt)
-        if smoothed:
-            report["relations_smoothed"] = evaluate_relations(run_dir, args.relations,
-                                                              args.max_dt, SMOOTHED)
-    if args.reference:
-        report["reference"] = evaluate_reference(run_dir, args.reference, args.max_dt)
-        if smoothed:
-            report["reference_smoothed"] = evaluate_reference(run_dir, args.reference,
-                                                              args.max_dt, SMOOTHED)
+        if not isinstance(report, dict):
+            report = {}
+    # Sections of earlier calls stay; those of other, older output layouts do not.
+    report = {key: value for key, value in report.items() if key in SECTIONS + ("online",)}
+    report.update(_sections(args, run_dir, TRAJECTORY))
+    online = (run_dir / ONLINE_TRAJECTORY).is_file()
+    if online:
+        kept = report.get("online") if isinstance(report.get("online"), dict) else {}
+        report["online"] = {**kept, **_sections(args, run_dir, ONLINE_TRAJECTORY)}
+    else:  # an earlier eval of a run since re-made without an online trajectory
+        report.pop("online", None)
     atomic_write_json(eval_path, report)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    if args.truth:
-        _print_truth(report["truth"])
-    for asked, section, show in ((args.relations, "relations", _print_relations),
-                                 (args.reference, "reference", _print_reference)):
-        for key, label in ((section, "filtered (trajectory.tum)"),
-                           (f"{section}_smoothed", f"smoothed ({SMOOTHED})")):
-            if asked and key in report and (smoothed or key == section):
-                if smoothed:
-                    print(label)
-                show(report[key])
+    shown = [(report, f"final ({TRAJECTORY})")]
+    if online:
+        shown.append((report["online"], f"online ({ONLINE_TRAJECTORY})"))
+    for section, asked, show in (("truth", args.truth, _print_truth),
+                                 ("relations", args.relations, _print_relations),
+                                 ("reference", args.reference, _print_reference)):
+        if not asked:
+            continue
+        for part, label in shown:
+            if online:
+                print(label)
+            show(part[section])
     print(f"written to {eval_path}")
     return 0

@@ -52,9 +52,10 @@ def vsvb(run_dir: Path, truth_dir: str | None):
                       if k in shape}
     wrong: list[int] = []
     if truth_dir:
-        from vorslam.evaluate.run import evaluate_truth
+        from vorslam.cli.eval import evaluate_run_truth
 
-        wrong = evaluate_truth(run_dir, truth_dir)["association"]["nn_wrong_steps"]
+        association = evaluate_run_truth(run_dir, truth_dir).association
+        wrong = sorted(set(association.nn_wrong_steps)) if association is not None else []
     icp = floats(cols["icp_outlier"]) if "icp_outlier" in cols else np.full(len(cols["step"]),
                                                                              np.nan)
     return vsvb_figure(ints(cols["step"]), floats(cols["vs"]), floats(cols["vb"]), icp,
@@ -62,7 +63,7 @@ def vsvb(run_dir: Path, truth_dir: str | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from vorslam.io.maps import read_run_maps, read_sim_truth
+    from vorslam.io.runs import read_run_maps, read_sim_truth
     from vorslam.plot.partition import output_paths, partition_figure, save_figure
 
     run_dir = Path(args.run_dir)

@@ -1,65 +1,59 @@
-"""Evaluate a run directory against simulator truth, benchmark relations or a reference
-trajectory (``vorslam eval``)."""
+"""Scores of a run's estimate against simulator truth, benchmark relations or a reference
+trajectory: pure functions on arrays that return result objects (what ``vorslam eval``
+prints and writes to ``eval.json``; the files are read by the caller, see
+:mod:`vorslam.io.runs`).
+
+Trajectories are given as ``(N,)`` timestamps (s) and ``(N, 3)`` planar poses
+``(x, y, theta)`` (world frame, m, rad); poses are paired by timestamp within ``max_dt``.
+"""
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
 
 from vorslam.errors import VorSLAMError
-from vorslam.evaluate.association import association_accuracy, label_observations
+from vorslam.evaluate.association import (
+    AssociationAccuracy,
+    association_accuracy,
+    label_observations,
+)
 from vorslam.evaluate.trajectory import (
+    RelationsError,
+    TrajectoryError,
     absolute_trajectory_error,
     match_times,
     pose_nees,
-    read_relations,
     relations_error,
 )
-from vorslam.io.results import floats, ints, read_csv_columns, read_pose_covariance
-from vorslam.io.tum import read_pose_file, read_tum
+
+TRUTH_MAX_DT = 1e-6
+"""s: a simulated run and its ground truth share their timestamps exactly."""
 
 
-def read_trajectory(path: Path) -> tuple[list[str], np.ndarray]:
-    """A TUM trajectory's timestamps as written and its ``(N, 3)`` planar poses."""
-    trajectory = read_tum(path)
-    return list(trajectory.stamps), trajectory.poses
+class EvaluationError(VorSLAMError):
+    """The estimate and the data it is scored against have nothing in common (no pose
+    matched, steps beyond the truth, pairing by order with different lengths)."""
 
 
-def _require(path: Path, what: str) -> Path:
-    if not path.is_file():
-        raise VorSLAMError(f"{path}: missing ({what})")
-    return path
+@dataclass(frozen=True)
+class Consistency:
+    """Robot-pose NEES over the matched steps (3 degrees of freedom).
 
+    Attributes:
+        nees: ``(K,)`` NEES per matched pose (NaN where the covariance is singular).
+    """
 
-def read_true_corners(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``corners.csv`` of a simulation: ids ``(K,)`` and positions ``(K, 2)``."""
-    cols = read_csv_columns(_require(path, "true corners of the simulation"))
-    return ints(cols["id"]), np.column_stack((floats(cols["x"]), floats(cols["y"])))
+    nees: np.ndarray
 
-
-def evaluate_truth(run_dir: str | Path, sim_dir: str | Path) -> dict[str, Any]:
-    """Trajectory error, pose NEES and association accuracy against a simulation's truth."""
-    run_dir, sim_dir = Path(run_dir), Path(sim_dir)
-    stamps, poses = read_trajectory(_require(run_dir / "trajectory.tum", "run trajectory"))
-    true_stamps, true_poses = read_trajectory(
-        _require(sim_dir / "groundtruth.tum", "simulation ground truth"))
-    times = np.array([float(s) for s in stamps])
-    true_times = np.array([float(s) for s in true_stamps])
-    i_est, i_true = match_times(times, true_times, 1e-6)
-    if len(i_est) == 0:
-        raise VorSLAMError(f"{run_dir}: no pose of the run matches a ground-truth timestamp")
-    ate = absolute_trajectory_error(poses[i_est], true_poses[i_true])
-    out: dict[str, Any] = {"trajectory": ate.as_dict()}
-    cov_path = run_dir / "pose_covariance.csv"
-    if cov_path.is_file():
-        _, cov = read_pose_covariance(cov_path)
-        nees = pose_nees(poses[i_est], cov[i_est], true_poses[i_true])
-        finite = nees[np.isfinite(nees)]
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-JSON form: mean, median, fraction inside the 95 % band of χ²(3)."""
+        finite = self.nees[np.isfinite(self.nees)]
         low, high = chi2.ppf([0.025, 0.975], 3)
-        out["consistency"] = {
+        return {
             "nees_mean": float(finite.mean()) if len(finite) else None,
             "nees_median": float(np.median(finite)) if len(finite) else None,
             "fraction_inside_95": float(np.mean((finite > low) & (finite < high)))
@@ -67,76 +61,150 @@ def evaluate_truth(run_dir: str | Path, sim_dir: str | Path) -> dict[str, Any]:
             "expected_mean": 3.0,
             "steps": int(len(finite)),
         }
-        out["_nees"] = nees
-    assoc_path = run_dir / "associations.csv"
-    if assoc_path.is_file():
-        cols = read_csv_columns(assoc_path)
-        steps = ints(cols["step"])
-        xy = np.column_stack((floats(cols["x"]), floats(cols["y"])))
-        corner_ids, corner_xy = read_true_corners(sim_dir / "corners.csv")
-        if len(steps) and steps.max() >= len(true_poses):
-            raise VorSLAMError(f"{assoc_path}: step {steps.max()} beyond the ground truth "
-                               f"({len(true_poses)} poses)")
-        labels = label_observations(steps, xy, true_poses, corner_xy, corner_ids)
-        check = cols.get("check")
-        accuracy = association_accuracy(steps, labels, ints(cols["nn"]), ints(cols["chosen"]),
-                                        cols["decision"], check)
-        out["association"] = accuracy.as_dict()
-    return out
 
 
-SMOOTHED = "trajectory_smoothed.tum"
-"""The loop closer's back-end trajectory, written at the end of a run that closed loops."""
+@dataclass(frozen=True)
+class TruthEvaluation:
+    """A run scored against a simulation's truth.
 
-
-def evaluate_relations(run_dir: str | Path, relations_path: str | Path,
-                       max_dt: float = 0.001, trajectory: str = "trajectory.tum"
-                       ) -> dict[str, Any]:
-    """The Kümmerle et al. (2009) relative error of a run (its ``trajectory`` file)
-    against a relations file."""
-    stamps, poses = read_trajectory(_require(Path(run_dir) / trajectory, "run trajectory"))
-    times = np.array([float(s) for s in stamps])
-    relations = read_relations(str(relations_path))
-    result = relations_error(times, poses, relations, max_dt)
-    out = result.as_dict()
-    out["max_dt_s"] = max_dt
-    out["relations_file"] = str(relations_path)
-    return out
-
-
-def read_reference(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """A reference trajectory, TUM (8 columns) or ``t x y theta`` (4).
-
-    Returns times ``(N,)`` s and poses ``(N, 3)``.
+    Attributes:
+        trajectory: the SE(2)-aligned ATE over the poses matched by timestamp.
+        consistency: the robot-pose NEES, when covariances were given.
+        association: association accuracy, when association rows and true corners were
+            given.
     """
-    with open(path, encoding="utf-8") as handle:
-        columns = next((len(line.split()) for line in handle
-                        if line.strip() and not line.lstrip().startswith("#")), 8)
-    trajectory = read_pose_file(path) if columns == 4 else read_tum(path)
-    return trajectory.timestamps, trajectory.poses
+
+    trajectory: TrajectoryError
+    consistency: Consistency | None = None
+    association: AssociationAccuracy | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (the ``truth`` section of ``eval.json``)."""
+        out: dict[str, Any] = {"trajectory": self.trajectory.as_dict()}
+        if self.consistency is not None:
+            out["consistency"] = self.consistency.as_dict()
+        if self.association is not None:
+            out["association"] = self.association.as_dict()
+        return out
 
 
-def evaluate_reference(run_dir: str | Path, reference_path: str | Path,
-                       max_dt: float = 0.001, trajectory: str = "trajectory.tum",
-                       pair_by_order: bool = False) -> dict[str, Any]:
-    """ATE of a run (its ``trajectory`` file) against a reference trajectory matched by
-    timestamp, or pose by pose in order (``pair_by_order``: for a log restamped with
-    ``--time-from-index``, whose reference keeps the log's unusable timestamps)."""
-    run_path = _require(Path(run_dir) / trajectory, "run trajectory")
-    stamps, poses = read_trajectory(run_path)
-    times = np.array([float(s) for s in stamps])
-    ref_times, ref_poses = read_reference(reference_path)
+@dataclass(frozen=True)
+class AssociationRows:
+    """The association rows of a run (``associations.csv``), all ``(M,)``.
+
+    Attributes:
+        steps: the step (log index) of each row.
+        xy_robot: ``(M, 2)`` the observed corner in the robot frame, m.
+        nn: the NN proposal (-1: none).
+        chosen: the feature finally associated or created (-1: dropped).
+        decision: ``matched`` / ``new`` / ``rejected`` / ...
+        check: the shape check outcome (``pass``/``fail``/``unknown``/empty), or None.
+    """
+
+    steps: np.ndarray
+    xy_robot: np.ndarray
+    nn: np.ndarray
+    chosen: np.ndarray
+    decision: np.ndarray
+    check: np.ndarray | None = None
+
+
+def evaluate_truth(
+    times: np.ndarray,
+    poses: np.ndarray,
+    true_times: np.ndarray,
+    true_poses: np.ndarray,
+    *,
+    covariances: np.ndarray | None = None,
+    associations: AssociationRows | None = None,
+    true_corner_ids: np.ndarray | None = None,
+    true_corners_xy: np.ndarray | None = None,
+) -> TruthEvaluation:
+    """ATE, robot-pose NEES and association accuracy of a run against simulator truth.
+
+    Args:
+        times, poses: the estimate, ``(N,)`` s and ``(N, 3)``.
+        true_times, true_poses: the truth, ``(T,)`` and ``(T, 3)``; row k is step k.
+        covariances: ``(N, 3, 3)`` pose covariances in the rows of ``poses`` (NEES).
+        associations: the run's association rows (accuracy, with the true corners).
+        true_corner_ids, true_corners_xy: ``(K,)`` ids and ``(K, 2)`` world positions of
+            the true corners.
+
+    Raises:
+        EvaluationError: no pose matches a ground-truth timestamp, or an association row's
+            step lies beyond the truth.
+    """
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    true_poses = np.asarray(true_poses, dtype=float).reshape(-1, 3)
+    i_est, i_true = match_times(times, true_times, TRUTH_MAX_DT)
+    if len(i_est) == 0:
+        raise EvaluationError("no pose of the run matches a ground-truth timestamp")
+    ate = absolute_trajectory_error(poses[i_est], true_poses[i_true])
+    consistency = None
+    if covariances is not None:
+        consistency = Consistency(pose_nees(poses[i_est], np.asarray(covariances)[i_est],
+                                            true_poses[i_true]))
+    accuracy = None
+    if associations is not None and true_corners_xy is not None:
+        steps = np.asarray(associations.steps, dtype=int)
+        if len(steps) and steps.max() >= len(true_poses):
+            raise EvaluationError(f"association step {steps.max()} beyond the ground truth "
+                                  f"({len(true_poses)} poses)")
+        labels = label_observations(steps, associations.xy_robot, true_poses,
+                                    np.asarray(true_corners_xy, dtype=float).reshape(-1, 2),
+                                    np.asarray(true_corner_ids))
+        accuracy = association_accuracy(steps, labels, associations.nn, associations.chosen,
+                                        associations.decision, associations.check)
+    return TruthEvaluation(ate, consistency, accuracy)
+
+
+def evaluate_relations(times: np.ndarray, poses: np.ndarray, relations: np.ndarray,
+                       max_dt: float = 0.001) -> RelationsError:
+    """The Kümmerle et al. (2009) relative error of ``(N,)`` times, ``(N, 3)`` poses against
+    ``(K, 5)`` relations ``t1, t2, dx, dy, dyaw`` (both ends matched within ``max_dt`` s)."""
+    return relations_error(times, poses, relations, max_dt)
+
+
+@dataclass(frozen=True)
+class ReferenceEvaluation:
+    """A run scored against a reference trajectory.
+
+    Attributes:
+        error: the SE(2)-aligned ATE over the matched poses.
+        matched: poses of the run that found a reference pose.
+        run_poses: poses of the run.
+    """
+
+    error: TrajectoryError
+    matched: int
+    run_poses: int
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (the ``reference`` section of ``eval.json``)."""
+        return {**self.error.as_dict(), "matched": self.matched, "run_poses": self.run_poses}
+
+
+def evaluate_reference(times: np.ndarray, poses: np.ndarray, reference_times: np.ndarray,
+                       reference_poses: np.ndarray, max_dt: float = 0.001,
+                       pair_by_order: bool = False) -> ReferenceEvaluation:
+    """ATE of ``(N,)`` times, ``(N, 3)`` poses against a reference ``(R,)``, ``(R, 3)``
+    matched by timestamp within ``max_dt`` s, or pose by pose in order (``pair_by_order``:
+    for a log restamped with ``--time-from-index``, whose reference keeps the log's
+    unusable timestamps).
+
+    Raises:
+        EvaluationError: nothing matched, or ``pair_by_order`` with different lengths.
+    """
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    reference_poses = np.asarray(reference_poses, dtype=float).reshape(-1, 3)
     if pair_by_order:
-        if len(ref_poses) != len(poses):
-            raise VorSLAMError(f"{run_path}: {len(poses)} poses, {reference_path} "
-                               f"{len(ref_poses)}: cannot pair them by order")
+        if len(reference_poses) != len(poses):
+            raise EvaluationError(f"the run has {len(poses)} poses, the reference "
+                                  f"{len(reference_poses)}: cannot pair them by order")
         i_est = i_ref = np.arange(len(poses))
     else:
-        i_est, i_ref = match_times(times, ref_times, max_dt)
+        i_est, i_ref = match_times(times, reference_times, max_dt)
     if len(i_est) == 0:
-        raise VorSLAMError(f"{reference_path}: no timestamp within {max_dt} s of the run's")
-    out = absolute_trajectory_error(poses[i_est], ref_poses[i_ref]).as_dict()
-    out["matched"] = int(len(i_est))
-    out["run_poses"] = int(len(times))
-    out["reference_file"] = str(reference_path)
-    return out
+        raise EvaluationError(f"no reference timestamp within {max_dt} s of the run's")
+    return ReferenceEvaluation(absolute_trajectory_error(poses[i_est], reference_poses[i_ref]),
+                               int(len(i_est)), int(len(poses)))

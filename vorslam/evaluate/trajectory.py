@@ -128,30 +128,6 @@ def pose_nees(estimate: np.ndarray, covariance: np.ndarray, truth: np.ndarray) -
     return out
 
 
-def read_relations(path: str) -> np.ndarray:
-    """Kümmerle relations ``(K, 5)``: ``t1, t2, dx, dy, dyaw`` (dz, droll, dpitch dropped)."""
-    from vorslam.errors import LogFormatError
-
-    rows = []
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            tokens = text.split()
-            if len(tokens) != 8:
-                raise LogFormatError(path, number, f"expected 8 numbers (t1 t2 dx dy dz droll "
-                                                   f"dpitch dyaw), got {len(tokens)}")
-            try:
-                values = [float(t) for t in tokens]
-            except ValueError as error:
-                raise LogFormatError(path, number, f"not a number: {error}") from error
-            if not np.all(np.isfinite(values)):
-                raise LogFormatError(path, number, "non-finite value")
-            rows.append([values[0], values[1], values[2], values[3], values[7]])
-    return np.asarray(rows, dtype=float).reshape(-1, 5)
-
-
 @dataclass(frozen=True)
 class RelationsError:
     """Kümmerle et al. (2009) relative error over ``used`` of ``total`` relations."""

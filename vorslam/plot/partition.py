@@ -14,7 +14,8 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-from vorslam.io.maps import RunMaps, SimTruth, map_bounds
+from vorslam.io.runs import RunMaps, SimTruth
+from vorslam.mapping import map_bounds
 from vorslam.voronoi import cell_polygons
 
 CELL_COLOURS = "tab20"
@@ -121,7 +122,7 @@ def draw_partition(
 
 def partition_figure(run: RunMaps, truth: SimTruth | None = None, *, show_ids: bool = True,
                      title: str | None = None) -> Figure:
-    """The partition figure of a run directory read with :func:`vorslam.io.maps.read_run_maps`
+    """The partition figure of a run directory read with :func:`vorslam.io.runs.read_run_maps`
     (with the ground truth of its simulation when given)."""
     local_world = run.local_points_world()
     extent = map_bounds(run.features.features_world, run.trajectory, *local_world.values(),
