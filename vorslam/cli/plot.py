@@ -14,10 +14,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "plot", help="draw the Voronoi partition, local maps and trajectory of a run",
         description="Draw the Voronoi cells of the final features (outlines), the features "
                     "with their bisector arrows and ids, the local-map points in world "
-                    "coordinates coloured by cell, and the estimated trajectory; with --truth "
-                    "also the true trajectory and corners. Reads features.csv, "
-                    "trajectory.tum, local_maps.npz and cells.geojson (computed from the "
-                    "features when absent).")
+                    "coordinates coloured by cell, and the run's final trajectory "
+                    "(trajectory.tum); with --truth also the true trajectory and corners. A "
+                    "long map (a corridor) is cut into panels of one scale; ids are written "
+                    "where they do not run into each other (all of them with --ids). Reads "
+                    "features.csv, trajectory.tum, local_maps.npz and cells.geojson "
+                    "(computed from the features when absent).")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="output directory of 'vorslam run'")
     parser.add_argument("--truth", metavar="SIM_DIR",
                         help="output directory of 'vorslam simulate' (groundtruth.tum, "
@@ -26,7 +28,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="image file; the suffix picks the format (.png, .svg, .pdf); "
                              "without one, FILE.png and FILE.svg are written "
                              "(default: RUN_DIR/partition.png and RUN_DIR/partition.svg)")
-    parser.add_argument("--no-ids", action="store_true", help="do not label features")
+    ids = parser.add_mutually_exclusive_group()
+    ids.add_argument("--ids", action="store_true",
+                     help="label every feature, also where the labels overlap (default: "
+                          "only the labels that do not run into another)")
+    ids.add_argument("--no-ids", action="store_true", help="do not label features")
     parser.add_argument("--dpi", type=int, default=200, help="resolution of raster images")
     parser.add_argument("--vsvb", action="store_true",
                         help="also draw the paper's Fig. 7: VS and 0.5·VB (and the ICP "
@@ -74,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
     truth = read_sim_truth(args.truth) if args.truth else None
 
     target = Path(args.output) if args.output else run_dir / "partition"
-    figures = [(partition_figure(maps, truth, show_ids=not args.no_ids), output_paths(target))]
+    ids = "all" if args.ids else "none" if args.no_ids else "legible"
+    figures = [(partition_figure(maps, truth, ids=ids), output_paths(target))]
     if args.vsvb:
         stem = target.with_suffix("") if target.suffix else target
         vsvb_target = stem.with_name(stem.name + "_vsvb" + target.suffix)

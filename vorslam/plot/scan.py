@@ -15,10 +15,10 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Polygon
 
+from vorslam.plot.style import kind_colour, kind_marker
+
 # chi-square(2) quantile of 0.95: the 95 % position ellipse is x^T C^-1 x = 5.991
 CHI2_2_95 = 5.991464547107979
-CONCAVE_COLOUR = "tab:red"
-CONVEX_COLOUR = "tab:blue"
 
 
 def covariance_ellipse(mean_xy: np.ndarray, cov_xy: np.ndarray,
@@ -59,13 +59,14 @@ def draw_scan(
                                          colors="k", linewidths=1.4, label="segments",
                                          zorder=2))
     corners = extraction.corners
-    for kind, colour in (("concave", CONCAVE_COLOUR), ("convex", CONVEX_COLOUR)):
+    for kind in ("concave", "convex"):
+        colour = kind_colour(kind)
         mine = np.flatnonzero(corners.kind == kind)
         if not mine.size:
             continue
         xy = corners.xy[mine]
-        ax.scatter(xy[:, 0], xy[:, 1], s=28, c=colour, marker="o" if kind == "concave" else "D",
-                   zorder=4, label=f"{kind} corners")
+        ax.scatter(xy[:, 0], xy[:, 1], s=28, c=colour, marker=kind_marker(kind), zorder=4,
+                   label=f"{kind} corners")
         for k in mine:
             ax.add_patch(covariance_ellipse(
                 corners.xy[k], corners.cov[k][:2, :2] * ellipse_scale**2, fill=False,

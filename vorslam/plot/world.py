@@ -11,8 +11,8 @@ from matplotlib.patches import PathPatch
 from matplotlib.path import Path as MplPath
 
 from vorslam.geometry import compose, transform_points
+from vorslam.plot.style import KIND_COLOURS, kind_marker
 
-KIND_COLOURS = {"concave": "tab:blue", "convex": "tab:red"}
 WALL_COLOUR = "0.55"
 
 
@@ -46,8 +46,8 @@ def draw_corners(ax, corners, arrow_length: float = 0.35, size: float = 14.0) ->
         if not np.any(mask):
             continue
         xy = corners.xy[mask]
-        ax.scatter(xy[:, 0], xy[:, 1], s=size, color=colour, zorder=4,
-                   label=f"true corners, {kind} ({int(mask.sum())})")
+        ax.scatter(xy[:, 0], xy[:, 1], s=size, color=colour, marker=kind_marker(kind),
+                   zorder=4, label=f"true corners, {kind} ({int(mask.sum())})")
         ax.quiver(xy[:, 0], xy[:, 1], np.cos(corners.phi[mask]), np.sin(corners.phi[mask]),
                   color=colour, angles="xy", scale_units="xy", scale=1.0 / arrow_length,
                   width=0.002, zorder=4)
