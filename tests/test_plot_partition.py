@@ -167,3 +167,24 @@ def test_concave_and_convex_look_the_same_in_every_figure(worlds_dir) -> None:
     for kind in ("concave", "convex"):
         for axes in (ax, scan_ax, part_ax):
             assert facecolour_of(axes, kind) == expected[kind], (kind, axes)
+
+
+def test_the_process_log_example_figure_says_what_it_shows() -> None:
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "process_log.py"
+    spec = importlib.util.spec_from_file_location("process_log_example", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    table = {"ids": np.array([3, 4]), "features": np.array([[0.0, 0.0, 0.8], [2.0, 0.0, 2.4]]),
+             "kind": np.array(["concave", "convex"])}
+    poses = np.c_[np.linspace(0, 2, 10), np.ones(10), np.zeros(10)]
+    fig = module.map_figure("intel.clf", "nn", poses, table, np.array([[0.0, 1.0]]))
+    (ax,) = fig.axes
+    assert "intel.clf" in ax.get_title() and "10 scans" in ax.get_title()
+    assert "[m]" in ax.get_xlabel() and "[m]" in ax.get_ylabel()
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert any("concave" in t for t in labels) and any("convex" in t for t in labels)
+    for kind in ("concave", "convex"):
+        assert facecolour_of(ax, kind) == tuple(np.round(to_rgba(KIND_COLOURS[kind]), 6))
