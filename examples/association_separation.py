@@ -9,7 +9,7 @@ and the loop world. Before every step, for every observed corner with a true cor
   and 20° of phi (world frame, the observation placed with the true pose);
 * the **NN proposal** of the step (from the filter's gate), labelled right or wrong.
 
-Each pair is scored in both modes (``default``: DESIGN step 5 sides over the full
+Each pair is scored in both modes (``default``: docs/method.md step 5 sides over the full
 circle; ``paper``: the observation clipped to the candidate's cell, the candidate's own
 map, the front half plane) with VS, VB, the ICP outlier fraction and the ICP correction;
 VS/VB also for a sweep of the radius ``R`` and the hole-filling ``gap``. Writes every

@@ -1,4 +1,4 @@
-"""EKF cost per step against the number of features (issue: EKF-SLAM core).
+"""EKF cost per step against the number of features.
 
 Median wall time of predict, a batched update with 5 observations, and the augmentation
 of one feature, at n = 50, 200, 500, 1000 features; prints a markdown table and saves

@@ -6,7 +6,7 @@ the middle at 0.1 m per step; each step it sees ~700 wall points (240 deg, 4 m, 
 noise) and the 3-6 pillar corners within 3.5 m. Feature estimates carry a small error
 that changes every step (as EKF corrections would), so nothing is cached across steps.
 
-Timed per step, as the pipeline calls them (DESIGN steps 3 and 9): ``partition_scan``,
+Timed per step, as the pipeline calls them (docs/method.md steps 3 and 9): ``partition_scan``,
 one ``integrate`` per observed corner (its part of the scan in its frame), ``add_feature``
 + ``integrate`` + ``transfer_to_new`` for a corner seen for the first time, and
 ``repartition`` every ``repartition_every`` steps; cutting the scan into its parts (the

@@ -1,4 +1,4 @@
-"""Long-log memory benchmark (issue 9): the Intel log driven N times in a row.
+"""Long-log memory benchmark: the Intel log driven N times in a row.
 
 The streaming claim: a run's memory does not grow with the log's length except for the
 map (features and their local maps). This script concatenates the Intel log
@@ -34,7 +34,8 @@ import numpy as np
 from vorslam.geometry import compose, inverse
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_LOG = REPO.parent / "shared" / "data" / "intel" / "intel-910scans-odom.clf"
+DEFAULT_LOG = (Path(os.environ.get("VORSLAM_SHARED_DATA", REPO.parent / "shared" / "data"))
+               / "intel" / "intel-910scans-odom.clf")
 FLASER_TRAILER = 9  # x y theta odom_x odom_y odom_theta ipc_timestamp hostname logger_timestamp
 
 

@@ -1,6 +1,6 @@
 """Scan-matching speed: one refinement-sized match, and one laser-odometry step on real logs.
 
-1. A refinement-sized match (DESIGN step 6): a source of ~100 points against a target of
+1. A refinement-sized match (docs/method.md step 6): a source of ~100 points against a target of
    ~800 (a simulated cluttered cell seen from two poses), the source 3 cm and 1 degree
    off. Timed three ways: the front door ``scanmatch.match`` (target built inside), the
    target build alone, and ``match_target`` against a target already built and used once
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -30,7 +31,8 @@ from vorslam.geometry import relative
 from vorslam.io.logs import open_log
 from vorslam.odometry import LaserOdometry, LaserOdometryConfig
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("VORSLAM_SHARED_DATA",
+                          Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 LOGS = {"intel": DATA / "intel" / "intel-910scans-odom.clf",
         "mit-csail": DATA / "mit-csail" / "mit-csail.clf.gz"}
 

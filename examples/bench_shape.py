@@ -1,4 +1,4 @@
-"""Shape checks: the cost per candidate pair of VS/VB and of the ICP fitness (issue 7).
+"""Shape checks: the cost per candidate pair of VS/VB and of the ICP fitness.
 
 Realistic pairs come from a simulated arched corridor run (``--steps`` scans, method
 ``vorslam``, default configuration): every call the pipeline makes to ``SLAM._score``
@@ -57,7 +57,7 @@ from vorslam.sim import load_world, simulate  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 WORLD = REPO / "data" / "worlds" / "arched_corridor.geojson"
-VSVB_TARGET_MS = 0.2  # issue 7
+VSVB_TARGET_MS = 0.2  # ms per pair: the cost the shape checks were designed to stay under
 
 
 def repeated_ms(function, repeat: int) -> tuple[float, float]:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -46,7 +47,8 @@ from vorslam.io.runs import ONLINE_TRAJECTORY, TRAJECTORY
 from vorslam.io.tum import read_tum, write_tum
 from vorslam.runner import run_log
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("VORSLAM_SHARED_DATA",
+                          Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 MATCH_TOLERANCE = 1e-3  # s
 
 # name: (raw log or None, kind of reference, reference or the corrected log to perturb,
@@ -73,7 +75,7 @@ METHODS = {
 """``vorslam-paper`` is the paper's configuration (no loops, no standstill skip, the
 literal shape checks) with laser odometry as the prediction: the paper's constant process
 noise on raw wheel odometry is not a configuration anyone would run on these logs, and
-the issue asks for the method, not its odometry."""
+the benchmark measures the method, not its odometry."""
 
 
 def prepare(name: str, seed: int, work: Path) -> tuple[Path, str, Path, float | None] | None:

@@ -20,7 +20,7 @@ import vorslam
 
 
 def pillared_corridor(length: float = 30.0, width: float = 3.0, pitch: float = 2.0) -> dict:
-    """A GeoJSON world (DESIGN section 5): two walls, square pillars along one of them."""
+    """A GeoJSON world (docs/method.md section 5): two walls, square pillars along one of them."""
     half = width / 2
     walls = [
         {"type": "Feature", "properties": {"role": "wall"},

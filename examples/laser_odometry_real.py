@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -28,7 +29,8 @@ from vorslam.io.logs import open_log
 from vorslam.io.tum import write_tum
 from vorslam.odometry import LaserOdometry, LaserOdometryConfig
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "intel"
+DATA = Path(os.environ.get("VORSLAM_SHARED_DATA",
+                          Path(__file__).resolve().parents[1].parent / "shared" / "data")) / "intel"
 MATCH_TOLERANCE = 1e-3  # s
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -47,7 +48,8 @@ from vorslam.io.tum import write_tum
 from vorslam.loops import LoopCloser, LoopConfig
 from vorslam.odometry import LaserOdometry, LaserOdometryConfig
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("VORSLAM_SHARED_DATA",
+                          Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 MATCH_TOLERANCE = 1e-3  # s
 
 # name: (log, kind of reference, reference file or the corrected log to perturb)

@@ -16,7 +16,7 @@ Sensitivity rows: ``Q=sim`` runs the particle filters (40 particles) with the
 simulator's own odometry error as process noise instead of the paper's conservative
 (1 cm, 1 cm, 4°) — a particle filter injects its process noise into the samples, so the
 setting matters more than for an EKF; ``--es-seeds`` adds 10-particle rows with the
-evolution-strategy moves of seeds/004. No run writes the occupancy grid (every method
+evolution-strategy moves of Li et al. 2008. No run writes the occupancy grid (every method
 pays it alike and no metric reads it). "ms/step" is the wall time of the whole run
 (reading, filtering, writing) over its scans.
 
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -50,7 +51,7 @@ WORLDS = ("arched_corridor", "loop")
 EKF_METHODS = ("nn", "jcbb", "vorslam")
 PARTICLE_METHODS = ("fastslam2", "ufastslam")
 PARTICLES = (10, 40, 100)
-INTEL = REPO.parent / "shared" / "data" / "intel"
+INTEL = Path(os.environ.get("VORSLAM_SHARED_DATA", REPO.parent / "shared" / "data")) / "intel"
 
 
 # The simulator's default odometry error per step (1 cm, 1 cm, 1°) as the filter's process
@@ -226,10 +227,11 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-# The paper's claim (seeds/002): 10 iterated-unscented particles do as well as 40 plain
-# FastSLAM ones. Compared seed by seed (the same simulation), since the spread between
-# seeds is far larger than between the methods; the plain filter's own 10 against 40 and
-# the two filters at 10 say whether the claim is about the unscented proposal at all.
+# The claim of the iterated-UPF paper (docs/method.md ref. 6): 10 iterated-unscented
+# particles do as well as 40 plain FastSLAM ones. Compared seed by seed (the same
+# simulation), since the spread between seeds is far larger than between the methods;
+# the plain filter's own 10 against 40 and the two filters at 10 say whether the claim is
+# about the unscented proposal at all.
 PAIRS = ((("ufastslam", 10), ("fastslam2", 40)), (("fastslam2", 10), ("fastslam2", 40)),
          (("ufastslam", 10), ("fastslam2", 10)), (("ufastslam", 10), ("ufastslam", 40)))
 PAIR_METRICS = (("ate_rmse_m", "ATE m", 3), ("final_ate_rmse_m", "ATE final m", 3),
@@ -286,7 +288,7 @@ def main() -> None:
                              "noise as process noise (0: none)")
     parser.add_argument("--es-seeds", type=int, default=0,
                         help="seeds of the 10-particle rows with the evolution-strategy moves "
-                             "of seeds/004 (0: none)")
+                             "of Li et al. 2008 (0: none)")
     parser.add_argument("--no-intel", action="store_true", help="skip the Intel log")
     parser.add_argument("--intel-seeds", type=int, default=2,
                         help="filter seeds of the particle filters on Intel")

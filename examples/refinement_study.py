@@ -1,4 +1,4 @@
-"""The refinement study (scan-matching issue): are ICP-refined corner observations better
+"""The refinement study: are ICP-refined corner observations better
 than the raw corners, and do they lower the ATE?
 
 For the arched corridor and the loop world, 10 seeds each, both odometry-noise profiles
@@ -6,9 +6,9 @@ For the arched corridor and the loop world, 10 seeds each, both odometry-noise p
 method (``--method``, default nn, so the refinement is judged alone), refinement off and
 on. Per refined observation its error against the true corner (robot frame, from the
 true pose) is compared with the raw corner's error on the same observation, and both
-NEES with their own covariances; with ``--method vorslam`` (shape checks on, issue 7)
+NEES with their own covariances; with ``--method vorslam`` (shape checks on)
 the association accuracy of each run against the truth too (wrong accepted, precision,
-recall; DESIGN section 5). Loop closure (added after this study) is off unless
+recall; docs/method.md section 5). Loop closure (added after this study) is off unless
 ``--loops``: the study measures the refinement, and the loop closer's corrections would
 mix in. ``--steps``, ``--worlds`` and ``--profiles`` make a reduced study. Results are
 appended to a JSON-lines file as runs finish (a re-run skips finished runs); the summary
@@ -85,7 +85,7 @@ def _nees(z: np.ndarray, cov: np.ndarray, truth: np.ndarray) -> float:
 
 
 def association_counts(records, sim) -> dict:
-    """Association accuracy of a run against the simulator's truth (DESIGN section 5)."""
+    """Association accuracy of a run against the simulator's truth (docs/method.md section 5)."""
     rows = [(record.index, row) for record in records for row in record.associations]
     if not rows:
         return association_accuracy(*[np.zeros(0, dtype=int)] * 4, np.zeros(0, str)).as_dict()

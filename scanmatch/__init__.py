@@ -1,6 +1,6 @@
 """2D scan matching on top of kiss-icp, with covariance and failure detection.
 
-A leaf package (DESIGN section 4): it imports numpy, scipy's KD-tree and kiss-icp, nothing
+A leaf package (docs/method.md section 4): it imports numpy, scipy's KD-tree and kiss-icp, nothing
 of ``vorslam``. Poses are ``(x, y, theta)`` in metres and radians; a registration returns
 the pose that maps the source points into the target frame (``target ≈ pose ⊕ source``).
 

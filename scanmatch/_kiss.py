@@ -5,7 +5,7 @@ at z = 0 and the 3D result is projected back to SE(2) after checking that z, rol
 pitch stayed (numerically) zero. What kiss-icp does not report — whether it found any
 correspondence, whether the result is planar, a 2D pose — this adapter adds.
 
-Pitfall (DESIGN step 6): kiss-icp looks for the nearest neighbour of a point only in the
+Pitfall (docs/method.md step 6): kiss-icp looks for the nearest neighbour of a point only in the
 27 voxels around the point's own voxel. A neighbour farther than one voxel size may lie
 outside them, so with ``max_correspondence_distance > voxel_size`` correspondences are
 silently lost and the registration stops short. This adapter does not forbid it (the

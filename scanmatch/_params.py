@@ -1,7 +1,7 @@
 """Declaring and validating configuration parameters (copy of ``vorslam/params.py``).
 
 Kept in step with ``vorslam/params.py``: ``scanmatch`` is a leaf package that imports
-nothing of ``vorslam`` (DESIGN section 4), so it carries this copy; the only difference
+nothing of ``vorslam`` (docs/method.md section 4), so it carries this copy; the only difference
 is that an invalid value raises a plain ``ValueError`` instead of ``vorslam``'s
 ``ConfigError`` (which derives from ``ValueError``, so callers catch both alike).
 
@@ -9,7 +9,7 @@ Every module keeps its parameters in one small frozen dataclass whose fields are
 with :func:`param`: a default, a unit, a one-line meaning and the valid range. The
 composed configuration (:mod:`vorslam.config`) dumps them as commented TOML and
 validates every value against that range. The leaf packages ``segmentation`` and
-``scanmatch`` import nothing of ``vorslam`` (DESIGN section 4) and carry a copy of this
+``scanmatch`` import nothing of ``vorslam`` (docs/method.md section 4) and carry a copy of this
 file as ``_params.py``; keep the three in step.
 """
 

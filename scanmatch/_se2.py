@@ -1,4 +1,5 @@
-"""The few SE(2) helpers ``scanmatch`` needs (a leaf package keeps its own, DESIGN section 4).
+"""The few SE(2) helpers ``scanmatch`` needs (a leaf package keeps its own: docs/method.md
+section 4).
 
 Poses are ``(3,)`` arrays ``(x, y, theta)`` in metres and radians; ``a ⊕ b`` expresses pose
 ``b`` (given in frame ``a``) in ``a``'s parent frame. Angles are wrapped to ``(-pi, pi]``

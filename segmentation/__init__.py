@@ -1,4 +1,4 @@
-"""Corner features with covariance from 2D laser scans (DESIGN section 3, step 2).
+"""Corner features with covariance from 2D laser scans (docs/method.md step 2).
 
 A leaf package: it imports numpy and scipy only, nothing of ``vorslam``.
 

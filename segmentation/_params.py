@@ -1,7 +1,7 @@
 """Declaring and validating configuration parameters (a copy of ``vorslam/params.py``).
 
 Kept in step with ``vorslam/params.py``: ``segmentation`` is a leaf package and imports
-nothing of ``vorslam`` (DESIGN section 4), so the only difference is that
+nothing of ``vorslam`` (docs/method.md section 4), so the only difference is that
 :func:`check_section` raises a plain ``ValueError`` instead of ``vorslam``'s
 ``ConfigError`` (which derives from ``ValueError``).
 
@@ -9,7 +9,7 @@ Every module keeps its parameters in one small frozen dataclass whose fields are
 with :func:`param`: a default, a unit, a one-line meaning and the valid range. The
 composed configuration (:mod:`vorslam.config`) dumps them as commented TOML and
 validates every value against that range. The leaf packages ``segmentation`` and
-``scanmatch`` import nothing of ``vorslam`` (DESIGN section 4) and carry a copy of this
+``scanmatch`` import nothing of ``vorslam`` (docs/method.md section 4) and carry a copy of this
 file as ``_params.py``; keep the three in step.
 """
 

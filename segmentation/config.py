@@ -1,4 +1,4 @@
-"""Parameters of corner extraction (DESIGN section 3, step 2).
+"""Parameters of corner extraction (docs/method.md step 2).
 
 Every field carries its unit, meaning and valid range (``segmentation/_params.py``). The
 thresholds of the line fit are in units of the laser range noise ``sigma(r)`` of the

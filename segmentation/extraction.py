@@ -1,4 +1,4 @@
-"""Scan → points → line segments → corner features with covariance (DESIGN 3, step 2).
+"""Scan → points → line segments → corner features with covariance (docs/method.md step 2).
 
 :func:`extract` is the package's one entry point. In order:
 
@@ -96,7 +96,7 @@ class Segments:
 
 @dataclass(frozen=True, eq=False)
 class Corners:
-    """Corner features of one scan, robot frame (DESIGN section 2).
+    """Corner features of one scan, robot frame (docs/method.md section 2).
 
     Attributes:
         xy: ``(M, 2)`` vertex, m.

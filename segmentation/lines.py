@@ -1,4 +1,4 @@
-"""From ordered laser beams to line segments with covariance (DESIGN section 3, step 2).
+"""From ordered laser beams to line segments with covariance (docs/method.md step 2).
 
 All functions work in the **laser frame** (sensor at the origin), where a point is
 ``r (cos b, sin b)`` for a beam at angle ``b`` and only its range ``r`` is noisy; the

@@ -1,9 +1,9 @@
 """Consistency of the whole filter (simulator, corner extraction, EKF) by Monte Carlo NEES.
 
-The lecture in ``seeds/000_...`` calls it the consistency problem: with the oracle
-association and the filter's process noise equal to the simulator's odometry noise, the
-robot NEES averaged over Monte Carlo runs must stay inside its 95 % band; with a process
-noise that is too small it must not.
+Neira's lecture "The scaling problem" (docs/method.md ref. 2) calls it the consistency
+problem: with the oracle association and the filter's process noise equal to the
+simulator's odometry noise, the robot NEES averaged over Monte Carlo runs must stay inside
+its 95 % band; with a process noise that is too small it must not.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Loop closure inside the SLAM pipeline (DESIGN step 10) on the loop world's two laps.
+"""Loop closure inside the SLAM pipeline (docs/method.md step 10) on the loop world's two laps.
 
 With laser odometry as the prediction (as on real logs) the filtered trajectory drifts
 by about a metre over the first lap; the loop closer's pose graph must close the second

@@ -1,6 +1,6 @@
-"""Robustness suite (issue 9): awkward but real-world logs run end to end through
+"""Robustness suite: awkward but real-world logs run end to end through
 :func:`vorslam.runner.run_log` or the ``vorslam`` CLI, and the outputs checked against the
-DESIGN section 5 contract and against the simulator's truth.
+docs/method.md section 5 contract and against the simulator's truth.
 
 Cases: every beam invalid; duplicated and non-increasing timestamps; the beam count
 changing mid-log; a robot standing still for 1000 scans; SIGTERM in the middle of a run
@@ -83,7 +83,7 @@ def flaser_line(ranges, odom, stamp: str) -> str:
 
 
 def check_outputs(out: Path, scans: int) -> dict:
-    """Every DESIGN-5 file exists and parses; the per-scan files hold ``scans`` rows that
+    """Every result file (README) exists and parses; the per-scan files hold ``scans`` rows that
     agree with each other and with the summary. Returns the summary."""
     for name in RUN_FILES:
         assert (out / name).is_file(), name
@@ -174,9 +174,9 @@ EARLIER_AT = 30  # gets a stamp 1 s before its predecessor's
 @pytest.mark.parametrize("simulated", [True, False], ids=["odometry", "laser-odometry"])
 def test_duplicated_and_nonincreasing_timestamps(tmp_path: Path, room: Simulation,
                                                  simulated: bool, capsys) -> None:
-    """The readers report such timestamps (counted, never reordered, no error; DESIGN 5):
-    the run keeps the log order and the stamps verbatim, counts the steps exactly, and the
-    trajectory stays on the truth (a zero time step does not break the prediction)."""
+    """The readers report such timestamps (counted, never reordered, no error; docs/method.md
+    section 5): the run keeps the log order and the stamps verbatim, counts the steps exactly,
+    and the trajectory stays on the truth (a zero time step does not break the prediction)."""
     stamps = [f"{0.2 * k:.1f}" for k in range(ROOM_STEPS)]
     for k in DUPLICATED_AT:
         stamps[k] = stamps[k - 1]

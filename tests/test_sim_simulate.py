@@ -1,5 +1,5 @@
 """Simulated runs end to end: determinism, independent random streams, the written files in
-the DESIGN formats, reading them back, and the ``simulate`` and ``demo`` commands."""
+the documented formats, reading them back, and the ``simulate`` and ``demo`` commands."""
 
 from __future__ import annotations
 

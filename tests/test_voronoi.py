@@ -1,5 +1,5 @@
 """Voronoi cells and local maps: against brute force, conservation laws and the containment
-theorem (DESIGN section 3, steps 3 and 9)."""
+theorem (docs/method.md steps 3 and 9)."""
 
 from __future__ import annotations
 

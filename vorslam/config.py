@@ -57,7 +57,7 @@ class Config:
             check_section(getattr(self, name), name)
 
 
-# (name, section class) in the order of DESIGN section 3; the TOML dump follows it.
+# (name, section class) in the order of docs/method.md section 3; the TOML dump follows it.
 CONFIG_SECTIONS: tuple[tuple[str, type], ...] = tuple(
     (f.name, f.default_factory) for f in dataclasses.fields(Config)  # type: ignore[misc]
 )

@@ -1,4 +1,4 @@
-"""EKF-SLAM over corner features: state ``X = [x_r; f_1; ...; f_n]`` (DESIGN section 2).
+"""EKF-SLAM over corner features: state ``X = [x_r; f_1; ...; f_n]`` (docs/method.md section 2).
 
 The state vector and covariance live in buffers whose capacity grows geometrically, so
 adding a feature copies nothing but its own rows; the active parts are views. Every
@@ -361,7 +361,7 @@ class EKF:
         """Add the feature ``x_r ⊕ z`` observed as ``z (3,)`` with covariance ``noise (3, 3)``.
 
         The new rows of ``P`` are the full cross-covariance from the Jacobians of ``x_r ⊕ z``
-        (DESIGN step 8). Returns the new feature's id.
+        (docs/method.md step 8). Returns the new feature's id.
         """
         if self._n == self.capacity:
             self._grow()

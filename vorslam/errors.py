@@ -29,7 +29,7 @@ class LogFormatError(VorSLAMError, ValueError):
 
 
 class WorldFormatError(VorSLAMError, ValueError):
-    """A world file does not follow the world-file contract (DESIGN section 5)."""
+    """A world file does not follow the world-file contract (docs/method.md section 5)."""
 
     def __init__(self, path: str, reason: str) -> None:
         self.path = str(path)

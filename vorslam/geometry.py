@@ -1,6 +1,6 @@
 """SE(2) geometry: poses ``(x, y, theta)`` in metres and radians, with Jacobians.
 
-Notation of DESIGN section 2: ``a ⊕ b`` composes poses (``b`` expressed in frame ``a``),
+Notation of docs/method.md section 2: ``a ⊕ b`` composes poses (``b`` expressed in frame ``a``),
 ``⊖a`` inverts. Every function accepts a single pose ``(3,)`` or a stack ``(..., 3)``
 and broadcasts; Jacobians are returned for single poses as ``(3, 3)`` arrays (stacked
 inputs give ``(..., 3, 3)``). Angles are wrapped to ``(-pi, pi]`` by :func:`wrap_angle`.

@@ -1,4 +1,5 @@
-"""Laser odometry: each scan registered against a voxel map of the recent scans (DESIGN step 1).
+"""Laser odometry: each scan registered against a voxel map of the recent scans
+(docs/method.md step 1).
 
 The prediction source ``predict_source = "scanmatch"``: a :class:`LaserOdometry` keeps a
 kiss-icp voxel map of the last scans within ``map_radius`` of the robot, in an odometry

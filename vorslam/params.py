@@ -4,7 +4,7 @@ Every module keeps its parameters in one small frozen dataclass whose fields are
 with :func:`param`: a default, a unit, a one-line meaning and the valid range. The
 composed configuration (:mod:`vorslam.config`) dumps them as commented TOML and
 validates every value against that range. The leaf packages ``segmentation`` and
-``scanmatch`` import nothing of ``vorslam`` (DESIGN section 4) and carry a copy of this
+``scanmatch`` import nothing of ``vorslam`` (docs/method.md section 4) and carry a copy of this
 file as ``_params.py``; keep the three in step.
 """
 

@@ -1,4 +1,4 @@
-"""Refinement of a corner observation by scan matching (paper eq. 17, DESIGN step 6).
+"""Refinement of a corner observation by scan matching (paper eq. 17, docs/method.md step 6).
 
 For an accepted pair (map feature ``f_i``, observed corner ``z_j``), the part ``o'_j`` of
 the scan inside the feature's global cell ``VP_i`` is registered against the feature's

@@ -1,4 +1,5 @@
-"""Voronoi cells of the feature map and the dense local maps they hold (DESIGN 1, 3.3, 3.9).
+"""Voronoi cells of the feature map and the dense local maps they hold (docs/method.md
+section 1, steps 3 and 9).
 
 The plane is divided by the Voronoi diagram of the corner features' vertices: the global
 cell ``VP_i`` of feature ``i`` holds the points nearer to its vertex ``(x_i, y_i)`` than to
@@ -54,7 +55,7 @@ STATS_KEYS = (
 
 @dataclass(frozen=True)
 class LocalMapConfig:
-    """Local dense maps: voxel size, per-cell cap, re-partition period (DESIGN step 9)."""
+    """Local dense maps: voxel size, per-cell cap, re-partition period (docs/method.md step 9)."""
 
     voxel_size: float = param(
         0.05, unit="m", min=0.005, max=1.0,
@@ -69,7 +70,7 @@ class LocalMapConfig:
     repartition_every: int = param(
         50, unit="steps", min=1,
         doc="re-partition all local maps every this many steps, as EKF corrections move the "
-            "cell borders (DESIGN step 9)")
+            "cell borders (docs/method.md step 9)")
     max_point_distance: float = param(
         10.0, unit="m", min=0.0,
         doc="points farther than this from their feature's vertex are not stored (the "
@@ -117,7 +118,7 @@ def _nearest_brute(points: np.ndarray, sites: np.ndarray) -> np.ndarray:
 
 
 def partition_scan(points_robot: np.ndarray, corners_robot: np.ndarray) -> np.ndarray:
-    """Split a scan by the Voronoi diagram of its observed corners (DESIGN step 3).
+    """Split a scan by the Voronoi diagram of its observed corners (docs/method.md step 3).
 
     Args:
         points_robot: ``(N, 2)`` scan points, robot frame, m.
@@ -349,7 +350,7 @@ class _VoxelGrid:
 
 
 class LocalMaps:
-    """The local dense maps of all features, each in its feature's frame (DESIGN step 9).
+    """The local dense maps of all features, each in its feature's frame (docs/method.md step 9).
 
     Feature poses are never stored here: every call that needs them takes the current map
     estimate ``features_world (n, 3)`` (world frame, m, rad) with the feature ``ids (n,)``,
@@ -399,7 +400,7 @@ class LocalMaps:
 
     def integrate(self, fid: int, points_feature: np.ndarray, features_world: np.ndarray,
                   ids: Iterable[int]) -> int:
-        """Add observed points to feature ``fid``'s local map (DESIGN step 9).
+        """Add observed points to feature ``fid``'s local map (docs/method.md step 9).
 
         Args:
             fid: the feature the points were observed around (it must be among ``ids``).
@@ -521,7 +522,7 @@ class LocalMaps:
 
     def transfer_to_new(self, new_fid: int, features_world: np.ndarray, ids: Iterable[int],
                         radius: float | None = None) -> int:
-        """Re-partition after feature ``new_fid`` was added (DESIGN step 9).
+        """Re-partition after feature ``new_fid`` was added (docs/method.md step 9).
 
         The voxels of the maps of the features within ``radius`` (m) of the new vertex
         that now lie in ``VP_new`` move to ``new_fid``'s map, re-expressed in its frame; a

@@ -1,4 +1,4 @@
-"""Shape-checked association (DESIGN section 3, step 5): nearest neighbour proposes, the
+"""Shape-checked association (docs/method.md step 5): nearest neighbour proposes, the
 shape of the surroundings decides.
 
 For a candidate pair ``(f_i, f'_j)`` the map side (the local maps around ``f_i`` in
@@ -39,7 +39,7 @@ class ShapeCheckConfig:
 
     mode: str = param(
         "default", unit="", choices=("default", "paper"),
-        doc="'default': the sides of DESIGN step 5 over the full circle; 'paper': the "
+        doc="'default': the sides of docs/method.md step 5 over the full circle; 'paper': the "
             "observation clipped to the candidate's Voronoi cell, the candidate's own local "
             "map, only the half plane in front of the corner")
     radius: float = param(4.0, unit="m", min=0.1,
@@ -91,7 +91,7 @@ class ShapeCheckConfig:
         "veto", unit="", choices=("veto", "nearest", "best"),
         doc="which candidate an observation gets: 'veto' = NN's proposal unless its check "
             "fails (then none), 'nearest' = the nearest candidate (D²) that passes, "
-            "'best' = the passing candidate with the best score (DESIGN's wording); the "
+            "'best' = the passing candidate with the best score; the "
             "study measured 'best' accepting more wrong pairs than NN alone")
     icp_every_method: bool = param(
         False, unit="",

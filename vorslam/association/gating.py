@@ -1,5 +1,5 @@
 """Individual compatibility (the Mahalanobis gate with descriptors), nearest neighbour, and
-the distinctness test that a new corner must pass (DESIGN section 3, steps 4 and 8)."""
+the distinctness test that a new corner must pass (docs/method.md steps 4 and 8)."""
 
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ def individual_compatibility(
 
 
 def nearest_neighbour(gating: Gating) -> tuple[np.ndarray, np.ndarray]:
-    """Gated NN with at most one observation per feature (DESIGN step 4).
+    """Gated NN with at most one observation per feature (docs/method.md step 4).
 
     Returns ``(assigned, conflict)``: ``assigned (m,)`` the feature slot of every
     observation or -1; ``conflict (m,)`` True where the observation lost its NN feature to

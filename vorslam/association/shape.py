@@ -174,7 +174,7 @@ def front_half_plane(bins: int) -> np.ndarray:
 
 def map_side(local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray, slot: int,
              radius: float, with_neighbours: bool = True) -> np.ndarray:
-    """The map side of a pair (DESIGN step 5): ``(N, 2)`` points in the frame ``F_fi`` of
+    """The map side of a pair (docs/method.md step 5): ``(N, 2)`` points in the frame ``F_fi`` of
     the feature in ``slot``, within ``radius`` m of its vertex.
 
     The feature's own local map together with (``with_neighbours``) the local maps of the
@@ -206,7 +206,7 @@ def map_side(local_maps: LocalMaps, features_world: np.ndarray, ids: np.ndarray,
 
 def observation_side(points_robot: np.ndarray, corner_robot: np.ndarray,
                      radius: float) -> np.ndarray:
-    """The observation side of a pair (DESIGN step 5): the scan's ``(N, 2)`` robot-frame
+    """The observation side of a pair (docs/method.md step 5): the scan's ``(N, 2)`` robot-frame
     points within ``radius`` m of the observed corner ``(3,)``, in its frame ``F_f'j``."""
     local = inverse_transform_points(corner_robot, points_robot)
     return local[np.hypot(local[:, 0], local[:, 1]) <= radius]

@@ -58,7 +58,7 @@ Plan format (paths are relative to the plan file's folder)::
 ``method = "oracle"`` is for simulated inputs only: the job builds the oracle association
 from the simulation's truth (:func:`vorslam.batch.job.simulation_oracle`).
 
-Outputs: ``DIR/<job-id>/`` holds the run's files (DESIGN section 5), ``eval.json`` (as
+Outputs: ``DIR/<job-id>/`` holds the run's files (docs/method.md section 5), ``eval.json`` (as
 ``vorslam eval`` writes it) and, written atomically and last, ``job.json`` (the job's row,
 its parameters, status, error and traceback, and where it ran). ``DIR/results.csv`` has one
 row per job: parameters, grid values, ``status`` (ok / failed / not run), ``error``,

@@ -1,4 +1,4 @@
-"""Options shared by several commands: log reading (DESIGN section 5) and configuration."""
+"""Options shared by several commands: log reading (docs/method.md section 5) and configuration."""
 
 from __future__ import annotations
 

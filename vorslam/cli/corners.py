@@ -1,5 +1,5 @@
 """``vorslam corners LOG -o FILE.csv``: the corner features of every scan of a log, with
-their covariance (DESIGN sections 3 step 2 and 5)."""
+their covariance (docs/method.md step 2 and section 5)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """``vorslam info LOG [--json] [--lenient]``: scans, beams, field of view, duration, odometry,
-bad lines and timestamp problems of a laser log (DESIGN section 5)."""
+bad lines and timestamp problems of a laser log (docs/method.md section 5)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``vorslam run LOG -o DIR``: SLAM over a whole log, writing the DESIGN section 5 files."""
+"""``vorslam run LOG -o DIR``: SLAM over a whole log, writing the result files the README lists."""
 
 from __future__ import annotations
 

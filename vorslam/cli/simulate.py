@@ -1,5 +1,5 @@
 """``vorslam simulate``: drive a world's path with a simulated URG-04LX and noisy odometry,
-and write the log with its ground truth (DESIGN section 5)."""
+and write the log with its ground truth (docs/method.md section 5)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Association accuracy against simulator truth, with the definitions of DESIGN section 5.
+"""Association accuracy against simulator truth, with the definitions of docs/method.md section 5.
 
 An observation's true corner is the true corner nearest to it (transformed by the true
 pose) within 0.15 m, or none; a map feature's true corner is that of the observation that
@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from vorslam.geometry import transform_points
 
-TRUE_CORNER_RADIUS = 0.15  # m, DESIGN section 5
+TRUE_CORNER_RADIUS = 0.15  # m, docs/method.md section 5
 
 
 def label_observations(

@@ -1,6 +1,7 @@
 """Particle-filter baselines over the corner features: FastSLAM 2.0 (``fastslam2``) and
-the iterated unscented FastSLAM of seeds/002 (``ufastslam``), with the adaptive
-resampling and the optional evolution-strategy moves of seeds/004.
+the iterated unscented FastSLAM (``ufastslam``) of an iterated unscented particle filter
+paper (docs/method.md refs. 5, 6), with the adaptive resampling and the optional
+evolution-strategy moves of Li et al. 2008 (ref. 7).
 
 ``vorslam.runner.make_slam`` builds :class:`FastSLAM` for those two methods; it takes
 scans through ``step(scan)`` like :class:`vorslam.pipeline.SLAM`.

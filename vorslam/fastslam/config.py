@@ -14,12 +14,12 @@ class FastSLAMConfig:
 
     particles: int = param(
         40, unit="particles", min=1, max=100000,
-        doc="number of particles N (seeds/002: FastSLAM needed 40 where the iterated "
-            "unscented filter needed 10)")
+        doc="number of particles N (the iterated-UPF paper, docs/method.md ref. 6: FastSLAM "
+            "needed 40 where the iterated unscented filter needed 10)")
     resample_threshold: float = param(
         0.6, unit="N", min=0.0, max=1.0,
         doc="resample (systematic) only when N_eff = 1/sum(w^2) drops below this fraction "
-            "of N (seeds/004: 0.6; 1 = every step, 0 = never)")
+            "of N (Li et al. 2008: 0.6; 1 = every step, 0 = never)")
     new_feature_log_likelihood: float = param(
         -5.0, unit="log(1/(m^2 rad))",
         doc="log p0: an observation whose most likely gated feature has a lower "
@@ -31,7 +31,7 @@ class FastSLAMConfig:
     distinct_test: bool = param(
         True, unit="",
         doc="a would-be new feature must also pass the position-only distinctness test of "
-            "DESIGN step 8 against the particle's features (else it is rejected)")
+            "docs/method.md step 8 against the particle's features (else it is rejected)")
     data_association: str = param(
         "ml", unit="", choices=("ml", "oracle"),
         doc="'ml': per-particle maximum likelihood; 'oracle': simulator truth (tests only; "
@@ -61,24 +61,25 @@ class FastSLAMConfig:
     proposal_iterations: int = param(
         3, unit="iterations", min=1, max=50,
         doc="ufastslam: iterations of the sigma-point measurement update of the proposal "
-            "(seeds/002's iterated update; 1 = the plain unscented proposal). fastslam2 "
+            "(the iterated update of docs/method.md ref. 6; 1 = the plain unscented "
+            "proposal). fastslam2 "
             "linearises once (Montemerlo's FastSLAM 2.0)")
     evolution: bool = param(
         False, unit="",
-        doc="after each resampling, move particles by the evolution strategy of seeds/004 "
+        doc="after each resampling, move particles by the evolution strategy of Li et al. 2008 "
             "(crossover and mutation of poses, accepted by their likelihood)")
     crossover_p1: float = param(
         0.85, unit="", min=0.0, max=1.0,
-        doc="ES: crossover probability of pairs below the mean fitness (seeds/004 eq. 19)")
+        doc="ES: crossover probability of pairs below the mean fitness (Li et al. 2008, eq. 19)")
     crossover_p2: float = param(
         0.65, unit="", min=0.0, max=1.0,
-        doc="ES: crossover probability of the fittest pair (seeds/004 eq. 19)")
+        doc="ES: crossover probability of the fittest pair (Li et al. 2008, eq. 19)")
     mutation_p1: float = param(
         0.1, unit="", min=0.0, max=1.0,
-        doc="ES: mutation probability p_m1 of seeds/004 eq. 19")
+        doc="ES: mutation probability p_m1 of Li et al. 2008, eq. 19")
     mutation_p2: float = param(
         0.001, unit="", min=0.0, max=1.0,
-        doc="ES: mutation probability p_m2 of seeds/004 eq. 19 (lost in the paper's text; "
+        doc="ES: mutation probability p_m2 of Li et al. 2008, eq. 19 (lost in the paper's text; "
             "the adaptive-GA value)")
     evolution_sigma_xy: float = param(
         0.01, unit="m", min=0.0,

@@ -1,4 +1,4 @@
-"""Evolution-strategy moves against sample impoverishment (seeds/004, section II.D).
+"""Evolution-strategy moves against sample impoverishment (Li et al. 2008, section II.D).
 
 After a resampling many particles are copies of a few. Crossover mixes the poses of
 random pairs, ``c1 = κ s1 + (1 − κ) s2 + τ`` (``κ ~ U[0, 1]``, ``τ ~ N(0, Σ)``); a child is
@@ -37,7 +37,7 @@ class EvolutionResult:
 
 def adaptive_probability(fitness: np.ndarray, high: float, low: float, decreasing: bool,
                          population: np.ndarray | None = None) -> np.ndarray:
-    """Adaptive probabilities of seeds/004 eq. 19 for fitness values ``(k,)`` in (0, 1].
+    """Adaptive probabilities of Li et al. 2008, eq. 19 for fitness values ``(k,)`` in (0, 1].
 
     The mean and maximum are those of ``population`` (default ``fitness`` itself). Below
     the mean fitness the probability is ``high``. At or above it, crossover

@@ -1,8 +1,8 @@
 """The particle filters: FastSLAM 2.0 (``--method fastslam2``) and the iterated unscented
-FastSLAM of seeds/002 (``--method ufastslam``), over the same corner features, the same
-observation model (paper eq. 12) and the same outputs as the EKF methods.
+FastSLAM (``--method ufastslam``, docs/method.md refs. 5, 6), over the same corner
+features, the same observation model (paper eq. 12) and the same outputs as the EKF methods.
 
-One step, in order (compare DESIGN section 3):
+One step, in order (compare docs/method.md section 3):
 
 1. **Predict** every particle with the odometry (or laser-odometry) increment and the
    configured process noise: ``N(x ⊕ u, J Q Jᵀ)`` (``fastslam2``) or its unscented
@@ -17,9 +17,10 @@ One step, in order (compare DESIGN section 3):
    feature. At most one corner per feature (the more likely one wins, the other is
    ``rejected``).
 4. **Proposal**: the predicted pose updated with the particle's associated corners —
-   linearised once (FastSLAM 2.0) or by the iterated sigma-point update of seeds/002 —
+   linearised once (FastSLAM 2.0) or by the iterated sigma-point update of the iterated-UPF
+   paper (docs/method.md ref. 6) —
    and the new pose drawn from it. A would-be new feature must then pass, seen from the
-   drawn pose, the position-only distinctness test of DESIGN step 8 (else it is
+   drawn pose, the position-only distinctness test of docs/method.md step 8 (else it is
    ``rejected``): within a particle the pose is known, so the test is not diluted by the
    prediction's spread (which made it reject a good share of genuinely new corners).
 5. **Weights**: ``w ← w · N(ν; 0, L)`` of the associated corners (the proposal's
@@ -27,7 +28,7 @@ One step, in order (compare DESIGN section 3):
 6. **Features**: an EKF (``fastslam2``) or unscented (``ufastslam``) update of every
    associated feature from the drawn pose; new features from ``x ⊕ z``.
 7. **Resample** (systematic) when ``N_eff < resample_threshold · N``, then optionally
-   the evolution-strategy moves of seeds/004.
+   the evolution-strategy moves of Li et al. 2008.
 
 Particles share their maps (:class:`~vorslam.fastslam.persistent.PersistentMap`) and
 their paths (:class:`~vorslam.fastslam.persistent.PathNode`): resampling copies
@@ -100,7 +101,7 @@ DECISIONS = (MATCHED, NEW, REJECTED)
 _MATCHED, _NEW, _REJECTED = 0, 1, 2
 REASONS = ("", "lost_conflict", "not_distinct", "no_true_corner", "below_new_feature_likelihood")
 _NONE, _CONFLICT, _NOT_DISTINCT, _NO_TRUTH, _UNLIKELY = range(5)
-# is_distinct's neighbourhood (DESIGN step 8): features farther than this are distinct.
+# is_distinct's neighbourhood (docs/method.md step 8): features farther than this are distinct.
 _DISTINCT_RADIUS = 3.0
 _EYE3 = np.eye(3)
 _ZERO3 = np.zeros(3)
@@ -490,7 +491,7 @@ class FastSLAM:
         """``(N, m)``: the new corner, seen from the particle's drawn pose ``(N, 3)``, lies
         inside the position gate of one of the particle's features ``means (N, K, 3)``,
         ``covs (N, K, 3, 3)`` (where ``valid (N, K)``): paper eqs. 13-14, position only,
-        any kind (DESIGN step 8). Within a particle the pose is known and the features
+        any kind (docs/method.md step 8). Within a particle the pose is known and the features
         are independent of it: ``C_D = B_z R B_zᵀ + Σ_f``."""
         z = observations.z
         _, jac_z = compose_jacobians(poses[:, None, :], z[None])  # (N, m, 3, 3)

@@ -1,13 +1,13 @@
 """Batched Gaussian algebra of the particle filters: likelihoods, the robot-pose
-proposals (FastSLAM 2.0's linearised one and the iterated unscented one of seeds/002),
-and the per-feature updates (EKF and unscented).
+proposals (FastSLAM 2.0's linearised one and the iterated unscented one of the iterated-UPF
+paper, docs/method.md ref. 6), and the per-feature updates (EKF and unscented).
 
 Everything is vectorised over particles: a step's observations are stacked into one
 ``3m``-dimensional measurement per particle, and an observation a particle does not
 associate is masked out by a zero Jacobian row, a zero innovation and an identity noise
 block (it then changes nothing and its likelihood term is removed explicitly).
 
-Observation model (paper eq. 12, DESIGN section 2): ``z = ⊖x_r ⊕ f`` in the robot frame.
+Observation model (paper eq. 12, docs/method.md section 2): ``z = ⊖x_r ⊕ f`` in the robot frame.
 """
 
 from __future__ import annotations
@@ -219,7 +219,7 @@ def _observe_sigma(points: np.ndarray, matched: Matched) -> np.ndarray:
 
 def unscented_proposal(pose_mean: np.ndarray, pose_cov: np.ndarray, matched: Matched,
                        weights: UnscentedWeights, iterations: int = 1) -> Proposal:
-    """The iterated sigma-point proposal of seeds/002 (section 3.1.2).
+    """The iterated sigma-point proposal (docs/method.md ref. 6, its section 3.1.2).
 
     The first pass is the unscented Kalman update of the predicted pose with the stacked
     associated observations (the feature uncertainty ``H_f Σ_f H_fᵀ`` added to the
@@ -332,7 +332,7 @@ def feature_update_ekf(pose: np.ndarray, mean: np.ndarray, cov: np.ndarray, z: n
 def feature_update_unscented(pose: np.ndarray, mean: np.ndarray, cov: np.ndarray,
                              z: np.ndarray, noise: np.ndarray, weights: UnscentedWeights
                              ) -> tuple[np.ndarray, np.ndarray]:
-    """Unscented update of features (seeds/004 eqs. 14-16); arguments as
+    """Unscented update of features (Li et al. 2008, eqs. 14-16); arguments as
     :func:`feature_update_ekf`. The observation model is affine in the feature for a known
     pose, so this equals the EKF update up to rounding (a test checks it)."""
     points = sigma_points(mean, cov, weights, POSE_ANGLES)  # (P, K, 3)
@@ -374,7 +374,7 @@ def feature_init_unscented(pose: np.ndarray, z: np.ndarray, noise: np.ndarray,
 def observation_log_likelihood(pose: np.ndarray, matched: Matched) -> np.ndarray:
     """``(N,)`` log-likelihood of the associated observations for *fixed* poses
     ``(N, 3)``: ``Σ_j log N(z_j; ⊖x ⊕ f_j, H_f Σ_f H_fᵀ + R_j)`` (the ES fitness of
-    seeds/004)."""
+    Li et al. 2008)."""
     n, m = matched.mask.shape
     if m == 0:
         return np.zeros(n)

@@ -33,7 +33,7 @@ def _frozen(array: np.ndarray) -> np.ndarray:
 
 
 class Landmark(NamedTuple):
-    """One particle's estimate of one corner feature (DESIGN section 2); immutable (an
+    """One particle's estimate of one corner feature (docs/method.md section 2); immutable (an
     update makes a new landmark) and compared by identity only.
 
     Attributes:

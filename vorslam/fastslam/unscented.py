@@ -1,4 +1,4 @@
-"""The unscented transform (seeds/004 eqs. 3-6), batched, with angle components.
+"""The unscented transform (Li et al. 2008, eqs. 3-6), batched, with angle components.
 
 Sigma points ``χ_0 = m``, ``χ_i = m ± γ S_i`` (``S Sᵀ = P``, ``γ = sqrt(L + λ)``,
 ``λ = α² (L + κ) − L``) and weights ``W_0^m = λ / (L + λ)``,
@@ -120,7 +120,7 @@ def unscented_transform(
     angles_out: Sequence[int] = (),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean ``(..., D)``, covariance ``(..., D, D)`` and cross-covariance ``(..., L, D)`` of
-    ``y = function(x)`` for ``x ~ N(mean (..., L), cov (..., L, L))`` (seeds/004 eqs. 3-6).
+    ``y = function(x)`` for ``x ~ N(mean (..., L), cov (..., L, L))`` (Li et al. 2008, eqs. 3-6).
 
     ``function`` maps sigma points ``(..., 2L + 1, L)`` to ``(..., 2L + 1, D)``.
     """

@@ -1,5 +1,5 @@
 """Importance weights in the log domain, the effective sample size and low-variance
-resampling (seeds/004, section II.C: resample only when ``N_eff < 0.6 N``)."""
+resampling (Li et al. 2008, section II.C: resample only when ``N_eff < 0.6 N``)."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ def effective_sample_size(log_weights: np.ndarray) -> float:
 
 
 def needs_resampling(log_weights: np.ndarray, threshold: float) -> bool:
-    """True when ``N_eff < threshold · N`` (seeds/004: threshold 0.6)."""
+    """True when ``N_eff < threshold · N`` (Li et al. 2008: threshold 0.6)."""
     n = len(log_weights)
     return effective_sample_size(log_weights) < threshold * n
 

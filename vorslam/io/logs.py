@@ -7,7 +7,7 @@ that streams the file (constant memory in the log's length) and fills, while it 
 :attr:`LogReader.stats` (a :class:`LogStats`: lines, scans, malformed lines, skipped
 messages, timestamp problems) and :attr:`LogReader.meta` (a :class:`LogMeta`: format,
 sensor, whether our simulator wrote the log). :func:`log_info` reads a whole log and
-returns the ``vorslam info`` summary of DESIGN section 5.
+returns the ``vorslam info`` summary of docs/method.md section 5.
 
 Every reader is strict by default: the first malformed line raises
 :class:`~vorslam.errors.LogFormatError` naming ``path:line`` and the reason. With
@@ -413,7 +413,7 @@ def open_log(path: str | Path, options: LogOptions | None = None) -> LogReader:
 
 
 def log_info(path: str | Path, options: LogOptions | None = None) -> dict[str, Any]:
-    """Read a whole log and summarise it (the ``vorslam info`` keys of DESIGN section 5).
+    """Read a whole log and summarise it (the ``vorslam info`` keys of docs/method.md section 5).
 
     Returns a JSON-ready dictionary with: ``scans``; ``beams``, the most common beam
     count; ``beam_counts``, the other beam counts as ``{count: scans}`` (keys are strings);

@@ -1,4 +1,4 @@
-"""Options every log reader accepts (DESIGN section 5, common rules)."""
+"""Options every log reader accepts (docs/method.md section 5)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Parameters of the result files a run writes (``vorslam run``, DESIGN section 5)."""
+"""Parameters of the result files a run writes (``vorslam run``, docs/method.md section 5)."""
 
 from __future__ import annotations
 

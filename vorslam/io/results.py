@@ -1,4 +1,4 @@
-"""The result files of a run (DESIGN section 5): written as they are produced, so an
+"""The result files of a run (docs/method.md section 5): written as they are produced, so an
 interrupted run keeps everything it finished, and read back for evaluation and plots."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from vorslam.geometry import yaw_to_quaternion
 
 ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
                        "decision")
-# Columns after the eleven of the contract (DESIGN section 5 allows further columns).
+# Columns after the eleven of the contract (docs/method.md section 5 allows further columns).
 ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "icp_d2",
                      "refined", "rx", "ry", "rphi", "reason")
 POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")

@@ -1,6 +1,6 @@
 """Simulation: world files, ray-cast laser, odometry noise, ground truth.
 
-The public API (DESIGN section 5; ``vorslam simulate`` is a thin wrapper over it)::
+The public API (docs/method.md section 5; ``vorslam simulate`` is a thin wrapper over it)::
 
     world = load_world("data/worlds/arched_corridor.geojson")
     run = simulate(world, np.random.default_rng(1))      # in memory: poses, odometry, scans

@@ -1,5 +1,5 @@
 """True corners of a world: the ground truth the corner extractor and the SLAM map are
-scored against (``corners.csv``: ``id,x,y,phi,kind,angle``, DESIGN sections 2 and 5).
+scored against (``corners.csv``: ``id,x,y,phi,kind,angle``, docs/method.md sections 2 and 5).
 
 A true corner is a vertex of the boundary of the free-space region that contains the path
 (all walls merged), where the boundary turns by at least :data:`MIN_TURN` (10°). Vertices of

@@ -2,7 +2,7 @@
 
 Beams ``k = 0 .. 682`` point at ``(k - 341) * pi/512`` rad in the laser frame (240° field of
 view centred on the laser's x axis). Ranges 0.02–4.0 m; Gaussian noise of sigma 10 mm below
-1 m and 1 % of the range from 1 to 4 m (DESIGN section 3, step 2); a range outside the
+1 m and 1 % of the range from 1 to 4 m (docs/method.md step 2); a range outside the
 limits, or a beam that hits nothing, is "no return".
 """
 

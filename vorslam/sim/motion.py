@@ -9,7 +9,7 @@ segment. A 90° corner thus takes 5 steps of turning on the spot; gentler bends 
 ``max_turn`` per step in total) are driven through without stopping. A closed path is
 driven lap after lap; an open path back and forth (a 180° turn on the spot at each end).
 
-**Odometry** (DESIGN section 5): ``o_0 = x_0`` and ``o_k = o_{k-1} ⊕ (u_k + n_k)`` with
+**Odometry** (docs/method.md section 5): ``o_0 = x_0`` and ``o_k = o_{k-1} ⊕ (u_k + n_k)`` with
 ``u_k = ⊖x_{k-1} ⊕ x_k`` the true increment and ``n_k ~ N(0, diag(sx², sy², sth²))`` in the
 increment's own frame, drawn every step (also on the spot).
 

@@ -1,5 +1,5 @@
 """Simulating a run in a world: true poses, noisy odometry, laser scans, and the files of
-``vorslam simulate`` (DESIGN section 5). Simulating is pure and in memory
+``vorslam simulate`` (docs/method.md section 5). Simulating is pure and in memory
 (:func:`simulate`); :func:`write_simulation` is the one function that writes files.
 """
 

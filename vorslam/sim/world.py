@@ -1,4 +1,4 @@
-"""World files (DESIGN section 5): walls, the path the robot drives, and their validation.
+"""World files (docs/method.md section 5): walls, the path the robot drives, and their validation.
 
 A world is a GeoJSON ``FeatureCollection`` in metres (a local plane, not longitude and
 latitude). Every feature has ``properties.role``:
