@@ -25,7 +25,13 @@ from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
 from vorslam.io.logs import open_log
 from vorslam.io.maps import write_cells_geojson, write_local_maps_npz, write_map_pgm_yaml
 from vorslam.io.options import LogOptions
-from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.io.results import (
+    StepFiles,
+    atomic_write_json,
+    atomic_write_text,
+    write_features_csv,
+    write_pose_covariance_csv,
+)
 from vorslam.io.tum import read_tum, write_tum
 from vorslam.mapping import OccupancyGridBuilder, map_bounds
 from vorslam.methods import PARTICLE_METHODS
@@ -139,8 +145,8 @@ def run_log(
     if resume:
         for name, text in saved.files.items():
             atomic_write_text(out / name, text)
-        # The saved run's trajectory, just restored into out/: its poses by timestamp.
-        earlier = read_tum(out / "trajectory.tum")
+        # The saved run's online trajectory, just restored into out/: its poses by timestamp.
+        earlier = read_tum(out / "trajectory_online.tum")
         earlier_poses = dict(zip(earlier.stamps, earlier.poses, strict=True))
     files = StepFiles(out, append=bool(resume))
     interrupted = False
@@ -246,20 +252,26 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
-    smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
-    map_source = "filtered"
+    final = slam.final_trajectory() if hasattr(slam, "final_trajectory") else None
+    map_source = "online"
     grid_indices: list[int] = []
     grid_poses = np.zeros((0, 3))
     if drawn_poses:
         grid_indices = list(drawn_poses)
         grid_poses = np.array([drawn_poses[i] for i in grid_indices]).reshape(-1, 3)
-    if smoothed is not None:
-        # trajectory.tum holds the filtered poses as they were produced; the pose graph's
-        # answer for every scan, loops included, can only be known at the end.
-        write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
-        if drawn_poses is not None and not interrupted:
-            grid_indices, grid_poses = list(slam.scan_indices), smoothed[1]
-            map_source = "smoothed"
+    if final is not None:
+        # The graph's answer for every scan, loops included, is known only at the end;
+        # trajectory_online.tum keeps what the run estimated at each scan.
+        write_tum(out / "trajectory.tum", final[0], final[1])
+        covariances = slam.final_pose_covariances()
+        if covariances is not None:
+            write_pose_covariance_csv(out / "pose_covariance.csv", final[0], covariances)
+        if drawn_poses is not None:
+            grid_indices, grid_poses = list(slam.scan_indices), final[1]
+            map_source = "final"
+    else:
+        online = (out / "trajectory_online.tum").read_text(encoding="utf-8")
+        atomic_write_text(out / "trajectory.tum", online)
     grid = None
     if drawn_poses is not None and reopen is not None:
         # The grid, not the scans, is what a run keeps: the log is read once more.
@@ -272,9 +284,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     write_cells_geojson(out / "cells.geojson", table["features"], table["ids"], bounds,
                         slam.local_maps)
     if grid is not None:
-        if map_source == "filtered":
-            # Local-map points live in the filter's frame: they sharpen only its map.
-            grid.add_occupied(map_points)
+        # The local maps are anchored to the features of the answer, so they lie in the
+        # frame of the poses the grid was drawn at.
+        grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started[0]
     # The process's CPU time, all its threads (BLAS, kiss-icp's): on a shared machine it
@@ -303,6 +315,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
         "peak_memory_mb": _peak_memory_mb(),
         "predict_source": getattr(slam, "predict_source", None),
         "map_source": map_source if grid is not None else None,
+        "backend": (slam.back_end.stats() if getattr(slam, "back_end", None) is not None
+                    else {"kind": "ekf" if config.pipeline.method not in PARTICLE_METHODS
+                          else config.pipeline.method}),
         **getattr(slam, "registrations", {
             kind: {"attempted": 0, "succeeded": 0, "failures": {}}
             for kind in ("icp", "odometry", "loops")}),
