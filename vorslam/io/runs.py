@@ -22,7 +22,9 @@ import numpy as np
 
 from vorslam.errors import LogFormatError
 from vorslam.geometry import transform_points
+from vorslam.io.logs import iter_lines
 from vorslam.io.maps import read_cells_geojson, read_local_maps_npz
+from vorslam.io.results import read_csv_columns, read_pose_covariance
 from vorslam.io.tum import Trajectory, read_pose_file, read_tum
 
 TRAJECTORY = "trajectory.tum"
@@ -226,8 +228,6 @@ def read_run_estimate(run_dir: str | Path, trajectory: str = TRAJECTORY) -> RunE
     """Read a run directory for ``vorslam eval``: ``trajectory`` (required; default
     ``trajectory.tum``), ``trajectory_online.tum``, ``pose_covariance.csv`` and
     ``associations.csv`` (each when present)."""
-    from vorslam.io.results import read_csv_columns, read_pose_covariance
-
     run = Path(run_dir)
     if not run.is_dir():
         raise LogFormatError(str(run), 0, "not a run directory")
@@ -245,8 +245,6 @@ def read_run_estimate(run_dir: str | Path, trajectory: str = TRAJECTORY) -> RunE
 def read_relations(path: str | Path) -> np.ndarray:
     """A Kümmerle et al. (2009) relations file ``t1 t2 dx dy dz droll dpitch dyaw`` per line:
     ``(K, 5)`` rows ``t1, t2, dx, dy, dyaw`` (s, s, m, m, rad; dz, droll, dpitch dropped)."""
-    from vorslam.io.logs import iter_lines
-
     path = Path(path)
     rows = []
     for number, line in iter_lines(path):
@@ -270,8 +268,6 @@ def read_relations(path: str | Path) -> np.ndarray:
 def read_reference(path: str | Path) -> Trajectory:
     """A reference trajectory, TUM (8 columns) or ``t x y theta`` (4 columns), told apart by
     its first data line."""
-    from vorslam.io.logs import iter_lines
-
     columns = 8
     for _, line in iter_lines(Path(path)):
         tokens = line.split()
