@@ -145,7 +145,7 @@ def draw_partition(
                 zorder=3, label="true trajectory")
     if trajectory is not None and len(trajectory):
         ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:green", lw=1.2, zorder=4,
-                label="estimated trajectory")
+                label="estimated trajectory (final)")
     if truth_corners is not None and len(truth_corners):
         ax.plot(truth_corners[:, 0], truth_corners[:, 1], "x", color="0.15", ms=4, mew=0.8,
                 zorder=5, label="true corners")
