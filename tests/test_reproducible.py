@@ -19,8 +19,8 @@ import pytest
 from vorslam.sim import load_world, simulate, write_simulation
 
 REPO = Path(__file__).resolve().parents[1]
-BYTE_IDENTICAL = ("trajectory.tum", "associations.csv", "features.csv", "pose_covariance.csv",
-                  "cells.geojson", "map.pgm", "map.yaml", "config.toml")
+BYTE_IDENTICAL = ("trajectory.tum", "trajectory_online.tum", "associations.csv", "features.csv",
+                  "pose_covariance.csv", "cells.geojson", "map.pgm", "map.yaml", "config.toml")
 STEPS = 50
 
 
