@@ -32,7 +32,7 @@ ID_FONT_SIZE = 5.0  # pt
 PANEL_ASPECT = 3.0  # a panel's long side at most this many times its short side
 MAX_PANELS = 6
 PANEL_OVERLAP = 1.0  # m shown twice, at the end of one panel and the start of the next
-ARROW_OF_EXTENT = 0.025  # arrow length: this share of the panel's long side
+ARROW_OF_EXTENT = 0.02  # arrow length: this share of the panel's long side
 ARROW_WIDTH = 0.08  # shaft width as a share of the arrow's length (heads scale with it)
 
 Extent = tuple[float, float, float, float]
