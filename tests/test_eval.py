@@ -104,3 +104,22 @@ def test_scores_are_result_objects_of_pure_functions():
     assert truth.trajectory.rmse < 1e-9
     with pytest.raises(EvaluationError, match="no pose of the run matches"):
         evaluate_truth(times + 100.0, moved, times, reference)
+
+
+def test_eval_refuses_relations_that_match_no_pose_and_writes_nothing(scored_run, capsys):
+    run_dir, data, *_ = scored_run
+    other = data / "other.relations"
+    other.write_text("1000.0 1000.5 0.1 0 0 0 0 0.01\n2000.0 2000.5 0.1 0 0 0 0 0\n")
+    assert main(["eval", str(run_dir), "--relations", str(other)]) == 1
+    assert "none of its 2 relations" in capsys.readouterr().err
+    assert not (run_dir / "eval.json").exists()
+
+
+def test_eval_refuses_a_trajectory_with_rows_the_run_did_not_make(scored_run, capsys):
+    run_dir, data, *_ = scored_run
+    (run_dir / "summary.json").write_text(json.dumps({"scans": STEPS - 10}))
+    assert main(["eval", str(run_dir), "--reference", str(data / "reference.tum")]) == 1
+    assert f"{STEPS} poses, but the run processed {STEPS - 10} scans" in (
+        capsys.readouterr().err)
+    (run_dir / "summary.json").write_text(json.dumps({"scans": STEPS}))
+    assert main(["eval", str(run_dir), "--reference", str(data / "reference.tum")]) == 0

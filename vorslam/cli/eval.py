@@ -160,14 +160,46 @@ def _print_reference(result: dict) -> None:
           f"{result['run_poses']} poses")
 
 
+def _check_run_rows(run_dir: Path) -> None:
+    """The run's trajectory files must hold one pose per scan the run processed (its
+    ``summary.json``): anything else is a mixture or a damaged file, not this run."""
+    from vorslam.errors import VorSLAMError
+
+    summary_path = run_dir / "summary.json"
+    if not summary_path.is_file():
+        return
+    try:
+        scans = json.loads(summary_path.read_text(encoding="utf-8")).get("scans")
+    except (ValueError, AttributeError):
+        raise VorSLAMError(f"{summary_path}: not a run summary (damaged JSON)") from None
+    if not isinstance(scans, int):
+        return
+    for name in (TRAJECTORY, ONLINE_TRAJECTORY):
+        path = run_dir / name
+        if not path.is_file():
+            continue
+        with open(path, "rb") as handle:
+            rows = sum(1 for line in handle if line.strip() and not line.startswith(b"#"))
+        if rows != scans:
+            raise VorSLAMError(f"{path}: {rows} poses, but the run processed {scans} scans "
+                               "(summary.json): not the trajectory of this run")
+
+
 def _sections(args: argparse.Namespace, run_dir: Path, trajectory: str) -> dict[str, Any]:
     """The sections asked for on the command line, scored on ``trajectory``."""
+    from vorslam.errors import VorSLAMError
+
     out: dict[str, Any] = {}
     if args.truth:
         truth = evaluate_run_truth(run_dir, args.truth, trajectory).as_dict()
         out["truth"] = {**truth, "truth_dir": str(args.truth)}
     if args.relations:
         relations = evaluate_run_relations(run_dir, args.relations, args.max_dt, trajectory)
+        if relations.used == 0:  # a score of nothing is not a score: say why instead
+            raise VorSLAMError(
+                f"{args.relations}: none of its {relations.total} relations has both "
+                f"timestamps within {args.max_dt} s of a pose of {run_dir / trajectory} (the "
+                "relations of another log?)")
         out["relations"] = {**relations.as_dict(), "max_dt_s": args.max_dt,
                             "relations_file": str(args.relations)}
     if args.reference:
@@ -196,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
             report = {}
     # Sections of earlier calls stay; those of other, older output layouts do not.
     report = {key: value for key, value in report.items() if key in SECTIONS + ("online",)}
+    _check_run_rows(run_dir)
     report.update(_sections(args, run_dir, TRAJECTORY))
     online = (run_dir / ONLINE_TRAJECTORY).is_file()
     if online:
