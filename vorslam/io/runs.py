@@ -207,39 +207,37 @@ def read_sim_truth(sim_dir: str | Path) -> SimTruth:
 
 @dataclass(frozen=True)
 class RunEstimate:
-    """A run's trajectories and what the evaluation reads beside them.
+    """One of a run's trajectories and what the evaluation reads beside it.
 
     Attributes:
-        trajectory: ``trajectory.tum``, the run's final answer.
-        online: ``trajectory_online.tum`` (each scan's pose as estimated at that scan), or
-            None when the run did not write one.
+        trajectory: the trajectory file read (``trajectory.tum``, the run's final answer,
+            or ``trajectory_online.tum``, each scan's pose as estimated at that scan).
         covariances: ``(N, 3, 3)`` robot-pose covariances per scan (m², m·rad, rad²) from
-            ``pose_covariance.csv``, in the rows of ``trajectory``, or None.
+            ``pose_covariance.csv``, one per scan of the log like the trajectory's rows, or
+            None.
         associations: the columns of ``associations.csv`` (name -> ``(M,)`` text), or None.
     """
 
     trajectory: Trajectory
-    online: Trajectory | None
     covariances: np.ndarray | None
     associations: dict[str, np.ndarray] | None
 
 
 def read_run_estimate(run_dir: str | Path, trajectory: str = TRAJECTORY) -> RunEstimate:
-    """Read a run directory for ``vorslam eval``: ``trajectory`` (required; default
-    ``trajectory.tum``), ``trajectory_online.tum``, ``pose_covariance.csv`` and
-    ``associations.csv`` (each when present)."""
+    """Read a run directory for ``vorslam eval``: the ``trajectory`` file (required;
+    default ``trajectory.tum``), ``pose_covariance.csv`` and ``associations.csv`` (each
+    when present)."""
     run = Path(run_dir)
     if not run.is_dir():
         raise LogFormatError(str(run), 0, "not a run directory")
-    final = read_tum(require_file(run / trajectory, "the run's trajectory"))
-    online = read_tum(run / ONLINE_TRAJECTORY) if (run / ONLINE_TRAJECTORY).is_file() else None
+    estimate = read_tum(require_file(run / trajectory, "the run's trajectory"))
     covariances = None
     if (run / "pose_covariance.csv").is_file():
         _, covariances = read_pose_covariance(run / "pose_covariance.csv")
     associations = None
     if (run / "associations.csv").is_file():
         associations = read_csv_columns(run / "associations.csv")
-    return RunEstimate(final, online, covariances, associations)
+    return RunEstimate(estimate, covariances, associations)
 
 
 def read_relations(path: str | Path) -> np.ndarray:
