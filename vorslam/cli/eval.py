@@ -82,7 +82,7 @@ def evaluate_run_relations(run_dir: str | Path, relations_path: str | Path,
     from vorslam.evaluate.run import evaluate_relations
     from vorslam.io.runs import read_relations, read_run_estimate
 
-    estimate = read_run_estimate(run_dir, trajectory).trajectory
+    estimate = read_run_estimate(run_dir, trajectory, extras=False).trajectory
     return evaluate_relations(estimate.timestamps, estimate.poses,
                               read_relations(relations_path), max_dt)
 
@@ -96,7 +96,7 @@ def evaluate_run_reference(run_dir: str | Path, reference_path: str | Path,
     from vorslam.evaluate.run import EvaluationError, evaluate_reference
     from vorslam.io.runs import read_reference, read_run_estimate
 
-    estimate = read_run_estimate(run_dir, trajectory).trajectory
+    estimate = read_run_estimate(run_dir, trajectory, extras=False).trajectory
     reference = read_reference(reference_path)
     try:
         return evaluate_reference(estimate.timestamps, estimate.poses, reference.timestamps,

@@ -223,19 +223,20 @@ class RunEstimate:
     associations: dict[str, np.ndarray] | None
 
 
-def read_run_estimate(run_dir: str | Path, trajectory: str = TRAJECTORY) -> RunEstimate:
+def read_run_estimate(run_dir: str | Path, trajectory: str = TRAJECTORY,
+                      extras: bool = True) -> RunEstimate:
     """Read a run directory for ``vorslam eval``: the ``trajectory`` file (required;
-    default ``trajectory.tum``), ``pose_covariance.csv`` and ``associations.csv`` (each
-    when present)."""
+    default ``trajectory.tum``) and, with ``extras``, ``pose_covariance.csv`` and
+    ``associations.csv`` (each when present)."""
     run = Path(run_dir)
     if not run.is_dir():
         raise LogFormatError(str(run), 0, "not a run directory")
     estimate = read_tum(require_file(run / trajectory, "the run's trajectory"))
     covariances = None
-    if (run / "pose_covariance.csv").is_file():
+    if extras and (run / "pose_covariance.csv").is_file():
         _, covariances = read_pose_covariance(run / "pose_covariance.csv")
     associations = None
-    if (run / "associations.csv").is_file():
+    if extras and (run / "associations.csv").is_file():
         associations = read_csv_columns(run / "associations.csv")
     return RunEstimate(estimate, covariances, associations)
 
