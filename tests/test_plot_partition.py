@@ -101,6 +101,12 @@ def test_ids_are_written_only_where_they_do_not_run_into_each_other() -> None:
     assert not any(id_labels(ax) for ax in panels(partition_figure(run, ids="none")))
 
 
+def test_a_map_without_features_still_draws() -> None:
+    run = make_run(np.zeros((0, 3)), trajectory=np.c_[np.linspace(0.0, 3.0, 5), np.zeros(5)])
+    (ax,) = panels(partition_figure(run))
+    assert not id_labels(ax) and ax.get_lines()  # the trajectory, no ids
+
+
 def test_ids_of_features_far_apart_are_all_written() -> None:
     room = make_run(np.array([[0.0, 0.0, 0.8], [4.0, 0.0, 2.4], [4.0, 4.0, -2.4],
                               [0.0, 4.0, -0.8], [2.0, 2.0, 0.0]]))

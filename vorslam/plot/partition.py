@@ -188,7 +188,7 @@ def draw_feature_ids(ax: Axes, features_world: np.ndarray, ids: Sequence[int],
     """
     if mode not in ID_MODES:
         raise ValueError(f"ids: expected one of {', '.join(ID_MODES)}, got {mode!r}")
-    if mode == "none":
+    if mode == "none" or len(ids) == 0:
         return []
     features = np.asarray(features_world, dtype=float).reshape(len(ids), -1)
     (x0, x1), (y0, y1) = sorted(ax.get_xlim()), sorted(ax.get_ylim())
