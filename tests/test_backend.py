@@ -183,3 +183,32 @@ def test_the_final_answer_is_never_worse_than_online_or_odometry(worlds_dir, wor
     # information (each corner is seen over a short stretch): they may tie, to within a
     # millimetre of numerical noise, but the final answer must not be worse.
     assert ate["final"] <= ate["online"] + 1e-3 and ate["final"] <= ate["odometry"], ate
+
+
+def test_a_wrong_corner_association_is_retracted_at_the_final_solve(tmp_path):
+    backend, truth, _ = build(np.random.default_rng(11), noise=1.0)
+    # Feature 4 (the centre) seen once more from pose 20, but the corner really was 1 m away.
+    z_wrong = relative(truth[20], LANDMARKS[4]) + np.array([1.0, -0.6, 0.4])
+    backend.add_observation(20, 4, z_wrong, np.diag([0.03, 0.03, 0.02]) ** 2)
+    backend.update()
+    backend.finish()
+    assert backend.retracted == [(20, 4)]
+    assert backend.stats()["retracted"] == 1
+    np.testing.assert_allclose(backend.landmark(4)[:2], LANDMARKS[4, :2], atol=0.05)
+    assert absolute_trajectory_error(backend.poses(), truth).rmse < 0.05
+
+
+def test_retracted_associations_are_marked_in_the_csv(tmp_path):
+    from vorslam.io.results import ASSOCIATION_COLUMNS, ASSOCIATION_EXTRA, mark_retracted
+
+    header = ASSOCIATION_COLUMNS + ASSOCIATION_EXTRA
+    rows = [["3", "0.6", "0", "1", "2", "0.1", "7", "7", "", "", "matched"],
+            ["4", "0.8", "0", "1", "2", "0.1", "7", "7", "", "", "matched"],
+            ["4", "0.8", "1", "1", "2", "0.1", "-1", "9", "", "", "new"]]
+    path = tmp_path / "associations.csv"
+    path.write_text(",".join(header) + "\n" + "".join(
+        ",".join(r + [""] * len(ASSOCIATION_EXTRA)) + "\n" for r in rows))
+    assert mark_retracted(path, [(4, 7)], at_step=99) == 1
+    lines = [line.split(",") for line in path.read_text().splitlines()[1:]]
+    assert [line[10] for line in lines] == ["matched", "retracted", "new"]
+    assert lines[1][-1] == "retracted_at:99"

@@ -53,6 +53,7 @@ REJECTED = "rejected"
 # A corner whose gate holds two or more features that pass every check and that the joint
 # test cannot tell apart: neither matched nor made a feature (decided by a later scan).
 DEFERRED = "deferred"
+RETRACTED = "retracted"  # set at the end of a run, by the final solve (associations.csv)
 
 
 @dataclass(frozen=True)
@@ -599,6 +600,10 @@ class SLAM:
         rows = np.searchsorted(np.asarray(self.back_end.node_scan),
                                np.asarray(self.scan_indices), side="right") - 1
         return self.scan_stamps, poses[np.maximum(rows, 0)]
+
+    def retracted_associations(self) -> list[tuple[int, int]]:
+        """``(step, feature id)`` of every association the final solve retracted."""
+        return [] if self.back_end is None else list(self.back_end.retracted)
 
     def loop_events(self) -> int:
         """Loop closures accepted so far."""

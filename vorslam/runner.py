@@ -35,6 +35,7 @@ from vorslam.io.results import (
     StepFiles,
     atomic_write_json,
     atomic_write_text,
+    mark_retracted,
     write_features_csv,
     write_pose_covariance_csv,
 )
@@ -270,6 +271,9 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
+    retracted = slam.retracted_associations()
+    if retracted:
+        mark_retracted(out / "associations.csv", retracted, slam.last_index)
     final = slam.final_trajectory()
     map_source = "online"
     grid_indices: list[int] = []

@@ -51,6 +51,11 @@ class BackendConfig:
         True, unit="",
         doc="a batch Levenberg-Marquardt solve of the whole graph at the end of the run; "
             "kept only when it lowers the graph's cost")
+    retract_chi2: float = param(
+        16.27, unit="chi2(3)", min=0.0,
+        doc="after the final solve a corner factor whose squared Mahalanobis residual "
+            "exceeds this is removed and the graph solved again: its association is "
+            "'retracted' in associations.csv (χ²(3) at 0.999; 0 = never)")
     final_max_iterations: int = param(
         100, unit="iterations", min=1, doc="iterations of the final batch solve")
     prior_sigma: float = param(

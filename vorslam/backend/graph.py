@@ -117,6 +117,8 @@ class GraphBackend:
         self.counts = {"updates": 0, "loops_added": 0, "loops_rejected": 0,
                        "final_solve_kept": 0, "final_solve_iterations": 0}
         self.final: dict[int, np.ndarray] | None = None  # key -> pose after the final solve
+        # (scan index, feature id) of every corner factor the final solve retracted.
+        self.retracted: list[tuple[int, int]] = []
         self._final_graph_error: float | None = None
 
     def _new_isam(self) -> None:
@@ -395,23 +397,60 @@ class GraphBackend:
             self.update()
         if not self.node_scan:
             return
-        incremental = self.isam.calculateEstimate()
-        graph = self._active_graph()
-        best = incremental
+        best = self.isam.calculateEstimate()
         if self.config.final_solve:
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(self.config.final_max_iterations)
-            params.setRelativeErrorTol(1e-9)
-            params.setAbsoluteErrorTol(1e-12)
-            params.setLinearSolverType("MULTIFRONTAL_QR")  # see _isam
-            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, incremental, params)
-            solved = optimizer.optimize()
-            self.counts["final_solve_iterations"] = int(optimizer.iterations())
-            if graph.error(solved) < graph.error(incremental):
-                best = solved
-                self.counts["final_solve_kept"] = 1
-        self._final_graph_error = float(graph.error(best))
+            best = self._batch_solve(best)
+        for _ in range(5):  # a retraction moves the map: the next solve may expose more
+            if self.config.retract_chi2 <= 0.0 or not self._retract(best):
+                break
+            best = self._batch_solve(best)
+        self._final_graph_error = float(self._active_graph().error(best))
         self.final = _values_dict(best)
+
+    def _batch_solve(self, start: gtsam.Values) -> gtsam.Values:
+        """Levenberg-Marquardt over the active graph from ``start``; ``start`` itself when
+        the solve does not lower the cost."""
+        graph = self._active_graph()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.final_max_iterations)
+        params.setRelativeErrorTol(1e-9)
+        params.setAbsoluteErrorTol(1e-12)
+        params.setLinearSolverType("MULTIFRONTAL_QR")  # see _isam
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, params)
+        solved = optimizer.optimize()
+        self.counts["final_solve_iterations"] += int(optimizer.iterations())
+        if graph.error(solved) < graph.error(start):
+            self.counts["final_solve_kept"] = 1
+            return solved
+        return start
+
+    def _retract(self, estimate: gtsam.Values) -> bool:
+        """Remove the corner factors that fail ``retract_chi2`` at ``estimate`` (never a
+        landmark's last one: it would leave the landmark unconstrained); whether any was."""
+        remaining: dict[int, int] = {}
+        failing = []
+        for index, factor in self._factors.items():
+            if factor.kind != LANDMARK:
+                continue
+            remaining[factor.key2] = remaining.get(factor.key2, 0) + 1
+            chi2 = self.factor_chi2(index, estimate)
+            if chi2 > self.config.retract_chi2:
+                failing.append((chi2, index))
+        removed = False
+        touched: set[int] = set()
+        for _, index in sorted(failing, reverse=True):  # the worst first
+            factor = self._factors[index]
+            # A wrong factor strains the right ones on its pose and landmark until it is
+            # gone: at most one removal per variable and solve.
+            if remaining[factor.key2] <= 1 or factor.key1 in touched or factor.key2 in touched:
+                continue
+            touched.update((factor.key1, factor.key2))
+            remaining[factor.key2] -= 1
+            self._removed[index] = self._factors.pop(index)
+            node = gtsam.Symbol(factor.key1).index()
+            self.retracted.append((self.node_scan[node], int(gtsam.Symbol(factor.key2).index())))
+            removed = True
+        return removed
 
     # ------------------------------------------------------------------ reporting
 
@@ -431,7 +470,8 @@ class GraphBackend:
                 "loops_rejected": self.counts["loops_rejected"],
                 "final_solve_kept": bool(self.counts["final_solve_kept"]),
                 "final_solve_iterations": self.counts["final_solve_iterations"],
-                "final_error": self._final_graph_error}
+                "final_error": self._final_graph_error,
+                "retracted": len(self.retracted)}
 
     # ------------------------------------------------------------------ state
 

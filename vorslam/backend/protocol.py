@@ -60,6 +60,10 @@ class Estimator(Protocol):
         ``(n, 3)``, ``kind`` ``(n,)``, ``angle`` ``(n,)``."""
         ...
 
+    def retracted_associations(self) -> list[tuple[int, int]]:
+        """``(step, feature id)`` of the associations the final solve took back."""
+        ...
+
     def loop_events(self) -> int:
         """Loop closures accepted so far (0 for an estimator without a loop closer)."""
         ...

@@ -688,6 +688,10 @@ class FastSLAM:
         """None: the particle spread of each step (the online file's) is all there is."""
         return None
 
+    def retracted_associations(self) -> list[tuple[int, int]]:
+        """None: a particle filter retracts nothing."""
+        return []
+
     def loop_events(self) -> int:
         """0: the particle filters close no loops by registration."""
         return 0

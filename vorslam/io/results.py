@@ -151,6 +151,32 @@ def write_pose_covariance_csv(path: str | Path, stamps: list[str],
     atomic_write_text(path, buffer.getvalue())
 
 
+def mark_retracted(path: str | Path, pairs: Iterable[tuple[int, int]], at_step: int) -> int:
+    """Mark the ``associations.csv`` rows of ``pairs`` ``(step, feature id)`` — matched or
+    new — as ``retracted`` (reason ``retracted_at:STEP``), rewriting the file atomically;
+    returns how many rows changed."""
+    import io
+
+    wanted = {(int(a), int(b)) for a, b in pairs}
+    if not wanted:
+        return 0
+    with open(path, encoding="utf-8", newline="") as handle:
+        rows = list(csv.reader(handle))
+    header = rows[0]
+    step, chosen = header.index("step"), header.index("chosen")
+    decision, reason = header.index("decision"), header.index("reason")
+    changed = 0
+    for row in rows[1:]:
+        if row[decision] in ("matched", "new") and (int(row[step]), int(row[chosen])) in wanted:
+            row[decision] = "retracted"
+            row[reason] = f"retracted_at:{at_step}"
+            changed += 1
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    atomic_write_text(path, buffer.getvalue())
+    return changed
+
+
 def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:
     """``features.csv``: ``id,x,y,phi,kind,angle,sx,sy,sphi`` (world frame, marginal stds)."""
     lines = [",".join(FEATURE_COLUMNS)]
