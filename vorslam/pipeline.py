@@ -1,4 +1,4 @@
-"""One SLAM step, in the order of DESIGN section 3 — and nothing else.
+"""One SLAM step, in the order of docs/method.md section 3 — and nothing else.
 
 :class:`SLAM` holds the filter, the feature descriptors and (from the local-maps stage
 on) the dense local maps; :meth:`SLAM.step` takes one :class:`vorslam.scan.Scan` and
@@ -46,7 +46,7 @@ from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
 from vorslam.voronoi import LocalMaps, partition_scan
 
-# Per-observation decisions (DESIGN section 5, associations.csv).
+# Per-observation decisions (docs/method.md section 5, associations.csv).
 MATCHED = "matched"
 NEW = "new"
 REJECTED = "rejected"
@@ -165,7 +165,7 @@ class StageTimer:
 
 
 def extract_observations(scan: Scan, config) -> tuple[np.ndarray, Observations]:
-    """DESIGN step 2 (package segmentation): the scan's usable points ``(N, 2)`` and its
+    """docs/method.md step 2 (package segmentation): the scan's usable points ``(N, 2)`` and its
     corners as :class:`Observations`, both in the robot frame; ``config`` is the
     segmentation section."""
     extraction = segmentation.extract(scan, config)
@@ -220,7 +220,7 @@ class SLAM:
     Args:
         config: the whole configuration (:class:`vorslam.config.Config`).
         simulated: the log comes from our simulator (selects the ``auto`` defaults of
-            DESIGN section 3: wheel odometry and the paper's constant process noise).
+            docs/method.md section 3: wheel odometry and the paper's constant process noise).
         oracle: association truth, used when ``config.pipeline.method == "oracle"``.
     """
 
@@ -279,7 +279,7 @@ class SLAM:
                 self.loops.back_end = self.back_end
 
     def _resolve_predict_source(self) -> str:
-        """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
+        """docs/method.md step 1: wheel odometry for simulated logs, laser odometry for real ones
         (and for logs without odometry, decided at the first scan)."""
         source = self.config.pipeline.predict_source
         if source == "auto":
@@ -288,7 +288,7 @@ class SLAM:
 
     # ------------------------------------------------------------------ the step
     def step(self, scan: Scan) -> StepRecord:
-        """Process one scan (DESIGN section 3, steps 1-10) and say what happened."""
+        """Process one scan (docs/method.md step 1-10) and say what happened."""
         if self.ekf is None:
             return self._first_step(scan)
         if self._restart_robot:
@@ -347,7 +347,7 @@ class SLAM:
         pose = np.zeros(3) if scan.odometry is None else np.asarray(scan.odometry, dtype=float)
         self.ekf = EKF(pose, np.zeros((3, 3)), capacity=self.config.ekf.initial_capacity)
         if scan.odometry is None and self.laser_odometry is None:
-            # Without wheel odometry the only prediction is laser odometry (DESIGN step 1).
+            # Without wheel odometry the only prediction is laser odometry (docs/method.md step 1).
             from vorslam.odometry import LaserOdometry
 
             self.predict_source = "scanmatch"
@@ -471,14 +471,14 @@ class SLAM:
     # ------------------------------------------------------------------ 3. partition
     def _partition(self, points_robot: np.ndarray, observations: Observations
                    ) -> list[np.ndarray]:
-        """The scan split by the Voronoi diagram of the observed corners (DESIGN step 3):
+        """The scan split by the Voronoi diagram of the observed corners (docs/method.md step 3):
         the part ``o'_j`` ``(N_j, 2)`` of every observation, robot frame."""
         labels = partition_scan(points_robot, observations.z[:, :2])
         return [points_robot[labels == j] for j in range(len(observations))]
 
     # ------------------------------------------------------------------ 9. local maps
     def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
-        """Grow the local maps from this step's matched and new corners (DESIGN step 9).
+        """Grow the local maps from this step's matched and new corners (docs/method.md step 9).
 
         New features first take over the points of their neighbours that now lie in their
         cells; then every matched or new feature keeps the points of its part ``o'_j``
@@ -630,7 +630,7 @@ class SLAM:
     def finish(self) -> None:
         """End-of-run work: the graph's final solve, whose poses and features become the
         answer (the EKF's means are set from it), then every local map re-partitioned with
-        the final feature estimates (DESIGN step 9: when results are written)."""
+        the final feature estimates (docs/method.md step 9: when results are written)."""
         if self._smoothing and self.ekf is not None:
             self.back_end.finish()
             self._reanchor()
@@ -741,7 +741,7 @@ class SLAM:
 
     def _shape_checked(self, observations: Observations, rows: list[AssociationRow],
                        gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:
-        """VorSLAM's association (DESIGN step 5): NN proposes, the shapes decide.
+        """VorSLAM's association (docs/method.md step 5): NN proposes, the shapes decide.
 
         ``shape.choice = "joint"`` (the default) is :meth:`_joint_shape_checked`. With
         ``"veto"`` only NN's proposal is scored and a failed check

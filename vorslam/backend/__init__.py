@@ -1,4 +1,4 @@
-"""The estimator back end (DESIGN step 11): one factor graph for every measurement.
+"""The estimator back end (docs/method.md step 11): one factor graph for every measurement.
 
 :class:`GraphBackend` (GTSAM, iSAM2) holds the robot's pose at every processed scan and
 the corner features as SE(2) landmarks, joined by motion, corner-association and loop

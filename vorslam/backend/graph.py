@@ -4,7 +4,7 @@ Variables (GTSAM ``Pose2``, world frame, m and rad):
 
 - ``X(n)``: the robot at the n-th processed scan (every processed scan is a node, so the
   trajectory needs no interpolation and a corner factor joins the pose it was seen from);
-- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (DESIGN section 2).
+- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (docs/method.md section 2).
 
 Factors, each with its own covariance:
 

@@ -1,4 +1,4 @@
-"""Loop closure (DESIGN step 10, beyond the paper): keyframes, place recognition by
+"""Loop closure (docs/method.md step 10, beyond the paper): keyframes, place recognition by
 correlative search and ICP, and a robust pose-graph back end.
 
 >>> from vorslam.loops import LoopCloser, LoopConfig

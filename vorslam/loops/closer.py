@@ -1,4 +1,4 @@
-"""Keyframes, place recognition and the pose-graph back end (DESIGN step 10).
+"""Keyframes, place recognition and the pose-graph back end (docs/method.md step 10).
 
 :class:`LoopCloser` receives every processed scan (:meth:`LoopCloser.add_scan`) with its
 filtered pose and covariance, its points and the motion since the previous scan:

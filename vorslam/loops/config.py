@@ -15,7 +15,7 @@ from vorslam.params import check_section, param
 class LoopConfig:
     """Loop closure: keyframes, place recognition by scan matching, pose-graph back end."""
 
-    enabled: bool = param(True, unit="", doc="close loops (beyond the paper, DESIGN step 10)")
+    enabled: bool = param(True, unit="", doc="close loops (beyond the paper, docs/method.md step 10)")
     # ---- keyframes
     keyframe_distance: float = param(
         1.0, unit="m", min=0.01, doc="a new keyframe after the robot moved this far ...")
@@ -119,7 +119,7 @@ class LoopConfig:
             "over-confident along it)")
     max_flatness: float = param(0.95, unit="", min=0.0, max=1.0,
                                 doc="... at least this fraction (1 = no test)")
-    # ---- acceptance (DESIGN step 10: >= 100 points, RMS <= 0.05 m)
+    # ---- acceptance (docs/method.md step 10: >= 100 points, RMS <= 0.05 m)
     min_points: int = param(100, unit="points", min=4,
                             doc="reject 'too_few_points': fewer scan points paired by ICP")
     max_rms: float = param(0.05, unit="m", min=0.0,
