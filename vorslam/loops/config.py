@@ -15,7 +15,8 @@ from vorslam.params import check_section, param
 class LoopConfig:
     """Loop closure: keyframes, place recognition by scan matching, pose-graph back end."""
 
-    enabled: bool = param(True, unit="", doc="close loops (beyond the paper, docs/method.md step 10)")
+    enabled: bool = param(True, unit="",
+                          doc="close loops (beyond the paper, docs/method.md step 10)")
     # ---- keyframes
     keyframe_distance: float = param(
         1.0, unit="m", min=0.01, doc="a new keyframe after the robot moved this far ...")
