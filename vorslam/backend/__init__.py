@@ -7,6 +7,7 @@ re-anchored from the graph after its updates. ``backend.kind = "ekf"`` is the EK
 """
 
 from vorslam.backend.config import KINDS, BackendConfig
-from vorslam.backend.graph import GraphBackend, tangent_covariance
+from vorslam.backend.graph import GraphBackend
+from vorslam.factors import tangent_covariance
 
 __all__ = ["KINDS", "BackendConfig", "GraphBackend", "tangent_covariance"]

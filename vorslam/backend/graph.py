@@ -43,6 +43,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from vorslam.backend.config import BackendConfig
+from vorslam.factors import robust_kernel, tangent_covariance
 
 # Kinds of factor (``stats["factors"]`` keys).
 PRIOR = 0
@@ -58,16 +59,6 @@ _OP_VALUE = 0
 _OP_FACTOR = 1
 _OP_REMOVE = 2
 _OP_UPDATE = 3
-
-
-def tangent_covariance(measured: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-    """The covariance ``(3, 3)`` of a between-factor residual in GTSAM's tangent space at
-    ``measured`` ``(3,)``, from a covariance ``(3, 3)`` of the measurement's plain
-    ``(x, y, theta)`` components (first order: the translation rotated by ``-theta``)."""
-    c, s = math.cos(float(measured[2])), math.sin(float(measured[2]))
-    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    out = rot @ np.asarray(covariance, dtype=float) @ rot.T
-    return 0.5 * (out + out.T)
 
 
 def _spd(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
@@ -205,11 +196,12 @@ class GraphBackend:
     def _gtsam_factor(self, factor: _Factor):
         noise = gtsam.noiseModel.Gaussian.Covariance(factor.covariance)
         if factor.kind == LANDMARK and self.config.landmark_kernel != "none":
-            noise = gtsam.noiseModel.Robust.Create(
-                _kernel(self.config.landmark_kernel, self.config.landmark_kernel_scale), noise)
+            kernel = robust_kernel(self.config.landmark_kernel,
+                                   self.config.landmark_kernel_scale)
+            noise = gtsam.noiseModel.Robust.Create(kernel, noise)
         elif factor.kind == LOOP and self.loop_kernel != "none":
             noise = gtsam.noiseModel.Robust.Create(
-                _kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
+                robust_kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
         pose = gtsam.Pose2(*map(float, factor.measured))
         if factor.kind == PRIOR:
             return gtsam.PriorFactorPose2(factor.key1, pose, noise)
@@ -529,20 +521,6 @@ def _isam(relinearize_threshold: float) -> gtsam.ISAM2:
     params.relinearizeSkip = 1
     params.setFactorization("QR")
     return gtsam.ISAM2(params)
-
-
-def _kernel(name: str, scale: float, squared: bool = False):
-    """A GTSAM m-estimator; ``scale`` is in sigmas, or in squared sigmas when ``squared``
-    (the loop closer's convention: Φ of dcs, c² of Cauchy and Huber)."""
-    estimators = gtsam.noiseModel.mEstimator
-    if name == "dcs":
-        return estimators.DCS.Create(scale)
-    c = math.sqrt(scale) if squared else scale
-    if name == "cauchy":
-        return estimators.Cauchy.Create(c)
-    if name == "huber":
-        return estimators.Huber.Create(c)
-    raise ValueError(f"unknown robust kernel {name!r}")
 
 
 def _array(pose: gtsam.Pose2) -> np.ndarray:

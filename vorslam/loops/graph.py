@@ -1,5 +1,6 @@
-"""A 2D pose graph: keyframe poses joined by relative-pose edges, solved by sparse
-Gauss-Newton (Levenberg-Marquardt safeguarded) with a robust kernel on the loop edges.
+"""A 2D pose graph: keyframe poses joined by relative-pose edges, solved by GTSAM's
+Levenberg-Marquardt with a robust kernel on the loop edges (the loop closer's own graph,
+used when the run has no factor-graph back end: ``backend.kind = "ekf"``).
 
 Nodes are world-frame poses ``(x, y, theta)`` (m, rad). An edge ``(i, j, z, Σ)`` measures
 the pose of node ``j`` in the frame of node ``i``: ``z ≈ ⊖x_i ⊕ x_j``. Its residual is
@@ -28,16 +29,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 
-from vorslam.geometry import relative, relative_jacobians, wrap_angle
+from vorslam.factors import KERNELS, between_noise
+from vorslam.geometry import relative, relative_jacobians
 
 ODOMETRY = 0
 LOOP = 1
 
-KERNELS = ("none", "huber", "cauchy", "dcs")
 
 
 def edge_residuals(poses_i: np.ndarray, poses_j: np.ndarray, measured: np.ndarray) -> np.ndarray:
@@ -93,51 +93,6 @@ class OptimizationResult:
     converged: bool
     loop_chi2: np.ndarray
     loop_weights: np.ndarray
-
-
-class _HessianPattern:
-    """The sparsity of ``H`` ``(3F, 3F)`` and ``g`` ``(3F,)`` of the edges ``(i, j)`` over the
-    ``F`` free nodes (node 0 is the gauge), found once per solve: each Gauss-Newton
-    iteration only sums the edges' blocks into it."""
-
-    def __init__(self, i: np.ndarray, j: np.ndarray, n_free: int) -> None:
-        self.size = 3 * n_free
-        rows, cols, keeps = [], [], []
-        for a_nodes, b_nodes in ((i, i), (i, j), (j, i), (j, j)):
-            keep = (a_nodes > 0) & (b_nodes > 0)
-            rr = 3 * (a_nodes[keep] - 1)[:, None, None] + np.arange(3)[None, :, None]
-            cc = 3 * (b_nodes[keep] - 1)[:, None, None] + np.arange(3)[None, None, :]
-            rows.append(np.broadcast_to(rr, (len(rr), 3, 3)).ravel())
-            cols.append(np.broadcast_to(cc, (len(cc), 3, 3)).ravel())
-            keeps.append(keep)
-        self._keeps = keeps
-        rows_all, cols_all = np.concatenate(rows), np.concatenate(cols)
-        # Row-major unique entries: CSR order, which for a symmetric matrix is also its CSC.
-        entries, self._slot = np.unique(rows_all * self.size + cols_all, return_inverse=True)
-        self._indices = (entries % self.size).astype(np.int32)
-        counts = np.bincount(entries // self.size, minlength=self.size)
-        self._indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.int32)
-        self._entries = len(entries)
-        self._g_index = [(3 * (nodes[nodes > 0] - 1))[:, None] + np.arange(3)
-                         for nodes in (i, j)]
-        self._g_keep = [i > 0, j > 0]
-
-    def matrix(self, h_ii: np.ndarray, h_ij: np.ndarray, h_jj: np.ndarray
-               ) -> scipy.sparse.csc_matrix:
-        """``H`` from the per-edge blocks ``(E, 3, 3)`` (``h_ji = h_ijᵀ``)."""
-        blocks = (h_ii, h_ij, np.transpose(h_ij, (0, 2, 1)), h_jj)
-        values = np.concatenate([block[keep].ravel()
-                                 for block, keep in zip(blocks, self._keeps, strict=True)])
-        data = np.bincount(self._slot, weights=values, minlength=self._entries)
-        return scipy.sparse.csc_matrix((data, self._indices, self._indptr),
-                                       shape=(self.size, self.size))
-
-    def gradient(self, g_i: np.ndarray, g_j: np.ndarray) -> np.ndarray:
-        """``g`` from the per-edge parts ``(E, 3)`` of the two nodes."""
-        out = np.zeros(self.size)
-        for index, keep, part in zip(self._g_index, self._g_keep, (g_i, g_j), strict=True):
-            np.add.at(out, index, part[keep])
-        return out
 
 
 class PoseGraph:
@@ -244,68 +199,32 @@ class PoseGraph:
 
     def _solve(self, poses: np.ndarray, edges: dict[str, np.ndarray], robust: bool,
                max_iterations: int, tolerance: float) -> tuple[np.ndarray, int, bool]:
-        """Levenberg-Marquardt safeguarded Gauss-Newton with IRLS weights; node 0 fixed."""
-        n_free = self._n - 1
-        if n_free <= 0 or len(edges["i"]) == 0:
+        """Levenberg-Marquardt (GTSAM, QR) over the edges, the loop edges robust when
+        ``robust``; node 0 held by a tight prior (the gauge)."""
+        if self._n <= 1 or len(edges["i"]) == 0:
             return poses, 0, True
-        i, j, z, info, kind = edges["i"], edges["j"], edges["z"], edges["info"], edges["kind"]
-        damping = 0.0
-        converged = False
-        iterations = 0
-
-        def cost_of(p: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, np.ndarray]:
-            r = edge_residuals(p[i], p[j], z)
-            sq = np.einsum("ea,eab,eb->e", r, info, r)
-            w = self._weights(sq, kind, robust) if weights is None else weights
-            return float(np.sum(w * sq)), sq
-
-        pattern = _HessianPattern(i, j, n_free)
-        for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported
-            residual = edge_residuals(poses[i], poses[j], z)
-            squared = np.einsum("ea,eab,eb->e", residual, info, residual)
-            weights = self._weights(squared, kind, robust)
-            cost = float(np.sum(weights * squared))
-            jac_i, jac_j = edge_jacobians(poses[i], poses[j], z)
-            w_info = info * weights[:, None, None]
-            # Blocks of H = Σ Jᵀ W J and g = Σ Jᵀ W e per edge (stacked matmul: einsum
-            # with three operands is several times slower here); node 0 is the gauge.
-            jt_w_i = np.matmul(np.transpose(jac_i, (0, 2, 1)), w_info)
-            jt_w_j = np.matmul(np.transpose(jac_j, (0, 2, 1)), w_info)
-            hessian = pattern.matrix(np.matmul(jt_w_i, jac_i), np.matmul(jt_w_i, jac_j),
-                                     np.matmul(jt_w_j, jac_j))
-            gradient = pattern.gradient(np.matmul(jt_w_i, residual[:, :, None])[:, :, 0],
-                                        np.matmul(jt_w_j, residual[:, :, None])[:, :, 0])
-            diagonal = hessian.diagonal()
-            step_taken = False
-            for _ in range(8):
-                system = hessian
-                if damping > 0.0:
-                    system = hessian + scipy.sparse.diags(damping * np.maximum(diagonal, 1e-9))
-                # H is symmetric: a minimum-degree ordering of H + Hᵀ fills in less than
-                # SuperLU's default (COLAMD of HᵀH's pattern) and factors faster.
-                step = scipy.sparse.linalg.spsolve(system.tocsc(), -gradient,
-                                                   permc_spec="MMD_AT_PLUS_A")
-                if not np.all(np.isfinite(step)):
-                    damping = max(1e-4, 10.0 * damping)
-                    continue
-                candidate = poses.copy()
-                candidate[1:] += step.reshape(-1, 3)
-                candidate[1:, 2] = wrap_angle(candidate[1:, 2])
-                # The IRLS step minimises the cost with the weights held; judge it so.
-                new_cost, _ = cost_of(candidate, weights)
-                if new_cost <= cost * (1.0 + 1e-12) or np.max(np.abs(step)) < tolerance:
-                    poses = candidate
-                    damping = 0.0 if damping <= 1e-4 else 0.1 * damping
-                    step_taken = True
-                    break
-                damping = max(1e-4, 10.0 * damping)
-            if not step_taken:
-                converged = True  # no descent left: a (local) minimum
-                break
-            if np.max(np.abs(step)) < tolerance:
-                converged = True
-                break
-        return poses, iterations, converged
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0]),
+                                         gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+        for i, j, z, info, kind in zip(edges["i"], edges["j"], edges["z"], edges["info"],
+                                       edges["kind"], strict=True):
+            kernel = self.kernel if robust and kind == LOOP else "none"
+            noise = between_noise(z, np.linalg.inv(info), kernel, self.kernel_scale)
+            graph.add(gtsam.BetweenFactorPose2(int(i), int(j), gtsam.Pose2(*z), noise))
+        values = gtsam.Values()
+        for node, pose in enumerate(poses):
+            values.insert(node, gtsam.Pose2(*map(float, pose)))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        params.setAbsoluteErrorTol(0.0)
+        params.setRelativeErrorTol(tolerance**2)
+        params.setLinearSolverType("MULTIFRONTAL_QR")
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        result = optimizer.optimize()
+        solved = np.array([[result.atPose2(n).x(), result.atPose2(n).y(),
+                            result.atPose2(n).theta()] for n in range(self._n)])
+        iterations = int(optimizer.iterations())
+        return solved, iterations, iterations < max_iterations
 
     def optimize(self, max_iterations: int = 30, tolerance: float = 1e-6,
                  robust: bool = True) -> OptimizationResult:
