@@ -59,7 +59,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO.parent / "shared" / "data"
+DATA = Path(os.environ.get("VORSLAM_SHARED_DATA", REPO.parent / "shared" / "data"))
 WORLDS = ("arched_corridor", "loop", "pilaster_gallery", "office_loop", "column_hall")
 TWO_NOISES = ("arched_corridor",)
 """Worlds simulated with both odometry-noise profiles (``default`` and ``paper``)."""
@@ -136,9 +136,9 @@ def score_run(run_dir: Path, truth_file: Path | None, relations_file: Path | Non
     from vorslam.evaluate.trajectory import (
         absolute_trajectory_error,
         match_times,
-        read_relations,
         relations_error,
     )
+    from vorslam.io.runs import read_relations
     from vorslam.io.tum import read_tum
 
     online, final = trajectory_files(run_dir)

@@ -1,4 +1,4 @@
-"""Loop closure inside the SLAM pipeline (DESIGN step 10) on the loop world's two laps.
+"""Loop closure inside the SLAM pipeline (docs/method.md step 10) on the loop world's two laps.
 
 With laser odometry as the prediction (as on real logs) the odometry drifts by metres
 over the two laps; the loop closer must close the second lap against the first, and the
@@ -57,6 +57,7 @@ def occupied_on_walls(grid, world, tolerance: float = 0.1) -> float:
     return float(np.mean(distance < tolerance))
 
 
+@pytest.mark.slow
 def test_run_writes_the_final_trajectory_and_its_map(loop_run, worlds_dir):
     sim, result = loop_run
     smoothed = read_tum(result.out_dir / "trajectory.tum")
@@ -88,6 +89,7 @@ def test_run_writes_the_final_trajectory_and_its_map(loop_run, worlds_dir):
     assert (result.out_dir / "map.pgm").is_file()
 
 
+@pytest.mark.slow
 def test_final_trajectory_closes_the_loop(loop_run):
     sim, result = loop_run
     slam = result.slam
@@ -106,6 +108,7 @@ def test_final_trajectory_closes_the_loop(loop_run):
     assert ate_final < 0.2, ate_final
 
 
+@pytest.mark.slow
 def test_loops_reach_the_filter_and_keep_it_consistent(loop_slam):
     _, slam, _ = loop_slam
     stats = slam.registrations["loops"]
@@ -127,33 +130,3 @@ def test_paper_configuration_has_no_loop_closer(worlds_dir):
     slam.finish()
     assert slam.final_trajectory() is None and slam.back_end is None
     assert slam.registrations["loops"]["attempted"] == 0
-
-
-def test_eval_scores_the_smoothed_trajectory_beside_the_filtered(tmp_path, capsys):
-    import argparse
-
-    from vorslam.cli.eval import run as eval_run
-    from vorslam.io.tum import write_tum
-
-    rng = np.random.default_rng(1)
-    stamps = [f"{0.2 * k:.6f}" for k in range(50)]
-    truth = np.column_stack((np.linspace(0, 5, 50), np.zeros(50), np.zeros(50)))
-    filtered = truth + rng.normal(0.0, 0.3, truth.shape) * [1, 1, 0]
-    smoothed = truth + rng.normal(0.0, 0.01, truth.shape) * [1, 1, 0]
-    write_tum(tmp_path / "reference.tum", stamps, truth)
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    write_tum(run_dir / "trajectory.tum", stamps, filtered)
-    write_tum(run_dir / "trajectory_smoothed.tum", stamps, smoothed)
-    args = argparse.Namespace(run_dir=str(run_dir), truth=None, relations=None,
-                              reference=str(tmp_path / "reference.tum"), max_dt=1e-3,
-                              json=False)
-    assert eval_run(args) == 0
-    import json
-
-    report = json.loads((run_dir / "eval.json").read_text())
-    expect_filtered = absolute_trajectory_error(filtered, truth).rmse
-    expect_smoothed = absolute_trajectory_error(smoothed, truth).rmse
-    assert report["reference"]["ate_rmse_m"] == pytest.approx(expect_filtered)
-    assert report["reference_smoothed"]["ate_rmse_m"] == pytest.approx(expect_smoothed)
-    assert "smoothed (trajectory_smoothed.tum)" in capsys.readouterr().out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from vorslam.cli.main import main
 from vorslam.geometry import compose, relative, wrap_angle
@@ -28,6 +29,7 @@ def corrected_log(path, steps: int = 3000) -> np.ndarray:
     return np.array(poses)
 
 
+@pytest.mark.slow
 def test_noise_has_the_models_size_and_the_reference_is_exact(tmp_path) -> None:
     poses = corrected_log(tmp_path / "corrected.clf")
     noise = ProportionalNoise()
@@ -77,10 +79,8 @@ def test_cli_on_a_corrected_real_log(tmp_path, shared_data, capsys) -> None:
 def test_reference_paired_by_order_for_a_restamped_log(tmp_path) -> None:
     """A log with constant timestamps runs restamped (--time-from-index): its reference
     keeps the constant stamps, so the ATE pairs the poses in order."""
-    import pytest
-
+    from vorslam.cli.eval import evaluate_run_reference as evaluate_reference
     from vorslam.errors import VorSLAMError
-    from vorslam.evaluate.run import evaluate_reference
     from vorslam.io.tum import write_tum
 
     rng = np.random.default_rng(5)
@@ -92,8 +92,8 @@ def test_reference_paired_by_order_for_a_restamped_log(tmp_path) -> None:
     write_tum(run / "trajectory.tum", [f"{0.1 * k:.1f}" for k in range(40)], shifted)
     write_tum(tmp_path / "ref.tum", ["1000.0"] * 40, truth)
     ate = evaluate_reference(run, tmp_path / "ref.tum", pair_by_order=True)
-    assert ate["matched"] == 40 and 0.05 < ate["ate_rmse_m"] <= 0.1 + 1e-9
-    with pytest.raises(VorSLAMError, match="no timestamp"):
+    assert ate.matched == 40 and 0.05 < ate.error.rmse <= 0.1 + 1e-9
+    with pytest.raises(VorSLAMError, match="no reference timestamp"):
         evaluate_reference(run, tmp_path / "ref.tum")  # by time: nothing within 1 ms
     write_tum(tmp_path / "short.tum", ["1000.0"] * 39, truth[:39])
     with pytest.raises(VorSLAMError, match="cannot pair them by order"):

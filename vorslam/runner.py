@@ -1,4 +1,5 @@
-"""Run SLAM over a whole log and write the result files (DESIGN section 5, ``vorslam run``).
+"""Run SLAM over a whole log and write the result files (``vorslam run``; the files are
+listed in the README).
 
 A long run never loses finished work: the per-scan files are appended as scans are
 processed, and the map files and ``summary.json`` are written when the run ends — also
@@ -26,18 +27,13 @@ from vorslam.backend.protocol import Estimator
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
 from vorslam.errors import LogFormatError
 from vorslam.io.logs import open_log, timestamp_warnings
-from vorslam.io.maps import (
-    OccupancyGridBuilder,
-    map_bounds,
-    write_cells_geojson,
-    write_local_maps_npz,
-    write_map_pgm_yaml,
-)
+from vorslam.io.maps import write_cells_geojson, write_local_maps_npz, write_map_pgm_yaml
 from vorslam.io.options import LogOptions
 from vorslam.io.results import (
     StepFiles,
     atomic_write_json,
     atomic_write_text,
+    mark_retracted,
     write_features_csv,
     write_pose_covariance_csv,
 )
@@ -50,7 +46,8 @@ from vorslam.io.rundir import (
     output_error,
     prepare_output_dir,
 )
-from vorslam.io.tum import write_tum
+from vorslam.io.tum import read_tum, write_tum
+from vorslam.mapping import OccupancyGridBuilder, map_bounds
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
 from vorslam.state import check_same_log, load_state, log_identity, save_state
@@ -104,20 +101,6 @@ def _peak_memory_mb() -> float:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Linux reports kilobytes, macOS bytes.
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
-
-
-def _poses_by_stamp(trajectory_text: str) -> dict[str, np.ndarray]:
-    """The poses of a TUM text by their timestamp token."""
-    from vorslam.geometry import quaternion_to_yaw
-
-    poses = {}
-    for line in trajectory_text.splitlines():
-        tokens = line.split()
-        if len(tokens) == 8:
-            q = np.array([float(t) for t in tokens[4:8]])
-            poses[tokens[0]] = np.array([float(tokens[1]), float(tokens[2]),
-                                         float(quaternion_to_yaw(q))])
-    return poses
 
 
 def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None
@@ -219,7 +202,9 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
     if resume:
         for name, text in saved.files.items():
             atomic_write_text(out / name, text)
-        earlier_poses = _poses_by_stamp(saved.files["trajectory_online.tum"])
+        # The saved run's online trajectory, just restored into out/: its poses by timestamp.
+        earlier = read_tum(out / "trajectory_online.tum")
+        earlier_poses = dict(zip(earlier.stamps, earlier.poses, strict=True))
     files = StepFiles(out, append=bool(resume))
     interrupted = False
     first_stamp: float | None = None
@@ -361,6 +346,9 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
+    retracted = slam.retracted_associations()
+    if retracted:
+        mark_retracted(out / "associations.csv", retracted, slam.last_index)
     final = slam.final_trajectory()
     map_source = "online"
     grid_indices: list[int] = []

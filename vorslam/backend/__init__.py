@@ -1,4 +1,4 @@
-"""The estimator back end (DESIGN step 11): one factor graph for every measurement.
+"""The estimator back end (docs/method.md step 11): one factor graph for every measurement.
 
 :class:`GraphBackend` (GTSAM, iSAM2) holds the robot's pose at every processed scan and
 the corner features as SE(2) landmarks, joined by motion, corner-association and loop
@@ -7,6 +7,7 @@ re-anchored from the graph after its updates. ``backend.kind = "ekf"`` is the EK
 """
 
 from vorslam.backend.config import KINDS, BackendConfig
-from vorslam.backend.graph import GraphBackend, tangent_covariance
+from vorslam.backend.graph import GraphBackend
+from vorslam.factors import tangent_covariance
 
 __all__ = ["KINDS", "BackendConfig", "GraphBackend", "tangent_covariance"]

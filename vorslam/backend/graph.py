@@ -4,7 +4,7 @@ Variables (GTSAM ``Pose2``, world frame, m and rad):
 
 - ``X(n)``: the robot at the n-th processed scan (every processed scan is a node, so the
   trajectory needs no interpolation and a corner factor joins the pose it was seen from);
-- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (DESIGN section 2).
+- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (docs/method.md section 2).
 
 Factors, each with its own covariance:
 
@@ -43,6 +43,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from vorslam.backend.config import BackendConfig
+from vorslam.factors import robust_kernel, tangent_covariance
 
 # Kinds of factor (``stats["factors"]`` keys).
 PRIOR = 0
@@ -58,16 +59,6 @@ _OP_VALUE = 0
 _OP_FACTOR = 1
 _OP_REMOVE = 2
 _OP_UPDATE = 3
-
-
-def tangent_covariance(measured: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-    """The covariance ``(3, 3)`` of a between-factor residual in GTSAM's tangent space at
-    ``measured`` ``(3,)``, from a covariance ``(3, 3)`` of the measurement's plain
-    ``(x, y, theta)`` components (first order: the translation rotated by ``-theta``)."""
-    c, s = math.cos(float(measured[2])), math.sin(float(measured[2]))
-    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    out = rot @ np.asarray(covariance, dtype=float) @ rot.T
-    return 0.5 * (out + out.T)
 
 
 def _spd(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
@@ -117,6 +108,8 @@ class GraphBackend:
         self.counts = {"updates": 0, "loops_added": 0, "loops_rejected": 0,
                        "final_solve_kept": 0, "final_solve_iterations": 0}
         self.final: dict[int, np.ndarray] | None = None  # key -> pose after the final solve
+        # (scan index, feature id) of every corner factor the final solve retracted.
+        self.retracted: list[tuple[int, int]] = []
         self._final_graph_error: float | None = None
 
     def _new_isam(self) -> None:
@@ -203,11 +196,12 @@ class GraphBackend:
     def _gtsam_factor(self, factor: _Factor):
         noise = gtsam.noiseModel.Gaussian.Covariance(factor.covariance)
         if factor.kind == LANDMARK and self.config.landmark_kernel != "none":
-            noise = gtsam.noiseModel.Robust.Create(
-                _kernel(self.config.landmark_kernel, self.config.landmark_kernel_scale), noise)
+            kernel = robust_kernel(self.config.landmark_kernel,
+                                   self.config.landmark_kernel_scale)
+            noise = gtsam.noiseModel.Robust.Create(kernel, noise)
         elif factor.kind == LOOP and self.loop_kernel != "none":
             noise = gtsam.noiseModel.Robust.Create(
-                _kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
+                robust_kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
         pose = gtsam.Pose2(*map(float, factor.measured))
         if factor.kind == PRIOR:
             return gtsam.PriorFactorPose2(factor.key1, pose, noise)
@@ -395,23 +389,60 @@ class GraphBackend:
             self.update()
         if not self.node_scan:
             return
-        incremental = self.isam.calculateEstimate()
-        graph = self._active_graph()
-        best = incremental
+        best = self.isam.calculateEstimate()
         if self.config.final_solve:
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(self.config.final_max_iterations)
-            params.setRelativeErrorTol(1e-9)
-            params.setAbsoluteErrorTol(1e-12)
-            params.setLinearSolverType("MULTIFRONTAL_QR")  # see _isam
-            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, incremental, params)
-            solved = optimizer.optimize()
-            self.counts["final_solve_iterations"] = int(optimizer.iterations())
-            if graph.error(solved) < graph.error(incremental):
-                best = solved
-                self.counts["final_solve_kept"] = 1
-        self._final_graph_error = float(graph.error(best))
+            best = self._batch_solve(best)
+        for _ in range(5):  # a retraction moves the map: the next solve may expose more
+            if self.config.retract_chi2 <= 0.0 or not self._retract(best):
+                break
+            best = self._batch_solve(best)
+        self._final_graph_error = float(self._active_graph().error(best))
         self.final = _values_dict(best)
+
+    def _batch_solve(self, start: gtsam.Values) -> gtsam.Values:
+        """Levenberg-Marquardt over the active graph from ``start``; ``start`` itself when
+        the solve does not lower the cost."""
+        graph = self._active_graph()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.final_max_iterations)
+        params.setRelativeErrorTol(1e-9)
+        params.setAbsoluteErrorTol(1e-12)
+        params.setLinearSolverType("MULTIFRONTAL_QR")  # see _isam
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, params)
+        solved = optimizer.optimize()
+        self.counts["final_solve_iterations"] += int(optimizer.iterations())
+        if graph.error(solved) < graph.error(start):
+            self.counts["final_solve_kept"] = 1
+            return solved
+        return start
+
+    def _retract(self, estimate: gtsam.Values) -> bool:
+        """Remove the corner factors that fail ``retract_chi2`` at ``estimate`` (never a
+        landmark's last one: it would leave the landmark unconstrained); whether any was."""
+        remaining: dict[int, int] = {}
+        failing = []
+        for index, factor in self._factors.items():
+            if factor.kind != LANDMARK:
+                continue
+            remaining[factor.key2] = remaining.get(factor.key2, 0) + 1
+            chi2 = self.factor_chi2(index, estimate)
+            if chi2 > self.config.retract_chi2:
+                failing.append((chi2, index))
+        removed = False
+        touched: set[int] = set()
+        for _, index in sorted(failing, reverse=True):  # the worst first
+            factor = self._factors[index]
+            # A wrong factor strains the right ones on its pose and landmark until it is
+            # gone: at most one removal per variable and solve.
+            if remaining[factor.key2] <= 1 or factor.key1 in touched or factor.key2 in touched:
+                continue
+            touched.update((factor.key1, factor.key2))
+            remaining[factor.key2] -= 1
+            self._removed[index] = self._factors.pop(index)
+            node = gtsam.Symbol(factor.key1).index()
+            self.retracted.append((self.node_scan[node], int(gtsam.Symbol(factor.key2).index())))
+            removed = True
+        return removed
 
     # ------------------------------------------------------------------ reporting
 
@@ -431,7 +462,8 @@ class GraphBackend:
                 "loops_rejected": self.counts["loops_rejected"],
                 "final_solve_kept": bool(self.counts["final_solve_kept"]),
                 "final_solve_iterations": self.counts["final_solve_iterations"],
-                "final_error": self._final_graph_error}
+                "final_error": self._final_graph_error,
+                "retracted": len(self.retracted)}
 
     # ------------------------------------------------------------------ state
 
@@ -489,20 +521,6 @@ def _isam(relinearize_threshold: float) -> gtsam.ISAM2:
     params.relinearizeSkip = 1
     params.setFactorization("QR")
     return gtsam.ISAM2(params)
-
-
-def _kernel(name: str, scale: float, squared: bool = False):
-    """A GTSAM m-estimator; ``scale`` is in sigmas, or in squared sigmas when ``squared``
-    (the loop closer's convention: Φ of dcs, c² of Cauchy and Huber)."""
-    estimators = gtsam.noiseModel.mEstimator
-    if name == "dcs":
-        return estimators.DCS.Create(scale)
-    c = math.sqrt(scale) if squared else scale
-    if name == "cauchy":
-        return estimators.Cauchy.Create(c)
-    if name == "huber":
-        return estimators.Huber.Create(c)
-    raise ValueError(f"unknown robust kernel {name!r}")
 
 
 def _array(pose: gtsam.Pose2) -> np.ndarray:

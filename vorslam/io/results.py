@@ -1,4 +1,4 @@
-"""The result files of a run (DESIGN section 5): written as they are produced, so an
+"""The result files of a run (docs/method.md section 5): written as they are produced, so an
 interrupted run keeps everything it finished, and read back for evaluation and plots."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from vorslam.geometry import yaw_to_quaternion
 
 ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
                        "decision")
-# Columns after the eleven of the contract (DESIGN section 5 allows further columns).
+# Columns after the eleven of the contract (docs/method.md section 5 allows further columns).
 ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "icp_d2",
                      "refined", "rx", "ry", "rphi", "reason")
 POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")
@@ -159,6 +159,32 @@ def write_pose_covariance_csv(path: str | Path, stamps: list[str],
     for stamp, c in zip(stamps, covariances, strict=True):
         writer.writerow(pose_covariance_row(stamp, c))
     atomic_write_text(path, buffer.getvalue())
+
+
+def mark_retracted(path: str | Path, pairs: Iterable[tuple[int, int]], at_step: int) -> int:
+    """Mark the ``associations.csv`` rows of ``pairs`` ``(step, feature id)`` — matched or
+    new — as ``retracted`` (reason ``retracted_at:STEP``), rewriting the file atomically;
+    returns how many rows changed."""
+    import io
+
+    wanted = {(int(a), int(b)) for a, b in pairs}
+    if not wanted:
+        return 0
+    with open(path, encoding="utf-8", newline="") as handle:
+        rows = list(csv.reader(handle))
+    header = rows[0]
+    step, chosen = header.index("step"), header.index("chosen")
+    decision, reason = header.index("decision"), header.index("reason")
+    changed = 0
+    for row in rows[1:]:
+        if row[decision] in ("matched", "new") and (int(row[step]), int(row[chosen])) in wanted:
+            row[decision] = "retracted"
+            row[reason] = f"retracted_at:{at_step}"
+            changed += 1
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    atomic_write_text(path, buffer.getvalue())
+    return changed
 
 
 def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:
