@@ -369,10 +369,16 @@ class GraphBackend:
 
     # ------------------------------------------------------------------ final solve
 
-    def _active_graph(self) -> gtsam.NonlinearFactorGraph:
+    def _active_graph(self, robust_loops: bool = True) -> gtsam.NonlinearFactorGraph:
+        """Every active factor; the loops as plain Gaussian factors unless
+        ``robust_loops``."""
         graph = gtsam.NonlinearFactorGraph()
         for index in sorted(self._factors):
-            graph.add(self._gtsam_factor(self._factors[index]))
+            factor = self._factors[index]
+            if factor.kind == LOOP and not robust_loops:
+                factor = _Factor(LOOP_GAUSSIAN, factor.key1, factor.key2, factor.measured,
+                                 factor.covariance)
+            graph.add(self._gtsam_factor(factor))
         return graph
 
     @staticmethod
@@ -383,15 +389,32 @@ class GraphBackend:
         return values
 
     def finish(self) -> None:
-        """The final batch solve (Levenberg-Marquardt over the whole graph from iSAM2's
-        estimate, robust kernels included); kept only when it lowers the graph's cost."""
+        """The final batch solve: as for a new loop, Levenberg-Marquardt over the whole
+        graph with every loop a plain factor, then from that solution with the robust
+        loops (incrementally, a loop the kernel once turned down stays down even after the
+        map has come its way), loops still inconsistent removed; kept only when its robust
+        cost is below that of iSAM2's estimate. Then the retractions."""
         if self._pending or self._remove:
             self.update()
         if not self.node_scan:
             return
-        best = self.isam.calculateEstimate()
+        incremental = self.isam.calculateEstimate()
+        best = incremental
         if self.config.final_solve:
-            best = self._batch_solve(best)
+            candidate = self._batch_solve(self._batch_solve(incremental, robust_loops=False))
+            loops = [index for index, factor in self._factors.items() if factor.kind == LOOP]
+            outliers = [index for index in loops
+                        if self.factor_chi2(index, candidate) > self.outlier_chi2]
+            if outliers:
+                for index in outliers:
+                    self._removed[index] = self._factors.pop(index)
+                self.counts["loops_rejected"] += len(outliers)
+                self.counts["loops_added"] -= len(outliers)
+                candidate = self._batch_solve(candidate)
+            graph = self._active_graph()
+            if graph.error(candidate) < graph.error(incremental):
+                best = candidate
+                self.counts["final_solve_kept"] = 1
         for _ in range(5):  # a retraction moves the map: the next solve may expose more
             if self.config.retract_chi2 <= 0.0 or not self._retract(best):
                 break
@@ -399,10 +422,10 @@ class GraphBackend:
         self._final_graph_error = float(self._active_graph().error(best))
         self.final = _values_dict(best)
 
-    def _batch_solve(self, start: gtsam.Values) -> gtsam.Values:
+    def _batch_solve(self, start: gtsam.Values, robust_loops: bool = True) -> gtsam.Values:
         """Levenberg-Marquardt over the active graph from ``start``; ``start`` itself when
         the solve does not lower the cost."""
-        graph = self._active_graph()
+        graph = self._active_graph(robust_loops)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.config.final_max_iterations)
         params.setRelativeErrorTol(1e-9)
@@ -411,10 +434,7 @@ class GraphBackend:
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, params)
         solved = optimizer.optimize()
         self.counts["final_solve_iterations"] += int(optimizer.iterations())
-        if graph.error(solved) < graph.error(start):
-            self.counts["final_solve_kept"] = 1
-            return solved
-        return start
+        return solved if graph.error(solved) < graph.error(start) else start
 
     def _retract(self, estimate: gtsam.Values) -> bool:
         """Remove the corner factors that fail ``retract_chi2`` at ``estimate`` (never a
