@@ -128,7 +128,7 @@ def corridor_cost(ps: list[int], steps: int, seed: int) -> list[dict]:
     sim = simulate(load_world(WORLDS / "arched_corridor.geojson"), seed, steps=steps)
     rows = []
     for p in ps:
-        config = with_overrides(Config(), {"ekf.local_map_features": p})
+        config = with_overrides(Config(), {"ekf.local_map_features": p, "backend.kind": "ekf"})
         records, slam, filter_cpu, step_cpu = pipeline_run(sim.scans, config, True)
         err = np.array([r.pose for r in records]) - sim.poses_true
         rows.append({"p": p, "filter_ms": 1e3 * filter_cpu, "step_ms": 1e3 * step_cpu,
@@ -148,7 +148,7 @@ def intel_cost(ps: list[int], scans: int) -> list[dict]:
         chosen.append(scan)
     rows = []
     for p in ps:
-        config = with_overrides(Config(), {"ekf.local_map_features": p})
+        config = with_overrides(Config(), {"ekf.local_map_features": p, "backend.kind": "ekf"})
         _, slam, filter_cpu, step_cpu = pipeline_run(chosen, config, False)
         rows.append({"p": p, "filter_ms": 1e3 * filter_cpu, "step_ms": 1e3 * step_cpu,
                      "features": slam.num_features})
@@ -168,7 +168,7 @@ def loop_heading(ps: list[int], seed: int, steps: int | None
 
     out = {}
     for p in ps:
-        config = with_overrides(Config(), {"pipeline.method": "oracle",
+        config = with_overrides(Config(), {"pipeline.method": "oracle", "backend.kind": "ekf",
                                            "ekf.local_map_features": p})
         records, _, _, _ = pipeline_run(sim.scans, config, True, oracle)
         error = wrap_angle(np.array([r.pose[2] for r in records]) - sim.poses_true[:, 2])

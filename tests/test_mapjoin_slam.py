@@ -8,6 +8,7 @@ import pytest
 from scipy.stats import chi2
 
 from vorslam.config import Config, resolve_config, with_overrides
+from vorslam.errors import ConfigError
 from vorslam.evaluate.association import label_observations
 from vorslam.geometry import wrap_angle
 from vorslam.pipeline import SLAM
@@ -23,7 +24,7 @@ def square_room(worlds_dir):
 
 def run(sim, overrides: dict, order: str = "sequential"):
     config = with_overrides(Config(), {"pipeline.method": "oracle", "ekf.map_joining": order,
-                                       **overrides})
+                                       "backend.kind": "ekf", **overrides})
     corners = sim.corners
 
     def oracle(step, xy):
@@ -82,6 +83,12 @@ def test_distance_closes_local_maps(square_room) -> None:
     slam, records, _ = run(square_room, {"ekf.local_map_distance": 1.0})
     travelled = np.sum(np.hypot(*np.diff(square_room.poses_odometry[:, :2], axis=0).T))
     assert slam.counters["local_maps_closed"] >= int(travelled / 1.0)
+
+
+def test_map_joining_with_the_graph_back_end_is_a_clear_error() -> None:
+    config = with_overrides(Config(), {"backend.kind": "graph", "ekf.local_map_features": 20})
+    with pytest.raises(ConfigError, match="backend.kind"):
+        SLAM(config, simulated=True)
 
 
 def test_set_works_under_the_paper_preset() -> None:

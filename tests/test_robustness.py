@@ -1,6 +1,6 @@
-"""Robustness suite (issue 9): awkward but real-world logs run end to end through
+"""Robustness suite: awkward but real-world logs run end to end through
 :func:`vorslam.runner.run_log` or the ``vorslam`` CLI, and the outputs checked against the
-DESIGN section 5 contract and against the simulator's truth.
+docs/method.md section 5 contract and against the simulator's truth.
 
 Cases: every beam invalid; duplicated and non-increasing timestamps; the beam count
 changing mid-log; a robot standing still for 1000 scans; SIGTERM in the middle of a run
@@ -83,7 +83,7 @@ def flaser_line(ranges, odom, stamp: str) -> str:
 
 
 def check_outputs(out: Path, scans: int) -> dict:
-    """Every DESIGN-5 file exists and parses; the per-scan files hold ``scans`` rows that
+    """Every result file (README) exists and parses; the per-scan files hold ``scans`` rows that
     agree with each other and with the summary. Returns the summary."""
     for name in RUN_FILES:
         assert (out / name).is_file(), name
@@ -174,9 +174,9 @@ EARLIER_AT = 30  # gets a stamp 1 s before its predecessor's
 @pytest.mark.parametrize("simulated", [True, False], ids=["odometry", "laser-odometry"])
 def test_duplicated_and_nonincreasing_timestamps(tmp_path: Path, room: Simulation,
                                                  simulated: bool, capsys) -> None:
-    """The readers report such timestamps (counted, never reordered, no error; DESIGN 5):
-    the run keeps the log order and the stamps verbatim, counts the steps exactly, and the
-    trajectory stays on the truth (a zero time step does not break the prediction)."""
+    """The readers report such timestamps (counted, never reordered, no error; docs/method.md
+    section 5): the run keeps the log order and the stamps verbatim, counts the steps exactly,
+    and the trajectory stays on the truth (a zero time step does not break the prediction)."""
     stamps = [f"{0.2 * k:.1f}" for k in range(ROOM_STEPS)]
     for k in DUPLICATED_AT:
         stamps[k] = stamps[k - 1]
@@ -267,6 +267,7 @@ def test_flaser_beam_count_changing_mid_log(tmp_path: Path) -> None:
 STANDSTILL = 1000
 
 
+@pytest.mark.slow
 def test_long_standstill_is_skipped(tmp_path: Path, room: Simulation) -> None:
     """10 scans of driving, then the last one 1000 more times (same odometry, time going
     on). With the standstill thresholds set (their default, 0, processes every scan) the
@@ -299,9 +300,10 @@ def test_long_standstill_is_skipped(tmp_path: Path, room: Simulation) -> None:
 # --------------------------------------------------------------------------- SIGTERM
 
 
+@pytest.mark.slow
 def test_sigterm_mid_run_leaves_valid_outputs(tmp_path: Path, worlds_dir: Path) -> None:
     """``vorslam run`` as a subprocess on a 600-scan simulated log; SIGTERM once the first
-    rows reach trajectory.tum. Exit 130 without a traceback; every file valid, the rows
+    rows reach trajectory_online.tum. Exit 130 without a traceback; every file valid, the rows
     match the processed scans, and summary.json says interrupted."""
     sim = simulate(load_world(worlds_dir / "square_room.geojson"), 4, steps=600)
     log = write_log(tmp_path / "log.clf", sim, sim.scans)
@@ -312,7 +314,8 @@ def test_sigterm_mid_run_leaves_valid_outputs(tmp_path: Path, worlds_dir: Path) 
          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 60
-        trajectory = out / "trajectory.tum"
+        # the per-scan file (trajectory.tum, the final answer, comes only at the end)
+        trajectory = out / "trajectory_online.tum"
         while not (trajectory.is_file() and trajectory.stat().st_size > 0):
             assert process.poll() is None, process.communicate()
             assert time.monotonic() < deadline, "no trajectory rows within 60 s"

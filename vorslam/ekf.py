@@ -1,4 +1,4 @@
-"""EKF-SLAM over corner features: state ``X = [x_r; f_1; ...; f_n]`` (DESIGN section 2).
+"""EKF-SLAM over corner features: state ``X = [x_r; f_1; ...; f_n]`` (docs/method.md section 2).
 
 The state vector and covariance live in buffers whose capacity grows geometrically, so
 adding a feature copies nothing but its own rows; the active parts are views. Every
@@ -260,6 +260,17 @@ class EKF:
         self._x[ROBOT] = pose
         self._x[2] = wrap_angle(self._x[2])
 
+    def set_features(self, slots: np.ndarray, features_world: np.ndarray) -> None:
+        """Overwrite the estimates of the features in ``slots`` ``(k,)`` with
+        ``features_world`` ``(k, 3)`` (covariance untouched; phi wrapped)."""
+        slots = np.asarray(slots, dtype=int).reshape(-1)
+        if len(slots) == 0:
+            return
+        values = np.asarray(features_world, dtype=float).reshape(-1, 3).copy()
+        values[:, 2] = wrap_angle(values[:, 2])
+        rows = 3 + 3 * slots[:, None] + np.arange(3)
+        self._x[rows] = values
+
     # ------------------------------------------------------------------ observe
     def predict_observations(
         self, slots: np.ndarray | None = None
@@ -381,7 +392,7 @@ class EKF:
         """Add the feature ``x_r ⊕ z`` observed as ``z (3,)`` with covariance ``noise (3, 3)``.
 
         The new rows of ``P`` are the full cross-covariance from the Jacobians of ``x_r ⊕ z``
-        (DESIGN step 8). Returns the new feature's id.
+        (docs/method.md step 8). Returns the new feature's id.
         """
         if self._n == self.capacity:
             self._grow()

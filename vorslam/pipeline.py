@@ -1,4 +1,4 @@
-"""One SLAM step, in the order of DESIGN section 3 — and nothing else.
+"""One SLAM step, in the order of docs/method.md section 3 — and nothing else.
 
 :class:`SLAM` holds the filter, the feature descriptors and (from the local-maps stage
 on) the dense local maps; :meth:`SLAM.step` takes one :class:`vorslam.scan.Scan` and
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -27,8 +27,10 @@ from vorslam.association import (
     jcbb,
     nearest_neighbour,
 )
-from vorslam.association.check import PASS, UNKNOWN, PairScore, ShapeChecker
+from vorslam.association.check import FAIL, PASS, UNKNOWN, PairScore, ShapeChecker
+from vorslam.backend import GraphBackend
 from vorslam.ekf import EKF, motion_noise
+from vorslam.errors import ConfigError
 from vorslam.geometry import (
     compose,
     compose_jacobians,
@@ -46,10 +48,14 @@ from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
 from vorslam.voronoi import LocalMaps, partition_scan
 
-# Per-observation decisions (DESIGN section 5, associations.csv).
+# Per-observation decisions (docs/method.md section 5, associations.csv).
 MATCHED = "matched"
 NEW = "new"
 REJECTED = "rejected"
+# A corner whose gate holds two or more features that pass every check and that the joint
+# test cannot tell apart: neither matched nor made a feature (decided by a later scan).
+DEFERRED = "deferred"
+RETRACTED = "retracted"  # set at the end of a run, by the final solve (associations.csv)
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,7 @@ class StageTimer:
 
 
 def extract_observations(scan: Scan, config) -> tuple[np.ndarray, Observations]:
-    """DESIGN step 2 (package segmentation): the scan's usable points ``(N, 2)`` and its
+    """docs/method.md step 2 (package segmentation): the scan's usable points ``(N, 2)`` and its
     corners as :class:`Observations`, both in the robot frame; ``config`` is the
     segmentation section."""
     extraction = segmentation.extract(scan, config)
@@ -216,7 +222,7 @@ class SLAM:
     Args:
         config: the whole configuration (:class:`vorslam.config.Config`).
         simulated: the log comes from our simulator (selects the ``auto`` defaults of
-            DESIGN section 3: wheel odometry and the paper's constant process noise).
+            docs/method.md section 3: wheel odometry and the paper's constant process noise).
         oracle: association truth, used when ``config.pipeline.method == "oracle"``.
     """
 
@@ -256,7 +262,7 @@ class SLAM:
 
             self.loops = LoopCloser(config.loops)
         # Every scan stepped (processed or skipped): (log index, timestamp text), for the
-        # smoothed trajectory written at the end.
+        # final trajectory written at the end.
         self.scan_indices: list[int] = []
         self.scan_stamps: list[str] = []
         # The motion and its covariance the last prediction used: the loop closer chains
@@ -267,14 +273,27 @@ class SLAM:
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
         self._graph_cov = np.zeros((3, 3))
+        self.back_end: GraphBackend | None = None
+        if config.backend.kind == "graph":
+            self.back_end = GraphBackend(config.backend, config.loops.robust_kernel,
+                                         config.loops.kernel_scale, config.loops.outlier_chi2)
+            if self.loops is not None:
+                self.loops.back_end = self.back_end
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
         self._joined_dense: LocalMaps | None = None
         self._local_travel = 0.0
+        if ((config.ekf.local_map_features or config.ekf.local_map_distance)
+                and self.back_end is not None):
+            # The graph keeps one world frame for every pose and feature; local maps each
+            # have their own (see the README: the two are alternatives for now).
+            raise ConfigError("ekf.local_map_features",
+                              "map joining needs backend.kind = 'ekf' (the graph back end "
+                              "works in one world frame)")
 
     def _resolve_predict_source(self) -> str:
-        """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
+        """docs/method.md step 1: wheel odometry for simulated logs, laser odometry for real ones
         (and for logs without odometry, decided at the first scan)."""
         source = self.config.pipeline.predict_source
         if source == "auto":
@@ -283,7 +302,7 @@ class SLAM:
 
     # ------------------------------------------------------------------ the step
     def step(self, scan: Scan) -> StepRecord:
-        """Process one scan (DESIGN section 3, steps 1-10) and say what happened."""
+        """Process one scan (docs/method.md step 1-10) and say what happened."""
         if self.ekf is None:
             return self._first_step(scan)
         if self._restart_robot:
@@ -315,10 +334,18 @@ class SLAM:
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        if self._smoothing:
+            with self.timer("backend"):
+                self._smooth(scan.index, observations, refined, rows)
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
         return self._record(scan, skipped=False, rows=rows)
+
+    @property
+    def _smoothing(self) -> bool:
+        """Whether the factor graph takes this run's measurements (not in localization)."""
+        return self.back_end is not None and not self.localize
 
     def _restart_at(self, scan: Scan) -> None:
         """Localization: put the robot at the scan's odometry pose (the map frame), with
@@ -335,7 +362,7 @@ class SLAM:
         pose = np.zeros(3) if scan.odometry is None else np.asarray(scan.odometry, dtype=float)
         self.ekf = EKF(pose, np.zeros((3, 3)), capacity=self.config.ekf.initial_capacity)
         if scan.odometry is None and self.laser_odometry is None:
-            # Without wheel odometry the only prediction is laser odometry (DESIGN step 1).
+            # Without wheel odometry the only prediction is laser odometry (docs/method.md step 1).
             from vorslam.odometry import LaserOdometry
 
             self.predict_source = "scanmatch"
@@ -353,10 +380,55 @@ class SLAM:
                                labels)
         with self.timer("local_maps"):
             self._grow_local_maps(rows, parts)
+        if self._smoothing:
+            with self.timer("backend"):
+                self._smooth(scan.index, observations, observations, rows, first=True)
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
         return self._record(scan, skipped=False, rows=rows)
+
+    # ------------------------------------------------------------------ 11. smooth
+    def _smooth(self, index: int, observations: Observations, refined: Observations,
+                rows: list[AssociationRow], first: bool = False) -> None:
+        """Step 11: this step's measurements into the factor graph — the motion the
+        prediction used, every corner matched (as the update used it, ``refined``) or made
+        a feature (``observations``) — one iSAM2 update, and the EKF re-anchored from it."""
+        back_end, ekf = self.back_end, self.ekf
+        if first:
+            node = back_end.add_first_pose(index, ekf.robot)
+        else:
+            node = back_end.add_motion(index, self._last_increment, self._last_increment_cov,
+                                       ekf.robot)
+        seen = []
+        for row in rows:
+            if row.decision == NEW:
+                back_end.add_landmark(row.chosen, ekf.feature(row.chosen))
+                back_end.add_observation(node, row.chosen, observations.z[row.obs],
+                                         observations.cov[row.obs])
+            elif row.decision == MATCHED:
+                back_end.add_observation(node, row.chosen, refined.z[row.obs],
+                                         refined.cov[row.obs])
+            else:
+                continue
+            seen.append(row.chosen)
+        back_end.update()
+        if self.config.backend.reanchor == "step":
+            self._reanchor(np.asarray(seen, dtype=int))
+
+    def _reanchor(self, feature_ids: np.ndarray | None = None) -> None:
+        """Set the EKF's robot (and the features ``feature_ids``, all when None) to the
+        graph's estimates; the covariance stays the filter's. Local maps, anchored to their
+        features, follow."""
+        back_end, ekf = self.back_end, self.ekf
+        ekf.set_robot(back_end.pose(back_end.num_nodes - 1))
+        if feature_ids is None:
+            feature_ids = ekf.ids
+            ekf.set_features(np.arange(len(feature_ids)),
+                             back_end.landmark_estimates(feature_ids))
+        elif len(feature_ids):
+            ekf.set_features(np.array([ekf.slot(int(f)) for f in feature_ids]),
+                             np.array([back_end.landmark(int(f)) for f in feature_ids]))
 
     # ------------------------------------------------------------------ 1. predict
     def _predict(self, scan: Scan) -> bool:
@@ -414,14 +486,14 @@ class SLAM:
     # ------------------------------------------------------------------ 3. partition
     def _partition(self, points_robot: np.ndarray, observations: Observations
                    ) -> list[np.ndarray]:
-        """The scan split by the Voronoi diagram of the observed corners (DESIGN step 3):
+        """The scan split by the Voronoi diagram of the observed corners (docs/method.md step 3):
         the part ``o'_j`` ``(N_j, 2)`` of every observation, robot frame."""
         labels = partition_scan(points_robot, observations.z[:, :2])
         return [points_robot[labels == j] for j in range(len(observations))]
 
     # ------------------------------------------------------------------ 9. local maps
     def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
-        """Grow the local maps from this step's matched and new corners (DESIGN step 9).
+        """Grow the local maps from this step's matched and new corners (docs/method.md step 9).
 
         New features first take over the points of their neighbours that now lie in their
         cells; then every matched or new feature keeps the points of its part ``o'_j``
@@ -478,7 +550,11 @@ class SLAM:
             anchor = (int(ekf.ids[nearest]), inverse(z_hat[0]))
             anchor_cov = jac @ hph[0] @ jac.T
         keyframes_before = self.loops.num_keyframes
-        if self._graph_pose is None:
+        if self._smoothing:
+            # The closer's keyframes live in the graph's frame: so does the pose it is given.
+            self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
+            self._graph_cov = ekf.robot_covariance.copy()
+        elif self._graph_pose is None:
             self._graph_pose, self._graph_cov = ekf.robot.copy(), ekf.robot_covariance.copy()
         else:
             self._graph_pose, self._graph_cov = compose_with_covariance(
@@ -495,6 +571,10 @@ class SLAM:
         self._graph_pose = (event.optimized_pose if event.optimized_pose is not None
                             else event.measured_pose).copy()
         self._graph_cov = event.absolute_covariance.copy()
+        if self._smoothing and self.config.backend.reanchor != "never":
+            # The graph has moved the whole past: the filter's map follows it, and the
+            # loop's update below then mostly tightens the filter's covariance.
+            self._reanchor()
         if not self.config.loops.update_filter:
             return
         feature_id, anchor_pose = self.loops.keyframe_anchor(event.keyframe)
@@ -524,19 +604,53 @@ class SLAM:
         self.features[feature_id].last_seen = scan.index
         self.counters["loops_applied"] += 1
 
-    def smoothed_trajectory(self) -> tuple[list[str], np.ndarray] | None:
-        """The back end's pose ``(K, 3)`` (world frame) of every scan stepped, with the
-        scans' timestamp texts, or None when no loop was closed or the back end is off
-        (the filtered trajectory is then the answer)."""
-        if (self.loops is None or self.localize or not self.config.loops.optimize_on_loop
-                or self.loops.stats.get("events", 0) == 0 or not self.scan_indices):
+    def final_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """The graph's pose ``(K, 3)`` (world frame) of every scan stepped, after the final
+        solve, with the scans' timestamp texts (a scan skipped at a standstill takes the pose
+        of the last processed scan); None without a graph (the online trajectory is then the
+        answer)."""
+        if not self._smoothing or self.back_end.num_nodes == 0 or not self.scan_indices:
             return None
-        return self.scan_stamps, self.loops.smoothed_poses(np.asarray(self.scan_indices))
+        poses = self.back_end.poses()
+        rows = np.searchsorted(np.asarray(self.back_end.node_scan),
+                               np.asarray(self.scan_indices), side="right") - 1
+        return self.scan_stamps, poses[np.maximum(rows, 0)]
+
+    def retracted_associations(self) -> list[tuple[int, int]]:
+        """``(step, feature id)`` of every association the final solve retracted."""
+        return [] if self.back_end is None else list(self.back_end.retracted)
+
+    def loop_events(self) -> int:
+        """Loop closures accepted so far."""
+        return 0 if self.loops is None else int(self.loops.stats["events"])
+
+    def backend_stats(self) -> dict:
+        """The back end's figures for ``summary.json`` (the graph's, or ``kind: ekf``)."""
+        return {"kind": "ekf"} if self.back_end is None else self.back_end.stats()
+
+    def final_pose_covariances(self) -> np.ndarray | None:
+        """The graph's marginal covariance ``(K, 3, 3)`` of every scan stepped (world-frame
+        ``x, y, theta``), or None without a graph or when the graph cannot give them."""
+        if not self._smoothing or self.back_end.num_nodes == 0 or not self.scan_indices:
+            return None
+        try:
+            covariances = self.back_end.pose_marginals()
+        except RuntimeError:  # an indeterminate graph: the filter's covariances stand
+            self.counters["backend_marginals_failed"] += 1
+            return None
+        rows = np.searchsorted(np.asarray(self.back_end.node_scan),
+                               np.asarray(self.scan_indices), side="right") - 1
+        return covariances[np.maximum(rows, 0)]
 
     def finish(self) -> None:
-        """End-of-run work: re-partition every local map with the final feature estimates
-        (DESIGN step 9: when results are written)."""
+        """End-of-run work: the open local map joined into the global map (map joining),
+        the graph's final solve, whose poses and features become the answer (the EKF's
+        means are set from it), then every local map re-partitioned with the final feature
+        estimates (docs/method.md step 9: when results are written)."""
         self._join_local_map(final=True)
+        if self._smoothing and self.ekf is not None:
+            self.back_end.finish()
+            self._reanchor()
         if self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
         if self.loops is not None:
@@ -572,6 +686,8 @@ class SLAM:
         """Steps 4-5: fill ``nn`` (and the shape scores) of every row; return matched
         ``{obs: feature id}`` and the observations without candidate (they may become
         features)."""
+        # Every run's summary counts deferred corners, 0 included (counts.deferred).
+        self.counters["deferred"] += 0
         m = len(observations)
         if m == 0:
             return {}, np.zeros(0, dtype=int)
@@ -614,13 +730,15 @@ class SLAM:
 
     # ------------------------------------------------------------------ 5. check shapes
     def _score(self, slot: int, points_robot: np.ndarray, z: np.ndarray, z_cov: np.ndarray,
-               use_icp: bool | None = None) -> PairScore:
+               use_icp: bool | None = None, count: bool = True,
+               cache: dict | None = None) -> PairScore:
         start = 3 + 3 * int(slot)
         feature_cov = self.ekf.P[start : start + 3, start : start + 3]
         score = self.shape_checker.score(self.local_maps, self.ekf.features(), self.ekf.ids,
                                          int(slot), points_robot, z, use_icp, z_cov,
-                                         feature_cov)
-        self.counters[f"check_{score.verdict}"] += 1
+                                         feature_cov, cache)
+        if count:
+            self.counters[f"check_{score.verdict}"] += 1
         return score
 
     @staticmethod
@@ -642,9 +760,10 @@ class SLAM:
 
     def _shape_checked(self, observations: Observations, rows: list[AssociationRow],
                        gating: Gating, points_robot: np.ndarray, step: int) -> np.ndarray:
-        """VorSLAM's association (DESIGN step 5): NN proposes, the shapes decide.
+        """VorSLAM's association (docs/method.md step 5): NN proposes, the shapes decide.
 
-        With ``shape.choice = "veto"`` only NN's proposal is scored and a failed check
+        ``shape.choice = "joint"`` (the default) is :meth:`_joint_shape_checked`. With
+        ``"veto"`` only NN's proposal is scored and a failed check
         rejects the observation; with ``"nearest"`` the gated candidates are scored in D²
         order and the first that passes wins; with ``"best"`` the passing candidate with
         the best ICP fitness (or VS without ICP) wins. A nearest candidate whose sides are
@@ -654,6 +773,8 @@ class SLAM:
         features last seen long ago must be jointly compatible.
         """
         cfg = self.config.shape
+        if cfg.choice == "joint":
+            return self._joint_shape_checked(observations, rows, gating, points_robot, step)
         m = len(observations)
         assigned = -np.ones(m, dtype=int)
         assigned_d2 = np.full(m, np.inf)
@@ -692,6 +813,140 @@ class SLAM:
                     assigned[j] = -1
                     rows[j].reason = "lost_conflict"
         return self._revisit_test(observations, rows, gating, assigned, passed, step)
+
+    def _joint_shape_checked(self, observations: Observations, rows: list[AssociationRow],
+                             gating: Gating, points_robot: np.ndarray, step: int
+                             ) -> np.ndarray:
+        """Joint compatibility with shape evidence (``shape.choice = "joint"``).
+
+        Every gated candidate (the ``max_candidates`` nearest) gets VS/VB; the ICP fitness
+        only where VS/VB does not already decide (:meth:`_needs_icp`). A pair enters a
+        hypothesis only if no check vetoes it; JCBB then chooses the scan's pairs jointly,
+        the largest jointly compatible set, ties broken by the summed shape cost
+        (:meth:`_shape_cost`) and then the joint NIS; a chosen pair with a rival the
+        joint test and the shapes cannot tell from it is ``deferred``
+        (:meth:`_ambiguous`). An observation all of whose
+        candidates fail is rejected (it neither updates nor creates a feature); one with
+        passing candidates left out of the hypothesis is ``not_jointly_compatible``.
+        Returns the feature slot ``(m,)`` of every observation or -1.
+        """
+        cfg = self.config.shape
+        m = len(observations)
+        z, cov = observations.z, observations.cov
+        candidates = [[int(c) for c in gating.candidates[j][: cfg.max_candidates]]
+                      for j in range(m)]
+        scores: dict[tuple[int, int], PairScore] = {}
+        sides: dict = {}  # the map and scan sides, shared by the pairs of this stage
+        for j in range(m):
+            for c in candidates[j]:
+                scores[(j, c)] = self._score(c, points_robot, z[j], cov[j], use_icp=False,
+                                             count=False, cache=sides)
+        passed = [[c for c in candidates[j] if scores[(j, c)].verdict != FAIL]
+                  for j in range(m)]
+        if cfg.icp_fitness:
+            wanted = Counter(c for ok in passed for c in ok)
+            for j in range(m):
+                for c in passed[j]:
+                    if (scores[(j, c)].verdict == PASS
+                            and self._needs_icp(c, len(passed[j]), wanted[c], step)):
+                        scores[(j, c)] = self._score(c, points_robot, z[j], cov[j],
+                                                     use_icp=True, count=False, cache=sides)
+                        self.counters["icp_fitness_runs"] += 1
+            passed = [[c for c in passed[j] if scores[(j, c)].verdict != FAIL]
+                      for j in range(m)]
+        for score in scores.values():
+            self.counters[f"check_{score.verdict}"] += 1
+        restricted = Gating([np.array(ok, dtype=int) for ok in passed],
+                            [np.zeros(len(ok)) for ok in passed])
+        cost = {pair: self._shape_cost(score) for pair, score in scores.items()}
+        result = jcbb(self.ekf, observations, restricted, self.config.association, cost,
+                      cfg.defer_margin)
+        if result.truncated:
+            self.counters["jcbb_truncated"] += 1
+        assigned = result.assigned
+        rivals = self._ambiguous(observations, passed, cost, assigned)
+        self.counters["deferred"] += len(rivals)
+        for j in range(m):
+            if j in rivals:
+                self._log_score(rows[j], scores[(j, int(assigned[j]))])
+                rows[j].decision = DEFERRED
+                rows[j].reason = "deferred:" + ",".join(
+                    str(int(self.ekf.ids[s])) for s in (int(assigned[j]), *rivals[j]))
+                assigned[j] = -1
+            elif assigned[j] >= 0:
+                self._log_score(rows[j], scores[(j, int(assigned[j]))])
+            elif candidates[j]:
+                first = scores[(j, candidates[j][0])]
+                self._log_score(rows[j], first)
+                rows[j].reason = ("not_jointly_compatible" if passed[j]
+                                  else "shape_check_failed:" + first.reason)
+        return assigned
+
+    def _ambiguous(self, observations: Observations, passed: list[list[int]],
+                   cost: dict[tuple[int, int], float], assigned: np.ndarray
+                   ) -> dict[int, list[int]]:
+        """The observations of the chosen hypothesis to defer, each with its rival slots.
+
+        An observation is deferred when a jointly compatible hypothesis of the same size
+        pairs it with another of its passing candidates and its total shape cost is within
+        ``shape.defer_margin`` of the chosen one's: neither the scan's geometry nor the
+        shapes can tell the features apart (look-alike pilasters one pitch apart, alone
+        or the whole scan shifted by a pitch); a rival within ``shape.duplicate_distance``
+        of the chosen feature is the same corner mapped twice and does not count. A later
+        scan that sees the corner from where it is unambiguous associates it as usual; one
+        that never does leaves it unmatched.
+        """
+        cfg = self.config
+        chosen = [(j, int(s)) for j, s in enumerate(assigned) if s >= 0]
+        total = sum(cost.get(pair, 0.0) for pair in chosen)
+        out: dict[int, list[int]] = {}
+        positions = self.ekf.features()[:, :2]
+        for j, slot in chosen:
+            # A rival at the chosen feature's vertex is that corner mapped twice (a
+            # duplicate feature): either is the right place, deferring would only lose it.
+            others = [c for c in passed[j] if c != slot
+                      and np.hypot(*(positions[c] - positions[slot]))
+                      >= cfg.shape.duplicate_distance]
+            if not others:
+                continue
+            # The best hypothesis in which j takes a rival.
+            trial = Gating([np.array(others if k == j else ok, dtype=int)
+                            for k, ok in enumerate(passed)],
+                           [np.zeros(len(others if k == j else ok))
+                            for k, ok in enumerate(passed)])
+            result = jcbb(self.ekf, observations, trial, cfg.association, cost,
+                          cfg.shape.defer_margin)
+            rival = int(result.assigned[j])
+            pairs = [(k, int(s)) for k, s in enumerate(result.assigned) if s >= 0]
+            if (rival >= 0 and len(pairs) == len(chosen)
+                    and sum(cost.get(p, 0.0) for p in pairs) - total <= cfg.shape.defer_margin):
+                out[j] = [rival]
+        return out
+
+    def _needs_icp(self, slot: int, passing: int, contested: int, step: int) -> bool:
+        """Whether a pair that passed VS/VB also needs the ICP fitness: when its observation
+        has another passing candidate (``passing`` > 1), when another observation also
+        wants the feature (``contested`` > 1), when the feature is a revisit (last seen more
+        than ``revisit_steps`` ago) or was not matched at the previous scan (a track
+        starting or resuming); a continuing, unambiguous track is decided by VS/VB."""
+        if passing > 1 or contested > 1:
+            return True
+        info = self.features[int(self.ekf.ids[slot])]
+        if step - info.last_seen > self.config.shape.revisit_steps:
+            return True
+        return info.last_seen != self.last_index or self.config.shape.icp_on_tracks
+
+    def _shape_cost(self, score: PairScore) -> float:
+        """A pair's shape cost for JCBB's ties (smaller is better): VS, VB and (where
+        computed) the ICP outlier fraction, each over its veto threshold; 2 for a pair
+        whose sides are too thin to compare (no evidence ranks below weak evidence)."""
+        cfg = self.config.shape
+        if score.verdict == UNKNOWN:
+            return 2.0
+        cost = score.vs / max(cfg.vs_max, 1e-9) + score.vb / max(cfg.vb_max, 1e-9)
+        if np.isfinite(score.icp_outlier):
+            cost += score.icp_outlier / max(cfg.icp_outlier_max, 1e-9)
+        return float(cost)
 
     def _revisit_test(self, observations: Observations, rows: list[AssociationRow],
                       gating: Gating, assigned: np.ndarray, passed: list[list[int]],
@@ -845,6 +1100,8 @@ class SLAM:
                           for k, v in self.laser_odometry.state_dict().items()})
         if self.loops is not None:
             state.update({f"loops/{k}": v for k, v in self.loops.state_dict().items()})
+        if self.back_end is not None:
+            state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -894,6 +1151,14 @@ class SLAM:
             from vorslam.loops import LoopCloser
 
             self.loops = LoopCloser.from_state_dict(loops, self.config.loops)
+        backend = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("backend/")}
+        if backend and self.config.backend.kind == "graph":
+            cfg = self.config.loops
+            self.back_end = GraphBackend.from_state_dict(backend, self.config.backend,
+                                                         cfg.robust_kernel, cfg.kernel_scale,
+                                                         cfg.outlier_chi2)
+        if self.loops is not None:
+            self.loops.back_end = self.back_end
         if "pipeline/scan_indices" in state:
             self.scan_indices = [int(v) for v in state["pipeline/scan_indices"]]
             self.scan_stamps = [str(v) for v in state["pipeline/scan_stamps"]]
@@ -949,6 +1214,11 @@ class SLAM:
         # filter itself is left alone: that join is done again when the local map closes).
         ekf = self.ekf if self.joiner is None else self.joiner.joined(self.ekf)[0]
         covs = ekf.feature_covariances()
+        if self._smoothing and self.back_end.final is not None and ekf.num_features:
+            try:
+                covs = self.back_end.landmark_marginals(ekf.ids)
+            except RuntimeError:  # an indeterminate graph: the filter's covariances stand
+                self.counters["backend_marginals_failed"] += 1
         std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
         kinds, angles, _ = self._descriptor_arrays(ekf.ids)
         return {"ids": ekf.ids, "features": ekf.features().copy(), "std": std,

@@ -1,8 +1,11 @@
-"""Run SLAM over a whole log and write the result files (DESIGN section 5, ``vorslam run``).
+"""Run SLAM over a whole log and write the result files (``vorslam run``; the files are
+listed in the README).
 
 A long run never loses finished work: the per-scan files are appended as scans are
 processed, and the map files and ``summary.json`` are written when the run ends — also
-when it is interrupted (Ctrl-C or SIGTERM), in which case the summary says so.
+when it is interrupted (Ctrl-C or SIGTERM), in which case the summary says so, and when
+one write fails (each end-of-run file is attempted on its own). The output directory is
+locked for the run and starts without any earlier run's files (:mod:`vorslam.io.rundir`).
 """
 
 from __future__ import annotations
@@ -20,21 +23,34 @@ from typing import Any
 import numpy as np
 
 from vorslam._version import __version__
+from vorslam.backend.protocol import Estimator
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
-from vorslam.io.logs import open_log
-from vorslam.io.maps import (
-    OccupancyGridBuilder,
-    map_bounds,
-    write_cells_geojson,
-    write_local_maps_npz,
-    write_map_pgm_yaml,
-)
+from vorslam.errors import LogFormatError
+from vorslam.io.logs import open_log, timestamp_warnings
+from vorslam.io.maps import write_cells_geojson, write_local_maps_npz, write_map_pgm_yaml
 from vorslam.io.options import LogOptions
-from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
-from vorslam.io.tum import write_tum
+from vorslam.io.results import (
+    StepFiles,
+    atomic_write_json,
+    atomic_write_text,
+    mark_retracted,
+    write_features_csv,
+    write_pose_covariance_csv,
+)
+from vorslam.io.rundir import (
+    OutputError,
+    OutputLock,
+    check_file_target,
+    clear_run_outputs,
+    describe_os_error,
+    output_error,
+    prepare_output_dir,
+)
+from vorslam.io.tum import read_tum, write_tum
+from vorslam.mapping import OccupancyGridBuilder, map_bounds
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
-from vorslam.state import load_state, save_state
+from vorslam.state import check_same_log, load_state, log_identity, save_state
 from vorslam.threads import single_threaded_blas
 
 
@@ -44,12 +60,15 @@ class Interrupted(Exception):
 
 @dataclass
 class Progress:
-    """What a progress display is told after every scan."""
+    """What a progress display is told after every scan: scans done (resumed ones
+    included), features in the map, seconds since the start, loop closures, and the scans
+    the run will process when known (None: not known)."""
 
     scans: int
     features: int
     elapsed_s: float
     loops: int = 0
+    total: int | None = None
 
 
 @dataclass(frozen=True)
@@ -58,7 +77,7 @@ class RunResult:
 
     out_dir: Path
     summary: dict[str, Any]
-    slam: SLAM
+    slam: Estimator
 
 
 def _versions() -> dict[str, str]:
@@ -84,23 +103,12 @@ def _peak_memory_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
-def _poses_by_stamp(trajectory_text: str) -> dict[str, np.ndarray]:
-    """The poses of a TUM text by their timestamp token."""
-    from vorslam.geometry import quaternion_to_yaw
-
-    poses = {}
-    for line in trajectory_text.splitlines():
-        tokens = line.split()
-        if len(tokens) == 8:
-            q = np.array([float(t) for t in tokens[4:8]])
-            poses[tokens[0]] = np.array([float(tokens[1]), float(tokens[2]),
-                                         float(quaternion_to_yaw(q))])
-    return poses
-
-
-def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None):
-    """The filter of the configured method: :class:`SLAM` (EKF methods) or a particle
-    filter (``fastslam2``, ``ufastslam``); both take scans through ``step(scan)``."""
+def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None
+              ) -> Estimator:
+    """The estimator of the configured method: :class:`SLAM` (the EKF methods, with the
+    factor graph unless ``backend.kind = "ekf"``) or a particle filter (``fastslam2``,
+    ``ufastslam``); the run needs only their :class:`~vorslam.backend.protocol.Estimator`
+    interface."""
     if config.pipeline.method in PARTICLE_METHODS:
         from vorslam.fastslam import FastSLAM
 
@@ -125,6 +133,14 @@ def run_log(
 ) -> RunResult:
     """Run SLAM over a log and write every result file into ``out_dir``.
 
+    The inputs are checked first (the log opens, ``out_dir`` and ``save`` can be written,
+    a ``resume`` state belongs to this log: :class:`vorslam.io.rundir.OutputError` or
+    :class:`vorslam.errors.StateFormatError` otherwise); then ``out_dir`` is locked
+    against a second run and cleared of the files a run owns
+    (:data:`vorslam.io.output.RUN_OUTPUTS`), so it ends with this run's files only. A
+    write that fails at the end (disk full, ``save``) does not stop the other outputs; it
+    is raised afterwards as one :class:`~vorslam.io.rundir.OutputError`.
+
     ``save`` writes the whole filter and map state at the end (before the final
     re-partition of the local maps, so a resumed run continues exactly as an uninterrupted
     one). ``resume`` continues from a saved state: the scans it already processed are
@@ -132,12 +148,41 @@ def run_log(
     the whole log. ``localize`` runs on the map of a saved state without adding features
     or growing local maps.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_dir(out_dir)
+    if save is not None:
+        # Checked now: a state path that cannot be written must not cost a whole run.
+        check_file_target(save, "--save")
+    options = options or LogOptions()
+    reader = open_log(log_path, options)
+    state_path = resume or localize
+    saved = load_state(state_path) if state_path else None
+    identity = log_identity(open_log(log_path, options)) if (save or resume) else None
+    if resume and saved is not None and identity is not None:
+        check_same_log(saved, identity, str(resume))
+    with OutputLock(out):
+        # Only now, with every input checked: an earlier run's files must not survive
+        # beside this run's (vorslam eval would score a mixture).
+        clear_run_outputs(out)
+        total = None
+        if progress is not None:
+            total = reader.expected_scans()
+            if stop_after is not None:
+                total = stop_after if total is None else min(total, stop_after)
+        return _run_log(log_path, out, config, options, reader, saved, identity, total,
+                        stop_after=stop_after, oracle=oracle, progress=progress,
+                        handle_sigterm=handle_sigterm, save=save, resume=resume,
+                        localize=localize)
+
+
+def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOptions,
+             reader: Any, saved: Any, identity: dict | None, total: int | None, *,
+             stop_after: int | None, oracle: Oracle | None,
+             progress: Callable[[Progress], None] | None, handle_sigterm: bool,
+             save: str | Path | None, resume: str | Path | None,
+             localize: str | Path | None) -> RunResult:
+    """:func:`run_log` once the output directory is locked and cleared."""
     started = time.perf_counter()
     started_cpu = time.process_time()
-    reader = open_log(log_path, options or LogOptions())
-    saved = load_state(resume or localize) if (resume or localize) else None
     if saved is not None:
         config = config_from_toml(saved.config_toml, str(resume or localize))
     slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle)
@@ -157,7 +202,9 @@ def run_log(
     if resume:
         for name, text in saved.files.items():
             atomic_write_text(out / name, text)
-        earlier_poses = _poses_by_stamp(saved.files["trajectory.tum"])
+        # The saved run's online trajectory, just restored into out/: its poses by timestamp.
+        earlier = read_tum(out / "trajectory_online.tum")
+        earlier_poses = dict(zip(earlier.stamps, earlier.poses, strict=True))
     files = StepFiles(out, append=bool(resume))
     interrupted = False
     first_stamp: float | None = None
@@ -180,6 +227,7 @@ def run_log(
         except ValueError:  # not in the main thread: nothing to install
             handle_sigterm = False
     error: str | None = None
+    failure: BaseException | None = None
     try:
         for scan in reader:
             if stop_requested:  # SIGTERM or Ctrl-C: only whole steps are written
@@ -201,15 +249,21 @@ def run_log(
             first_stamp = scan.timestamp if first_stamp is None else first_stamp
             last_stamp = scan.timestamp
             if progress is not None:
-                loops = getattr(slam, "loops", None)
                 progress(Progress(slam.steps_done, record.features,
-                                  time.perf_counter() - started,
-                                  0 if loops is None else loops.stats["events"]))
+                                  time.perf_counter() - started, slam.loop_events(),
+                                  total=total))
+        if reader.stats.scans == 0 and stop_after != 0:
+            used = ", ".join(sorted({**reader.stats.used, **reader.stats.skipped})) or "none"
+            raise LogFormatError(str(log_path), 0, f"no laser scans in the log (its lines: "
+                                                   f"{used})")
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
+    except OSError as exc:  # disk full, permissions: one line, and keep what was written
+        failure = output_error(exc, out)
+        error = str(failure)
     except Exception as exc:
+        failure = exc
         error = str(exc)
-        raise
     finally:
         if stop_requested:
             interrupted = True
@@ -217,17 +271,47 @@ def run_log(
             signal.signal(signal.SIGTERM, previous_handler)
         if handle_sigterm and previous_int_handler is not None:
             signal.signal(signal.SIGINT, previous_int_handler)
-        files.close()
+        # Each step of the teardown on its own: a failure in one (the disk filled up, the
+        # state could not be saved) must not cost the files the others write.
+        later: list[OutputError] = []
+        try:
+            files.close()
+        except OSError as exc:
+            later.append(output_error(exc, out))
         if save is not None:
-            save_state(save, slam, dump_config(config), str(log_path), out)
-        summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
-                          first_stamp, last_stamp, config, drawn_poses,
-                          reopen=lambda: open_log(log_path, options or LogOptions()))
-        summary.update(error=error,
+            try:
+                save_state(save, slam, dump_config(config), str(log_path), out, identity)
+            except OSError as exc:
+                later.append(OutputError(f"--save {save}: the state was not saved: "
+                                         f"{describe_os_error(exc, Path(save).parent)}"))
+        try:
+            summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
+                              first_stamp, last_stamp, config, drawn_poses,
+                              reopen=lambda: open_log(log_path, options))
+        except OSError as exc:
+            later.append(output_error(exc, out))
+            summary = {"log": str(log_path), "method": config.pipeline.method,
+                       "interrupted": interrupted, "scans": slam.steps_done,
+                       "last_step": slam.last_index}
+        warnings = timestamp_warnings(reader.stats, options.time_from_index is not None)
+        if not (summary.get("log_duration_s") or 0) > 0:
+            # No duration (one scan, constant or backward timestamps): no real-time factor.
+            summary.update(real_time_factor=None, real_time_factor_cpu=None)
+        problems = [str(e) for e in later]
+        summary.update(error="; ".join(([error] if error else []) + problems) or None,
+                       warnings=warnings, log_notes=list(reader.meta.notes),
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
-                       saved_state=str(save) if save else None)
-        atomic_write_json(out / "summary.json", summary)
+                       saved_state=str(save) if save and not any(
+                           "--save" in p for p in problems) else None)
+        try:
+            atomic_write_json(out / "summary.json", summary)
+        except OSError as exc:
+            later.append(output_error(exc, out))
+    if failure is not None:
+        raise failure
+    if later:
+        raise OutputError("; ".join(dict.fromkeys(str(e) for e in later)))
     return RunResult(out, summary, slam)
 
 
@@ -252,7 +336,7 @@ def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
     return grid
 
 
-def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
+def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float],
             interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config,
             drawn_poses: dict[int, np.ndarray] | None,
@@ -262,20 +346,29 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
-    smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
-    map_source = "filtered"
+    retracted = slam.retracted_associations()
+    if retracted:
+        mark_retracted(out / "associations.csv", retracted, slam.last_index)
+    final = slam.final_trajectory()
+    map_source = "online"
     grid_indices: list[int] = []
     grid_poses = np.zeros((0, 3))
     if drawn_poses:
         grid_indices = list(drawn_poses)
         grid_poses = np.array([drawn_poses[i] for i in grid_indices]).reshape(-1, 3)
-    if smoothed is not None:
-        # trajectory.tum holds the filtered poses as they were produced; the pose graph's
-        # answer for every scan, loops included, can only be known at the end.
-        write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
-        if drawn_poses is not None and not interrupted:
-            grid_indices, grid_poses = list(slam.scan_indices), smoothed[1]
-            map_source = "smoothed"
+    if final is not None:
+        # The graph's answer for every scan, loops included, is known only at the end;
+        # trajectory_online.tum keeps what the run estimated at each scan.
+        write_tum(out / "trajectory.tum", final[0], final[1])
+        covariances = slam.final_pose_covariances()
+        if covariances is not None:
+            write_pose_covariance_csv(out / "pose_covariance.csv", final[0], covariances)
+        if drawn_poses is not None:
+            grid_indices, grid_poses = list(slam.scan_indices), final[1]
+            map_source = "final"
+    else:
+        online = (out / "trajectory_online.tum").read_text(encoding="utf-8")
+        atomic_write_text(out / "trajectory.tum", online)
     grid = None
     if drawn_poses is not None and reopen is not None:
         # The grid, not the scans, is what a run keeps: the log is read once more.
@@ -288,9 +381,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     write_cells_geojson(out / "cells.geojson", table["features"], table["ids"], bounds,
                         slam.local_maps)
     if grid is not None:
-        if map_source == "filtered":
-            # Local-map points live in the filter's frame: they sharpen only its map.
-            grid.add_occupied(map_points)
+        # The local maps are anchored to the features of the answer, so they lie in the
+        # frame of the poses the grid was drawn at.
+        grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started[0]
     # The process's CPU time, all its threads (BLAS, kiss-icp's): on a shared machine it
@@ -317,11 +410,10 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
         "cpu_time_s": cpu,
         "real_time_factor_cpu": duration / cpu if cpu > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
-        "predict_source": getattr(slam, "predict_source", None),
+        "predict_source": slam.predict_source,
         "map_source": map_source if grid is not None else None,
-        **getattr(slam, "registrations", {
-            kind: {"attempted": 0, "succeeded": 0, "failures": {}}
-            for kind in ("icp", "odometry", "loops")}),
+        "backend": slam.backend_stats(),
+        **slam.registrations,
         "config": config_to_dict(config),
         "versions": _versions(),
     }

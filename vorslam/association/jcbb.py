@@ -98,17 +98,26 @@ def jcbb(
     observations: Observations,
     gating: Gating,
     config: AssociationConfig,
+    cost: dict[tuple[int, int], float] | None = None,
+    cost_margin: float = 0.0,
 ) -> JCBBResult:
-    """The largest jointly compatible set of pairings (ties: smallest joint NIS).
+    """The largest jointly compatible set of pairings (ties: smallest total ``cost``, then
+    smallest joint NIS).
 
-    Observations are explored in order of increasing number of candidates, which prunes
-    earlier; a branch is cut when even pairing every remaining observation could not beat
-    the best hypothesis found. Each feature pairs with at most one observation.
+    ``cost`` maps a pair ``(observation j, feature slot)`` to a non-negative score, smaller
+    better (VorSLAM: its shape scores); a pair without one costs 0. Two hypotheses of one
+    size whose total costs differ by no more than ``cost_margin`` count as equally good
+    shapes: the smaller joint NIS wins (each candidate is compared with the best so far).
+    Observations are
+    explored in order of increasing number of candidates, which prunes earlier; a branch
+    is cut when even pairing every remaining observation could not beat the best
+    hypothesis found. Each feature pairs with at most one observation.
     """
     m = len(observations)
     joint = JointCompatibility(ekf, observations)
     best_pairs, best_nis, nodes, truncated = branch_and_bound(
-        gating.candidates, joint.nis, config.joint_gate, config.jcbb_max_nodes)
+        gating.candidates, joint.nis, config.joint_gate, config.jcbb_max_nodes, cost,
+        cost_margin)
     assigned = -np.ones(m, dtype=int)
     for j, slot in best_pairs:
         assigned[j] = slot
@@ -120,31 +129,37 @@ def branch_and_bound(
     joint_nis: Callable[[list[tuple[int, int]]], float],
     joint_gate: Callable[[int], float],
     max_nodes: int,
+    cost: dict[tuple[int, int], float] | None = None,
+    cost_margin: float = 0.0,
 ) -> tuple[list[tuple[int, int]], float, int, bool]:
     """The JCBB search over any pairing problem (observations or map features).
 
     ``candidates[j]`` are the individually compatible partners of item j (best first);
     ``joint_nis(pairs)`` is the joint NIS of a list of ``(j, partner)`` pairs and
-    ``joint_gate(dof)`` its chi-square gate (3 dof per pair). Returns the best pairs, their
-    joint NIS (inf when none), the nodes expanded and whether ``max_nodes`` stopped it.
+    ``joint_gate(dof)`` its chi-square gate (3 dof per pair); ``cost`` and ``cost_margin``
+    as in :func:`jcbb`. Returns the best pairs, their joint NIS (inf when none), the nodes
+    expanded and whether ``max_nodes`` stopped it.
     """
+    costs = cost or {}
     order = sorted(range(len(candidates)), key=lambda j: len(candidates[j]))
     order = [j for j in order if len(candidates[j])]
     gates = [0.0] + [joint_gate(3 * k) for k in range(1, len(order) + 1)]
     best_pairs: list[tuple[int, int]] = []
-    best_nis = float("inf")
+    best_key = (float("inf"), float("inf"))  # (total cost, joint NIS) of the best
     nodes = 0
     truncated = False
 
-    def search(level: int, pairs: list[tuple[int, int]], used: set[int], nis: float) -> None:
-        nonlocal best_pairs, best_nis, nodes, truncated
+    def search(level: int, pairs: list[tuple[int, int]], used: set[int], nis: float,
+               total: float) -> None:
+        nonlocal best_pairs, best_key, nodes, truncated
         if nodes >= max_nodes:
             truncated = True
             return
         nodes += 1
         if level == len(order):
-            if len(pairs) > len(best_pairs) or (len(pairs) == len(best_pairs) and nis < best_nis):
-                best_pairs, best_nis = list(pairs), nis
+            if len(pairs) > len(best_pairs) or (len(pairs) == len(best_pairs)
+                                                and _better(total, nis, best_key)):
+                best_pairs, best_key = list(pairs), (total, nis)
             return
         j = order[level]
         for partner in candidates[j]:
@@ -154,11 +169,17 @@ def branch_and_bound(
             trial = pairs + [(j, partner)]
             trial_nis = joint_nis(trial)
             if trial_nis < gates[len(trial)]:
-                search(level + 1, trial, used | {partner}, trial_nis)
+                search(level + 1, trial, used | {partner}, trial_nis,
+                       total + costs.get((j, partner), 0.0))
         # Leaving j unpaired only helps if the rest could still match the best (ties are
-        # explored: they may have a smaller joint NIS).
+        # explored: they may have a smaller cost or joint NIS).
         if len(pairs) + (len(order) - level - 1) >= len(best_pairs):
-            search(level + 1, pairs, used, nis)
+            search(level + 1, pairs, used, nis, total)
 
-    search(0, [], set(), 0.0)
-    return best_pairs, best_nis, nodes, truncated
+    def _better(total: float, nis: float, best: tuple[float, float]) -> bool:
+        if abs(total - best[0]) > cost_margin:
+            return total < best[0]
+        return nis < best[1]
+
+    search(0, [], set(), 0.0, 0.0)
+    return best_pairs, best_key[1], nodes, truncated

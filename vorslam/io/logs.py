@@ -7,7 +7,7 @@ that streams the file (constant memory in the log's length) and fills, while it 
 :attr:`LogReader.stats` (a :class:`LogStats`: lines, scans, malformed lines, skipped
 messages, timestamp problems) and :attr:`LogReader.meta` (a :class:`LogMeta`: format,
 sensor, whether our simulator wrote the log). :func:`log_info` reads a whole log and
-returns the ``vorslam info`` summary of DESIGN section 5.
+returns the ``vorslam info`` summary of docs/method.md section 5.
 
 Every reader is strict by default: the first malformed line raises
 :class:`~vorslam.errors.LogFormatError` naming ``path:line`` and the reason. With
@@ -160,6 +160,8 @@ class LogMeta:
         scan_message: the message that carries the scans (``"FLASER"``, ``"ROBOTLASER1"``,
             ``"RAWLASER1"``, ...; ``"mines"`` for mines logs), None before it is known.
         params: the CARMEN ``PARAM`` values that were read (name -> value).
+        notes: choices the reader made that a user should hear of (e.g. which odometry
+            topic of a bag it read).
     """
 
     format: str
@@ -169,6 +171,7 @@ class LogMeta:
     sensor: str | None = None
     scan_message: str | None = None
     params: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------- readers
@@ -202,6 +205,11 @@ class LogReader:
 
     def _inspect_head(self) -> None:
         """Fill :attr:`meta` from the first lines (cheap: reads only the head of the file)."""
+
+    def expected_scans(self) -> int | None:
+        """How many scans the log holds, counted without parsing them (an upper bound when
+        malformed lines are skipped), or None when that is not known cheaply."""
+        return None
 
     # helpers shared by the readers -------------------------------------------------
 
@@ -251,6 +259,45 @@ def iter_lines(path: Path) -> Iterator[tuple[int, str]]:
         ) from None
     except OSError as error:
         raise LogFormatError(str(path), number, f"cannot read the file: {error}") from None
+
+
+def count_line_starts(path: Path, word: str | None = None) -> int:
+    """Lines of a text file (gzip or not) that start with ``word`` followed by a space, or
+    every line that holds more than white space (``word`` None); bytes, not text: fast."""
+    needle = b"\n" + word.encode("ascii") + b" " if word else None
+    count = 0
+    opener = gzip.open if is_gzip(path) else open
+    try:
+        with opener(path, "rb") as stream:
+            tail = b"\n"
+            while chunk := stream.read(1 << 20):
+                block = tail + chunk
+                if needle is None:
+                    count += sum(1 for line in block.split(b"\n")[1:-1] if line.strip())
+                    tail = b"\n" + block.rsplit(b"\n", 1)[-1]
+                else:
+                    count += block.count(needle)
+                    tail = block[-len(needle) + 1:]
+            if needle is None and tail.strip():
+                count += 1
+    except (OSError, EOFError, zlib.error):
+        return count
+    return count
+
+
+def timestamp_warnings(stats: LogStats, restamped: bool = False) -> list[str]:
+    """Warnings about the scans' log timestamps once a log was read (``vorslam run``):
+    all equal, or not increasing; none when ``restamped`` (``--time-from-index``)."""
+    if restamped or stats.scans < 2:
+        return []
+    if stats.constant_timestamps:
+        return [f"all {stats.scans} scans have the same timestamp: durations and real-time "
+                "factors are meaningless; use --time-from-index PERIOD"]
+    bad = stats.nonincreasing_timestamps
+    if bad:
+        return [f"{bad} of {stats.scans - 1} scan timestamps do not increase (kept in "
+                "order, not reordered); consider --time-from-index PERIOD"]
+    return []
 
 
 def token_problem(token: str) -> str:
@@ -413,7 +460,7 @@ def open_log(path: str | Path, options: LogOptions | None = None) -> LogReader:
 
 
 def log_info(path: str | Path, options: LogOptions | None = None) -> dict[str, Any]:
-    """Read a whole log and summarise it (the ``vorslam info`` keys of DESIGN section 5).
+    """Read a whole log and summarise it (the ``vorslam info`` keys of docs/method.md section 5).
 
     Returns a JSON-ready dictionary with: ``scans``; ``beams``, the most common beam
     count; ``beam_counts``, the other beam counts as ``{count: scans}`` (keys are strings);

@@ -1,10 +1,12 @@
-"""Options every log reader accepts (DESIGN section 5, common rules)."""
+"""Options every log reader accepts (docs/method.md section 5)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from vorslam.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -19,7 +21,8 @@ class LogOptions:
         max_range: the sensor's maximum range (m), overriding the log's; readings at or
             above it are "no return".
         scan_topic: ROS bags: the ``sensor_msgs/LaserScan`` topic (default: the only one).
-        odom_topic: ROS bags: the ``nav_msgs/Odometry`` topic (default: none).
+        odom_topic: ROS bags: the ``nav_msgs/Odometry`` topic (default: the bag's only
+            one; ``"none"``: no odometry).
         wheel_radius: URG-04LX "mines" logs: wheel radius, m.
         half_axle: URG-04LX "mines" logs: half the distance between the wheels, m.
         ticks_per_degree: URG-04LX "mines" logs: encoder ticks per wheel degree. The data's
@@ -38,6 +41,13 @@ class LogOptions:
     wheel_radius: float = 0.077
     half_axle: float = 0.165
     ticks_per_degree: float = 2000.0 / 360.0
+
+    def __post_init__(self) -> None:
+        if self.laser_pose is not None and not (
+                len(self.laser_pose) == 3 and np.isfinite(np.asarray(self.laser_pose,
+                                                                     dtype=float)).all()):
+            raise ConfigError("laser_pose", f"expected three finite numbers (x, y, theta), "
+                                            f"got {self.laser_pose!r}")
 
     def laser_pose_array(self) -> np.ndarray | None:
         """The laser-pose override as a ``(3,)`` array, or None."""

@@ -1,4 +1,4 @@
-"""The result files of a run (DESIGN section 5): written as they are produced, so an
+"""The result files of a run (docs/method.md section 5): written as they are produced, so an
 interrupted run keeps everything it finished, and read back for evaluation and plots."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from vorslam.geometry import yaw_to_quaternion
 
 ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
                        "decision")
-# Columns after the eleven of the contract (DESIGN section 5 allows further columns).
+# Columns after the eleven of the contract (docs/method.md section 5 allows further columns).
 ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "icp_d2",
                      "refined", "rx", "ry", "rphi", "reason")
 POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")
@@ -34,11 +34,21 @@ def number(value: float) -> str:
     return text[:-2] if text.endswith(".0") else text
 
 
+def default_file_mode() -> int:
+    """The mode ``open()`` gives a new file: 0666 less the process's umask (``mkstemp``
+    files are 0600 whatever the umask, so atomic writes set this mode themselves)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write a whole text file atomically (a temporary file renamed over the target)."""
+    """Write a whole text file atomically (a temporary file renamed over the target),
+    with the mode a plain ``open()`` would give it (the user's umask)."""
     path = Path(path)
     handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(handle, default_file_mode())
         with os.fdopen(handle, "w", encoding="utf-8") as out:
             out.write(text)
         os.replace(tmp, path)
@@ -72,15 +82,16 @@ def _json_safe(value: Any) -> Any:
 class StepFiles:
     """The per-scan files of a run, appended step by step and flushed regularly.
 
-    ``trajectory.tum`` (``timestamp x y z qx qy qz qw``, timestamp verbatim from the log),
-    ``pose_covariance.csv`` and ``associations.csv``.
+    ``trajectory_online.tum`` (each scan's pose as estimated at that scan: ``timestamp x y
+    z qx qy qz qw``, timestamp verbatim from the log), ``pose_covariance.csv`` and
+    ``associations.csv``; the run's final ``trajectory.tum`` is written at the end.
     """
 
     def __init__(self, out_dir: str | Path, append: bool = False, flush_every: int = 50) -> None:
         self.dir = Path(out_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         mode = "a" if append else "w"
-        self._trajectory = open(self.dir / "trajectory.tum", mode, encoding="utf-8")  # noqa: SIM115
+        self._trajectory = open(self.dir / "trajectory_online.tum", mode, encoding="utf-8")  # noqa: SIM115
         self._covariance = open(self.dir / "pose_covariance.csv", mode, encoding="utf-8",  # noqa: SIM115
                                 newline="")
         self._associations = open(self.dir / "associations.csv", mode, encoding="utf-8",  # noqa: SIM115
@@ -100,10 +111,7 @@ class StepFiles:
         self._trajectory.write(
             f"{record.stamp} {number(x)} {number(y)} 0 {number(qx)} {number(qy)} "
             f"{number(qz)} {number(qw)}\n")
-        c = record.pose_covariance
-        self._cov_csv.writerow([record.stamp] + [number(v) for v in
-                                                 (c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2],
-                                                  c[2, 2])])
+        self._cov_csv.writerow(pose_covariance_row(record.stamp, record.pose_covariance))
         for row in record.associations:
             extra = row.extra
             self._assoc_csv.writerow([
@@ -131,6 +139,52 @@ class StepFiles:
         """Flush and close the files."""
         for handle in (self._trajectory, self._covariance, self._associations):
             handle.close()
+
+
+def pose_covariance_row(stamp: str, c: np.ndarray) -> list[str]:
+    """One ``pose_covariance.csv`` row: the stamp and the upper triangle of ``c`` ``(3, 3)``."""
+    return [stamp] + [number(v) for v in (c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2],
+                                          c[2, 2])]
+
+
+def write_pose_covariance_csv(path: str | Path, stamps: list[str],
+                              covariances: np.ndarray) -> None:
+    """``pose_covariance.csv`` for poses with timestamp texts ``stamps`` ``(K,)`` and
+    world-frame covariances ``(K, 3, 3)``, written atomically."""
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(POSE_COVARIANCE_COLUMNS)
+    for stamp, c in zip(stamps, covariances, strict=True):
+        writer.writerow(pose_covariance_row(stamp, c))
+    atomic_write_text(path, buffer.getvalue())
+
+
+def mark_retracted(path: str | Path, pairs: Iterable[tuple[int, int]], at_step: int) -> int:
+    """Mark the ``associations.csv`` rows of ``pairs`` ``(step, feature id)`` — matched or
+    new — as ``retracted`` (reason ``retracted_at:STEP``), rewriting the file atomically;
+    returns how many rows changed."""
+    import io
+
+    wanted = {(int(a), int(b)) for a, b in pairs}
+    if not wanted:
+        return 0
+    with open(path, encoding="utf-8", newline="") as handle:
+        rows = list(csv.reader(handle))
+    header = rows[0]
+    step, chosen = header.index("step"), header.index("chosen")
+    decision, reason = header.index("decision"), header.index("reason")
+    changed = 0
+    for row in rows[1:]:
+        if row[decision] in ("matched", "new") and (int(row[step]), int(row[chosen])) in wanted:
+            row[decision] = "retracted"
+            row[reason] = f"retracted_at:{at_step}"
+            changed += 1
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    atomic_write_text(path, buffer.getvalue())
+    return changed
 
 
 def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:
