@@ -32,7 +32,6 @@ from vorslam.backend import GraphBackend
 from vorslam.ekf import EKF, motion_noise
 from vorslam.geometry import (
     compose,
-    compose_jacobians,
     compose_with_covariance,
     inverse,
     inverse_jacobian,
@@ -40,6 +39,7 @@ from vorslam.geometry import (
     relative,
     wrap_angle,
 )
+from vorslam.loops.measurement import loop_as_feature_observation
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
 from vorslam.refinement import refine_observation
@@ -566,16 +566,9 @@ class SLAM:
         if feature_id < 0 or feature_id not in self.features:
             self.counters["loops_without_anchor"] += 1
             return
-        robot_in_feature = compose(anchor_pose, event.relative)
-        jac_anchor, jac_relative = compose_jacobians(anchor_pose, event.relative)
-        cov_in_feature = jac_relative @ event.relative_cov @ jac_relative.T
-        anchor_cov = self._anchor_covs.get(int(event.keyframe))
-        if anchor_cov is not None:
-            cov_in_feature = cov_in_feature + jac_anchor @ anchor_cov @ jac_anchor.T
-        jac = inverse_jacobian(robot_in_feature)
-        z = inverse(robot_in_feature)
-        z_cov = jac @ cov_in_feature @ jac.T
-        z_cov = 0.5 * (z_cov + z_cov.T)
+        z, z_cov = loop_as_feature_observation(
+            anchor_pose, self._anchor_covs.get(int(event.keyframe)), event.relative,
+            event.relative_cov)
         slot = ekf.slot(feature_id)
         z_hat, hph = ekf.predict_observations(np.array([slot]))
         innovation = z - z_hat[0]
