@@ -23,6 +23,14 @@ n_rem [rem...] ipc_ts host logger_ts``
     small buffer until an ``ODOM`` at or after its time arrives; if none follows, the
     last one is used). When scans carry their own odometry, ``ODOM`` lines are skipped.
 
+``NMEAGGA`` / ``GPSNMEA`` (one NMEA GGA sentence: ``gpsnr utc latitude lat_orient longitude
+long_orient gps_quality num_satellites hdop sea_level altitude geo_sea_level geo_sep
+data_age ipc_ts host logger_ts``, latitude and longitude as NMEA ``ddmm.mmmm``)
+    GPS fixes, not scans: collected while reading (:attr:`CarmenReader.fixes`, complete
+    after the last scan) or read alone by :func:`read_carmen_fixes`, in metres east and
+    north of the first fix (:func:`vorslam.fixes.local_east_north`). Quality-0 lines (no
+    fix) are skipped and counted.
+
 The front laser is read by default (``FLASER``, ``ROBOTLASER1``, ``RAWLASER1``);
 ``laser="rear"`` reads ``RLASER``, ``ROBOTLASER2``, ``RAWLASER2`` instead. A log has one
 scan message: the first of these that occurs (CARMEN loggers write the same scans as
@@ -62,6 +70,7 @@ from pathlib import Path
 import numpy as np
 
 from vorslam.errors import LogFormatError
+from vorslam.fixes import Fixes, degrees_from_nmea, local_east_north
 from vorslam.geometry import relative, wrap_angle
 from vorslam.io.logs import (
     COMMENT,
@@ -97,10 +106,23 @@ PARAM = "PARAM"
 KNOWN_MESSAGES = frozenset({
     *FRONT_MESSAGES, *REAR_MESSAGES, ODOM, PARAM, "SYNC", "NEFF", "TRUEPOS",
     "RAWLASER3", "RAWLASER4", "ROBOTLASER0", "ROBOTLASER3", "ROBOTLASER4", "LASER3", "LASER4",
-    "REMISSIONFLASER", "REMISSIONRLASER", "GPSNMEA", "GPSNMEAGGA", "GPSNMEARMC", "SONAR",
+    "REMISSIONFLASER", "REMISSIONRLASER", "GPSNMEA", "GPSNMEAGGA", "GPSNMEARMC", "NMEAGGA",
+    "NMEARMC", "NMEAHDT", "SONAR",
     "BUMPER", "SCANMARK", "POSITIONLASER", "IMU", "VECTORMOVE", "ROBOTVELOCITY",
 })
 """Message names that make a file a CARMEN log."""
+
+GGA_MESSAGES = frozenset({"NMEAGGA", "GPSNMEA", "GPSNMEAGGA"})
+"""GPS fix messages, one NMEA GGA sentence each: ``NMEAGGA`` (the CARMEN-LCAD logger),
+``GPSNMEA`` (the CARMEN logger's ``writelog.c``); the same fields, see :func:`parse_gga`."""
+
+GGA_FIELDS = 18
+"""Tokens of a GGA line: the name, 14 GGA fields, ipc_timestamp, host, logger_timestamp."""
+
+UERE_BY_QUALITY = {1: 3.0, 2: 1.0, 3: 3.0, 4: 0.02, 5: 0.5, 6: 10.0, 7: 1.0, 8: 1.0}
+"""m: standard deviation of a fix per unit of HDOP, by GGA quality (1 GPS, 2 DGPS, 3 PPS,
+4 RTK fixed, 5 RTK float, 6 dead reckoning, 7 manual, 8 simulation); a fix's sigma is this
+times its HDOP (HDOP 1 when not stated). Quality 0 (no fix) lines give no fix."""
 
 FRONT_OFFSET_PARAMS = frozenset({"robot_frontlaser_offset"})
 REAR_OFFSET_PARAMS = frozenset({"robot_rearlaser_offset"})
@@ -184,6 +206,12 @@ class CarmenReader(LogReader):
         self._scan_messages = FRONT_MESSAGES if laser == "front" else REAR_MESSAGES
         super().__init__(path, options)
 
+    @property
+    def fixes(self) -> Fixes:
+        """The GPS fixes read so far (complete after the last scan), in the local
+        east-north frame about the first fix (see :func:`fixes_from_gga`)."""
+        return fixes_from_gga(getattr(self, "_fixes", []), str(self.path))
+
     # ------------------------------------------------------------------ head and meta
 
     def _inspect_head(self) -> None:
@@ -211,6 +239,7 @@ class CarmenReader(LogReader):
         self._pending: deque[_Pending] = deque()
         self._angle_cache: dict[tuple, np.ndarray] = {}
         self._next_index = 0
+        self._fixes = []
         chosen: str | None = None
         lines = iter_lines(self.path)
         while True:
@@ -248,6 +277,14 @@ class CarmenReader(LogReader):
                     timestamp, pose = self._parse_odom(tokens)
                     stats.use(ODOM)
                     yield from self._odometry_arrived(timestamp, pose)
+                elif name in GGA_MESSAGES:
+                    fix = parse_gga(tokens)
+                    if fix is None:
+                        stats.skip(name)
+                    else:
+                        _check_fix_order(fix, self._fixes)
+                        self._fixes.append(fix)
+                        stats.use(name)
                 elif name == PARAM:
                     if self._parse_param(tokens):
                         stats.use(PARAM)
@@ -473,6 +510,94 @@ class CarmenReader(LogReader):
             laser_pose=pending.laser_pose, max_range=pending.max_range, min_range=MIN_RANGE,
             sensor=pending.sensor,
         )
+
+
+def parse_gga(tokens: list[str]) -> tuple[float, float, float, float] | None:
+    """``(timestamp, latitude, longitude, sigma)`` (s, degrees, degrees, m) of a CARMEN GGA
+    line ``NAME gpsnr utc latitude lat_orient longitude long_orient gps_quality
+    num_satellites hdop sea_level altitude geo_sea_level geo_sep data_age ipc_timestamp host
+    logger_timestamp``, or None for a quality-0 line (no fix). Latitude and longitude are
+    NMEA ``ddmm.mmmm``/``dddmm.mmmm`` with ``N``/``S`` and ``E``/``W``; sigma is
+    :data:`UERE_BY_QUALITY` times the HDOP. Raises ``ValueError(reason)`` when malformed."""
+    if len(tokens) != GGA_FIELDS:
+        raise ValueError(
+            f"{tokens[0]} needs {GGA_FIELDS} fields (name gpsnr utc latitude lat_orient "
+            "longitude long_orient gps_quality num_satellites hdop sea_level altitude "
+            "geo_sea_level geo_sep data_age ipc_timestamp hostname logger_timestamp), found "
+            f"{len(tokens)}")
+    quality = parse_count(tokens[7], "gps_quality", 7)
+    timestamp = parse_float(tokens[15], "ipc_timestamp", 15)
+    parse_float(tokens[17], "logger_timestamp", 17)
+    if quality == 0:
+        return None
+    if quality not in UERE_BY_QUALITY:
+        raise ValueError(f"gps_quality (field 8) must be 0-8, got {tokens[7]}")
+    latitude = _nmea_angle(tokens, 3, 90.0, "NS", "latitude")
+    longitude = _nmea_angle(tokens, 5, 180.0, "EW", "longitude")
+    hdop = parse_float(tokens[9], "hdop", 9)
+    sigma = UERE_BY_QUALITY[quality] * (hdop if hdop > 0 else 1.0)
+    return timestamp, latitude, longitude, sigma
+
+
+def _nmea_angle(tokens: list[str], at: int, limit: float, hemispheres: str, what: str) -> float:
+    raw = parse_float(tokens[at], what, at)
+    hemisphere = tokens[at + 1].upper()
+    if hemisphere not in hemispheres:
+        raise ValueError(f"{what} hemisphere (field {at + 2}) must be {hemispheres[0]} or "
+                         f"{hemispheres[1]}, got '{tokens[at + 1][:10]}'")
+    if raw < 0:
+        raise ValueError(f"{what} (field {at + 1}) must be >= 0 (the hemisphere gives the "
+                         f"sign), got {tokens[at]}")
+    try:
+        degrees = degrees_from_nmea(raw)
+    except ValueError as problem:
+        raise ValueError(f"{what} (field {at + 1}): {problem}") from None
+    if degrees > limit:
+        raise ValueError(f"{what} (field {at + 1}) beyond {limit:g} degrees: {tokens[at]}")
+    return -degrees if hemisphere == hemispheres[1] else degrees
+
+
+def _check_fix_order(fix: tuple[float, float, float, float], fixes: list) -> None:
+    if fixes and not fix[0] > fixes[-1][0]:
+        raise ValueError(f"ipc_timestamp {fix[0]!r} is not after the previous fix's "
+                         f"{fixes[-1][0]!r} (fixes must be in time order)")
+
+
+def fixes_from_gga(fixes: list[tuple[float, float, float, float]], source: str = "") -> Fixes:
+    """Fixes ``(timestamp, latitude, longitude, sigma)`` as :class:`~vorslam.fixes.Fixes` in
+    metres: east and north in the plane tangent to WGS-84 at the first fix."""
+    if not fixes:
+        return Fixes(np.zeros(0), np.zeros((0, 2)), np.zeros(0), source=source)
+    table = np.array(fixes, dtype=float)
+    origin = (float(table[0, 1]), float(table[0, 2]))
+    xy = local_east_north(table[:, 1], table[:, 2], origin)
+    return Fixes(table[:, 0], xy, table[:, 3], origin=origin, source=source)
+
+
+def read_carmen_fixes(path: str | Path, options: LogOptions | None = None) -> Fixes:
+    """The GPS fixes of a CARMEN log (its GGA lines only, read in one cheap pass over the
+    file; every other line is ignored), as :func:`fixes_from_gga` gives them.
+
+    Raises:
+        LogFormatError: ``path:line: reason`` for a malformed GGA line (lenient options skip
+            it).
+    """
+    path = Path(path)
+    lenient = options is not None and options.lenient
+    fixes: list[tuple[float, float, float, float]] = []
+    for number, text in iter_lines(path):
+        tokens = text.split()
+        if not tokens or tokens[0] not in GGA_MESSAGES:
+            continue
+        try:
+            fix = parse_gga(tokens)
+            if fix is not None:
+                _check_fix_order(fix, fixes)
+                fixes.append(fix)
+        except ValueError as problem:
+            if not lenient:
+                raise LogFormatError(str(path), number, f"{tokens[0]}: {problem}") from None
+    return fixes_from_gga(fixes, str(path))
 
 
 def _valid(ranges: np.ndarray, max_range: float, fraction: float) -> np.ndarray:
