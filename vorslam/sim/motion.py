@@ -13,6 +13,12 @@ driven lap after lap; an open path back and forth (a 180° turn on the spot at e
 ``u_k = ⊖x_{k-1} ⊕ x_k`` the true increment and ``n_k ~ N(0, diag(sx², sy², sth²))`` in the
 increment's own frame, drawn every step (also on the spot).
 
+**Kidnapping** (``kidnaps``, for tests of tracking loss): at step ``s`` the robot is
+carried by an offset ``δ`` in its own frame, ``x_s = p_s ⊕ δ`` with ``p_s`` where it would
+have been, and then drives on toward the waypoint it was heading for (turning on the spot
+first, as at a waypoint). The wheels do not see the carrying: the odometry increment of
+step ``s`` is ``⊖x_{s-1} ⊕ p_s``.
+
 **Wheel slip** (profile ``slip``, the paper's noise plus slip episodes): episodes start
 with probability ``slip_rate`` per step and last ``slip_steps`` steps on average
 (geometric); during one the odometry reports ``(1 + s)`` times the true forward motion,
@@ -26,13 +32,13 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from vorslam.errors import ConfigError
-from vorslam.geometry import compose, relative, wrap_angle
+from vorslam.geometry import compose, inverse, relative, wrap_angle
 
 MAX_TURN = math.radians(15.0)
 """Largest heading change per step, rad."""
@@ -130,11 +136,13 @@ def drive(
     closed: bool,
     laps: int | None,
     max_turn: float = MAX_TURN,
+    kidnaps: Mapping[int, np.ndarray] | None = None,
 ) -> Iterator[np.ndarray]:
     """The true robot poses ``(3,)`` (world frame, m, rad), one per step, along ``path (P, 2)``.
 
     Yields the start pose first; with ``laps`` set, ends on the last waypoint of the last lap,
-    otherwise never ends. See the module docstring for the motion.
+    otherwise never ends. ``kidnaps`` maps a step (>= 1) to the offset ``(3,)`` (robot frame,
+    m, rad) the robot is carried by at that step. See the module docstring for the motion.
     """
     if not speed > 0 or not max_turn > 0:
         raise ValueError(f"speed ({speed}) and max_turn ({max_turn}) must be positive")
@@ -143,6 +151,8 @@ def drive(
     target = next(waypoints)
     theta = _heading(target - position)
     yield np.array([position[0], position[1], theta])
+    kidnaps = kidnaps or {}
+    step = 0
     done = False
     while not done:
         desired = _heading(target - position)
@@ -170,6 +180,10 @@ def drive(
                 if abs(wrap_angle(following - start_theta)) > max_turn + _EPS:
                     break  # a sharp turn: stop on the waypoint and turn on the spot
                 theta = following
+        step += 1
+        if step in kidnaps:
+            carried = compose(np.array([position[0], position[1], theta]), kidnaps[step])
+            position, theta = carried[:2].copy(), float(carried[2])
         yield np.array([position[0], position[1], theta])
 
 
@@ -180,15 +194,18 @@ def true_poses(
     laps: int,
     steps: int | None = None,
     max_turn: float = MAX_TURN,
+    kidnaps: Mapping[int, np.ndarray] | None = None,
 ) -> np.ndarray:
     """``(K, 3)`` true poses driving ``path``: ``laps`` laps, or exactly ``steps`` poses
-    (continuing along the path, lap after lap, as long as needed)."""
+    (continuing along the path, lap after lap, as long as needed); ``kidnaps`` as in
+    :func:`drive`."""
     if steps is None:
-        return np.array(list(drive(path, speed, closed, laps, max_turn)))
+        return np.array(list(drive(path, speed, closed, laps, max_turn, kidnaps)))
     if steps < 1:
         raise ValueError(f"steps must be at least 1, got {steps}")
     poses = np.empty((steps, 3))
-    for k, pose in zip(range(steps), drive(path, speed, closed, None, max_turn), strict=False):
+    for k, pose in zip(range(steps), drive(path, speed, closed, None, max_turn, kidnaps),
+                       strict=False):
         poses[k] = pose
     return poses
 
@@ -197,13 +214,19 @@ def noisy_odometry(
     poses_true: np.ndarray,
     noise: OdometryNoise,
     rng: np.random.Generator | None,
+    kidnaps: Mapping[int, np.ndarray] | None = None,
 ) -> np.ndarray:
     """``(K, 3)`` odometry poses for true poses ``(K, 3)``: ``o_0 = x_0``,
     ``o_k = o_{k-1} ⊕ (u_k + n_k)`` (see the module docstring). ``rng`` may be None only
-    for zero noise."""
+    for zero noise. The offsets of ``kidnaps`` (step -> ``(3,)``) are not seen: the
+    increment of a kidnap step is the motion before the robot was carried."""
     poses_true = np.asarray(poses_true, dtype=float)
     count = len(poses_true)
     increments = relative(poses_true[:-1], poses_true[1:]).reshape(-1, 3)
+    for step, offset in (kidnaps or {}).items():
+        if 1 <= step < count:
+            before = compose(poses_true[step], inverse(np.asarray(offset, dtype=float)))
+            increments[step - 1] = relative(poses_true[step - 1], before)
     if noise.slip_rate > 0 and len(increments):
         if rng is None:
             raise ValueError("odometry noise needs a random generator")
