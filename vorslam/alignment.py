@@ -48,7 +48,7 @@ class AlignmentConfig:
         doc="the pairs must spread at least this far along their principal axis (the "
             "heading's std is about the fixes' sigma over this)")
     max_fix_gap: float = param(
-        2.0, unit="s", min=0.0,
+        2.0, unit="s", min=0.01,
         doc="fixes are interpolated to a scan's time only between two fixes at most this "
             "far apart (no extrapolation)")
 

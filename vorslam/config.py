@@ -19,6 +19,7 @@ from typing import Any
 
 from scanmatch import ICPConfig
 from segmentation import SegmentationConfig
+from vorslam.alignment import AlignmentConfig
 from vorslam.association.check import ShapeCheckConfig
 from vorslam.association.config import AssociationConfig
 from vorslam.ekf import EKFConfig
@@ -30,6 +31,7 @@ from vorslam.odometry import LaserOdometryConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 from vorslam.pipeline import PipelineConfig
 from vorslam.refinement import RefineConfig
+from vorslam.tracking import TrackingConfig
 from vorslam.voronoi import LocalMapConfig
 
 PRESETS = ("default", "paper")
@@ -49,6 +51,8 @@ class Config:
     scanmatch: ICPConfig = dataclasses.field(default_factory=ICPConfig)
     odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
     loops: LoopConfig = dataclasses.field(default_factory=LoopConfig)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    alignment: AlignmentConfig = dataclasses.field(default_factory=AlignmentConfig)
     fastslam: FastSLAMConfig = dataclasses.field(default_factory=FastSLAMConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 

@@ -441,11 +441,7 @@ class LaserOdometry:
         return frame @ covariance @ frame.T
 
     def _odometry_covariance(self, increment: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        distance = math.hypot(increment[0], increment[1])
-        sigma_xy = cfg.odometry_sigma_xy + cfg.odometry_sigma_xy_per_metre * distance
-        sigma_theta = cfg.odometry_sigma_theta + cfg.odometry_sigma_theta_per_metre * distance
-        return np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
+        return guess_covariance(self.config, increment)
 
     def _fuse(self, pose: np.ndarray, covariance: np.ndarray, odom_increment: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -470,6 +466,16 @@ class LaserOdometry:
             return floor + np.diag([sigma_xy**2, sigma_xy**2, cfg.failure_sigma_theta**2])
         cov = cfg.covariance_scale * registration_cov
         return 0.5 * (cov + cov.T) + floor
+
+
+def guess_covariance(config: LaserOdometryConfig, increment: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` covariance the laser odometry gives a wheel-odometry increment ``(3,)``
+    (previous robot frame, m, rad) as its prior: the ``odometry_sigma_*`` parameters."""
+    distance = math.hypot(increment[0], increment[1])
+    sigma_xy = config.odometry_sigma_xy + config.odometry_sigma_xy_per_metre * distance
+    sigma_theta = (config.odometry_sigma_theta
+                   + config.odometry_sigma_theta_per_metre * distance)
+    return np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
 
 
 def _headings(half_width: float, step: float) -> list[float]:
