@@ -216,3 +216,32 @@ def test_a_kidnap_is_detected_at_its_scan(world):
     losses = monitor_run(run)
     assert [(loss.reason, loss.step, loss.detected_step) for loss in losses] == [
         (KIDNAP, 75, 76)]
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+
+@pytest.mark.slow
+def test_run_reports_the_losses_in_summary_json(worlds_dir, tmp_path):
+    import json
+
+    from vorslam.cli.main import main
+
+    world = str(worlds_dir / "arched_corridor.geojson")
+    for name, options in (("plain", []), ("blackout", ["--blackout", "4:4"]),
+                          ("kidnap", ["--kidnap", "30:2,0,0.7854"])):
+        assert main(["simulate", world, "-o", str(tmp_path / name), "--steps", "60",
+                     "--seed", "3", *options]) == 0
+    expected = {"plain": [], "blackout": [(20, 8.0, SCAN_GAP)],
+                "kidnap": [(30, 6.0, KIDNAP)]}
+    for name, losses in expected.items():
+        out = tmp_path / name / "run"
+        # laser odometry (the default for real logs) for the kidnap test; the blackout is
+        # seen with the wheel odometry the simulated logs use by default
+        extra = ["--set", "pipeline.predict_source=scanmatch"] if name != "blackout" else []
+        assert main(["run", str(tmp_path / name / "log.clf"), "-o", str(out), "--quiet",
+                     *extra]) == 0
+        summary = json.loads((out / "summary.json").read_text())
+        got = [(loss["step"], loss["timestamp"], loss["reason"])
+               for loss in summary["tracking_losses"]]
+        assert got == losses, name

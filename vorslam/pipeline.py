@@ -43,6 +43,7 @@ from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F40
 from vorslam.params import param
 from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
+from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps, partition_scan
 
 # Per-observation decisions (DESIGN section 5, associations.csv).
@@ -266,6 +267,7 @@ class SLAM:
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
         self._graph_cov = np.zeros((3, 3))
+        self.tracking = TrackingMonitor(config.tracking, config.odometry)
 
     def _resolve_predict_source(self) -> str:
         """DESIGN step 1: wheel odometry for simulated logs, laser odometry for real ones
@@ -378,13 +380,25 @@ class SLAM:
         if scan.odometry is not None:
             self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
         if self.laser_odometry is None:
+            self._watch_tracking(scan, wheel, None)
             return (np.zeros(3) if wheel is None else wheel), None
         with self.timer("odometry"):
             result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
         self._count_registration(
             "odometry", result.failed,
             None if result.registration is None else result.registration.failure)
+        self._watch_tracking(scan, wheel, result)
         return result.increment, result.covariance
+
+    def _watch_tracking(self, scan: Scan, wheel: np.ndarray | None, odometry) -> None:
+        """Tell the tracking-loss monitor about every scan (its losses: summary.json)."""
+        self.tracking.update(scan.index, scan.timestamp, int(np.count_nonzero(scan.valid)),
+                             odometry, wheel)
+
+    @property
+    def tracking_losses(self) -> list[dict]:
+        """The tracking losses so far, ``{step, timestamp, reason, detected_step, detail}``."""
+        return [loss.as_dict() for loss in self.tracking.losses]
 
     def _count_registration(self, kind: str, failed: bool, reason: str | None) -> None:
         """Count a registration (``icp``, ``odometry``, ``loops``) and, when it failed,

@@ -319,6 +319,7 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
         "peak_memory_mb": _peak_memory_mb(),
         "predict_source": getattr(slam, "predict_source", None),
         "map_source": map_source if grid is not None else None,
+        "tracking_losses": getattr(slam, "tracking_losses", []),
         **getattr(slam, "registrations", {
             kind: {"attempted": 0, "succeeded": 0, "failures": {}}
             for kind in ("icp", "odometry", "loops")}),
