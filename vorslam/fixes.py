@@ -30,6 +30,7 @@ class Fixes:
         origin: ``(latitude, longitude)`` in degrees of the local frame's origin when the
             fixes came from GPS (``None`` for fixes given in a metric frame).
         source: where they came from (a path, or a label).
+        stamps: the timestamps as written in the file, when known (else empty).
     """
 
     timestamps: np.ndarray
@@ -38,7 +39,6 @@ class Fixes:
     origin: tuple[float, float] | None = None
     source: str = ""
     stamps: tuple[str, ...] = field(default=(), repr=False)
-    """The timestamps as written in the file (kept verbatim when known)."""
 
     def __post_init__(self) -> None:
         t = np.asarray(self.timestamps, dtype=float).reshape(-1)
@@ -59,13 +59,6 @@ class Fixes:
 
     def __len__(self) -> int:
         return len(self.timestamps)
-
-    def between(self, start: float, end: float) -> Fixes:
-        """The fixes with ``start <= t < end`` (s)."""
-        keep = (self.timestamps >= start) & (self.timestamps < end)
-        stamps = tuple(s for s, k in zip(self.stamps, keep, strict=False) if k)
-        return Fixes(self.timestamps[keep], self.xy[keep], self.sigma[keep], self.origin,
-                     self.source, stamps if len(stamps) == int(keep.sum()) else ())
 
 
 @dataclass(frozen=True, eq=False)

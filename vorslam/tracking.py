@@ -27,7 +27,7 @@ reports a :class:`TrackingLoss` for:
     ``kidnap_confirm_scans`` scans in a row. Only a registration good in itself counts
     (converged or slid far from its start, at least ``kidnap_min_inlier_ratio`` of the
     points paired): a poor one contradicts the odometry by chance. Reported at the first
-    scan of the run.
+    scan of the run, or at the first of the failed scans in a row that lead to it.
 
 After a loss the monitor is *lost* until a scan registers again (or, without laser
 odometry, has enough points); while lost it reports no further ``odometry_failed`` or
@@ -131,8 +131,9 @@ class TrackingLoss:
 
     def as_dict(self) -> dict:
         """For ``summary.json``."""
-        return {"step": self.step, "timestamp": self.timestamp, "reason": self.reason,
-                "detected_step": self.detected_step, "detail": self.detail}
+        return {"step": int(self.step), "timestamp": float(self.timestamp),
+                "reason": self.reason, "detected_step": int(self.detected_step),
+                "detail": self.detail}
 
 
 def registration_innovation(result: OdometryResult, wheel_increment: np.ndarray,
@@ -262,13 +263,19 @@ class TrackingMonitor:
         if len(self._kidnap_run) < cfg.kidnap_confirm_scans or self.lost:
             return None
         first_step, first_time, chi2, d = self._kidnap_run[0]
+        since = ""
+        if self._failed_run and self._failed_run[0][0] < first_step:
+            # The odometry already failed on the scans just before (a registration that
+            # paired too few points to be tested): tracking was lost where they began.
+            first_step, first_time, _ = self._failed_run[0]
+            since = f", laser odometry failing since scan {first_step}"
         self._kidnap_run.clear()
         self._failed_run.clear()
         return TrackingLoss(
             first_step, first_time, KIDNAP, step,
             f"the scan contradicts the odometry by ({d[0]:.2f} m, {d[1]:.2f} m, "
             f"{math.degrees(d[2]):.1f} deg): chi-square {chi2:.1f} > {cfg.kidnap_chi2:g} on "
-            f"{cfg.kidnap_confirm_scans} scans", chi2)
+            f"{cfg.kidnap_confirm_scans} scans{since}", chi2)
 
     def _failures(self, step: int, timestamp: float, failed: bool,
                   odometry: OdometryResult | None, num_points: int) -> TrackingLoss | None:

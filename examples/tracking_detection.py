@@ -1,0 +1,80 @@
+"""Tracking-loss detection on simulated blackouts and kidnaps: is the loss found, at its scan,
+and nothing on the undisturbed runs?
+
+For each world and seed, three runs of the same path: undisturbed, a blackout (no scans
+for ``--blackout`` s from t = 15 s) and a kidnap (at scan 75 the robot is carried 2 m
+forward and turned 45°). Each run's scans go through laser odometry (with the wheel
+odometry as its guess) and the tracking monitor (:mod:`vorslam.tracking`), as
+``vorslam run`` does with ``pipeline.predict_source = "scanmatch"``. Prints a Markdown
+table: per world and condition, on how many seeds the expected loss was reported at the
+right scan, and how many other losses were reported.
+
+    python examples/tracking_detection.py --seeds 10 --steps 150
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from vorslam.geometry import relative
+from vorslam.odometry import LaserOdometry
+from vorslam.sim.simulate import Kidnap, TimeWindow, simulate
+from vorslam.sim.world import load_world
+from vorslam.tracking import KIDNAP, SCAN_GAP, TrackingMonitor
+
+WORLDS = Path(__file__).resolve().parents[1] / "data" / "worlds"
+
+
+def losses_of(run) -> list:
+    """The tracking losses of a simulated run (laser odometry guessed by wheel odometry)."""
+    odometry = LaserOdometry()
+    monitor = TrackingMonitor()
+    previous = None
+    for scan in run.scans:
+        wheel = None if previous is None else relative(previous, scan.odometry)
+        previous = scan.odometry
+        points = scan.points_robot()
+        step = odometry.step(points, wheel, scan.laser_pose[:2])
+        monitor.update(scan.index, scan.timestamp, len(points), step, wheel)
+    return monitor.losses
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--blackout", type=float, default=10.0, help="seconds")
+    args = parser.parse_args()
+    kidnap = Kidnap(75, (2.0, 0.0, math.radians(45.0)))
+    print("| world | condition | expected loss found at its scan | other losses |")
+    print("|---|---|---|---|")
+    for name in ("arched_corridor", "loop"):
+        world = load_world(WORLDS / f"{name}.geojson")
+        rows = {"undisturbed": [0, 0], f"blackout {args.blackout:g} s": [0, 0],
+                "kidnap 2 m / 45°": [0, 0]}
+        for seed in range(args.seeds):
+            plain = simulate(world, seed, steps=args.steps)
+            rows["undisturbed"][1] += len(losses_of(plain))
+            dark = simulate(world, seed, steps=args.steps,
+                            blackouts=[TimeWindow(15.0, args.blackout)])
+            after = int(np.flatnonzero(dark.timestamps >= 15.0 + args.blackout - 1e-9)[0])
+            found = losses_of(dark)
+            hit = [loss for loss in found if (loss.reason, loss.step) == (SCAN_GAP, after)]
+            rows[f"blackout {args.blackout:g} s"][0] += bool(hit)
+            rows[f"blackout {args.blackout:g} s"][1] += len(found) - len(hit)
+            carried = simulate(world, seed, steps=args.steps, kidnaps=[kidnap])
+            found = losses_of(carried)
+            hit = [loss for loss in found if (loss.reason, loss.step) == (KIDNAP, kidnap.step)]
+            rows["kidnap 2 m / 45°"][0] += bool(hit)
+            rows["kidnap 2 m / 45°"][1] += len(found) - len(hit)
+        for condition, (hits, others) in rows.items():
+            expected = "-" if condition == "undisturbed" else f"{hits}/{args.seeds}"
+            print(f"| {name} | {condition} | {expected} | {others} |")
+
+
+if __name__ == "__main__":
+    main()
