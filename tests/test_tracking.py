@@ -154,15 +154,22 @@ def test_a_kidnap_needs_confirmation_and_a_trusted_registration():
     assert [(r.reason, r.step, r.detected_step) for r in losses] == [(KIDNAP, 2, 3)]
     assert losses[0].statistic > 100 and "40.1 deg" in losses[0].detail
     assert not monitor.lost  # scan 5 registered
-    # a failed scan whose registration paired too few points to be tested, then two
-    # contradicting ones: tracking was lost at the failed scan
+    # a contradicting scan whose registration paired too few points to confirm, then two
+    # good ones: tracking was lost at the first
     poor_first = result(pose=STEP, increment=STEP, registration_pose=compose(STEP, far),
                         inlier_ratio=0.3, failed=True)
     late = TrackingMonitor()
     steps = [good, good, poor_first, kidnap_step(3, far), kidnap_step(4, far)]
     reports = [late.update(k, 0.2 * k, 500, s, STEP) for k, s in enumerate(steps)]
     assert [(r.reason, r.step, r.detected_step) for r in reports if r] == [(KIDNAP, 2, 4)]
-    assert "failing since scan 2" in late.losses[0].detail
+    assert "3 scans in a row" in late.losses[0].detail
+    # a failed scan that does not contradict the odometry does not move the start
+    quiet_fail = result(pose=STEP, increment=STEP, failed=True, failure="low_inlier_ratio",
+                        inlier_ratio=0.1)
+    monitor = TrackingMonitor()
+    steps = [good, quiet_fail, kidnap_step(2, far), kidnap_step(3, far)]
+    reports = [monitor.update(k, 0.2 * k, 500, s, STEP) for k, s in enumerate(steps)]
+    assert [(r.reason, r.step, r.detected_step) for r in reports if r] == [(KIDNAP, 2, 3)]
     # one contradicting scan alone is not a kidnap
     single = TrackingMonitor()
     assert not any(single.update(k, 0.2 * k, 500, s, STEP) for k, s in

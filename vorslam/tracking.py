@@ -24,10 +24,10 @@ reports a :class:`TrackingLoss` for:
     difference ``d`` between the registered pose and the wheel-odometry guess, with
     ``S`` the registration's covariance (scaled as the laser odometry scales it; a
     degenerate direction left free) plus the guess's, has ``dᵀ S⁻¹ d > kidnap_chi2`` on
-    ``kidnap_confirm_scans`` scans in a row. Only a registration good in itself counts
+    scans in a row, ``kidnap_confirm_scans`` of them with a registration good in itself
     (converged or slid far from its start, at least ``kidnap_min_inlier_ratio`` of the
     points paired): a poor one contradicts the odometry by chance. Reported at the first
-    scan of the run, or at the first of the failed scans in a row that lead to it.
+    contradicting scan of the run.
 
 After a loss the monitor is *lost* until a scan registers again (or, without laser
 odometry, has enough points); while lost it reports no further ``odometry_failed`` or
@@ -181,7 +181,7 @@ class TrackingMonitor:
         self._last_timestamp: float | None = None
         self._periods: deque[float] = deque(maxlen=self.config.gap_window)
         self._failed_run: list[tuple[int, float, str]] = []
-        self._kidnap_run: list[tuple[int, float, float, np.ndarray]] = []
+        self._kidnap_run: list[tuple[int, float, float, np.ndarray, bool]] = []
 
     def update(
         self,
@@ -248,34 +248,30 @@ class TrackingMonitor:
     def _kidnap(self, step: int, timestamp: float, odometry: OdometryResult | None,
                 wheel: np.ndarray | None) -> TrackingLoss | None:
         cfg = self.config
-        if not cfg.kidnap_chi2 > 0 or odometry is None or wheel is None:
-            self._kidnap_run.clear()
-            return None
-        registration = odometry.registration
         tested = None
-        if (registration is not None and registration.failure in _TRUSTED_OUTCOMES
-                and registration.inlier_ratio >= cfg.kidnap_min_inlier_ratio):
+        if cfg.kidnap_chi2 > 0 and odometry is not None and wheel is not None:
             tested = registration_innovation(odometry, wheel, self.odometry_config)
         if tested is None or tested[0] <= cfg.kidnap_chi2:
             self._kidnap_run.clear()
             return None
-        self._kidnap_run.append((step, timestamp, tested[0], tested[1]))
-        if len(self._kidnap_run) < cfg.kidnap_confirm_scans or self.lost:
+        registration = odometry.registration
+        trusted = (registration.failure in _TRUSTED_OUTCOMES
+                   and registration.inlier_ratio >= cfg.kidnap_min_inlier_ratio)
+        self._kidnap_run.append((step, timestamp, tested[0], tested[1], trusted))
+        confirming = [entry for entry in self._kidnap_run if entry[4]]
+        if len(confirming) < cfg.kidnap_confirm_scans or self.lost:
             return None
-        first_step, first_time, chi2, d = self._kidnap_run[0]
-        since = ""
-        if self._failed_run and self._failed_run[0][0] < first_step:
-            # The odometry already failed on the scans just before (a registration that
-            # paired too few points to be tested): tracking was lost where they began.
-            first_step, first_time, _ = self._failed_run[0]
-            since = f", laser odometry failing since scan {first_step}"
+        # Contradicting scans too poor to confirm a kidnap still say where it began.
+        first_step, first_time = self._kidnap_run[0][:2]
+        _, _, chi2, d, _ = confirming[0]
+        run = len(self._kidnap_run)
         self._kidnap_run.clear()
         self._failed_run.clear()
         return TrackingLoss(
             first_step, first_time, KIDNAP, step,
             f"the scan contradicts the odometry by ({d[0]:.2f} m, {d[1]:.2f} m, "
-            f"{math.degrees(d[2]):.1f} deg): chi-square {chi2:.1f} > {cfg.kidnap_chi2:g} on "
-            f"{cfg.kidnap_confirm_scans} scans{since}", chi2)
+            f"{math.degrees(d[2]):.1f} deg): chi-square {chi2:.1f} > {cfg.kidnap_chi2:g}, "
+            f"{run} scans in a row", chi2)
 
     def _failures(self, step: int, timestamp: float, failed: bool,
                   odometry: OdometryResult | None, num_points: int) -> TrackingLoss | None:

@@ -114,22 +114,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vorslam.errors import ConfigError
+    from vorslam.errors import VorSLAMError
     from vorslam.sim.motion import odometry_noise
     from vorslam.sim.simulate import FixModel, simulate, write_simulation
     from vorslam.sim.world import load_world
 
     noise = odometry_noise(args.odometry_noise)
     if args.fix_outage and args.fixes is None:
-        raise ConfigError("fix-outage", "needs --fixes RATE:SIGMA")
+        raise VorSLAMError("--fix-outage needs --fixes RATE:SIGMA")
     fixes = None if args.fixes is None else FixModel(*args.fixes, outages=args.fix_outage)
     world = load_world(args.world)
-    try:
-        simulation = simulate(world, args.seed, steps=args.steps, noise=noise,
-                              laser_pose=args.laser_pose, range_noise=not args.no_range_noise,
-                              blackouts=args.blackout, kidnaps=args.kidnap, fixes=fixes)
-    except ValueError as problem:
-        raise ConfigError("kidnap" if args.kidnap else "simulate", str(problem)) from None
+    simulation = simulate(world, args.seed, steps=args.steps, noise=noise,
+                          laser_pose=args.laser_pose, range_noise=not args.no_range_noise,
+                          blackouts=args.blackout, kidnaps=args.kidnap, fixes=fixes)
     paths = write_simulation(simulation, args.output)
     print(f"simulated {len(simulation)} scans in {world.name} ({simulation.distance_driven:.1f} m "
           f"driven, {len(simulation.corners)} true corners, seed {args.seed}, odometry noise "

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from vorslam._version import __version__
+from vorslam.errors import VorSLAMError
 from vorslam.fixes import Fixes
 from vorslam.geometry import compose, inverse, relative
 from vorslam.scan import Scan
@@ -47,6 +48,10 @@ FIXES_NAME = "fixes.txt"
 CORNERS_HEADER = "id,x,y,phi,kind,angle"
 
 _TIME_EPS = 1e-9  # s: scan times are rounded to 1e-9 s
+
+
+class DisturbanceError(VorSLAMError, ValueError):
+    """A disturbance the simulated run cannot have (a kidnap into a wall, after the end)."""
 
 
 @dataclass(frozen=True)
@@ -254,7 +259,8 @@ def simulate(
         period: time between scans, s.
         blackouts: windows without scans (module docstring).
         kidnaps: steps where the robot is carried, unseen by the odometry; refused (a
-            ``ValueError``) when the robot would land in a wall or cross one driving back.
+            :class:`DisturbanceError`) when the robot would land in a wall or cross one
+            driving back.
         fixes: simulate absolute fixes with this model (needs a random generator when its
             sigma is not 0).
     """
@@ -276,7 +282,7 @@ def simulate(
     kidnaps = tuple(sorted(kidnaps, key=lambda k: k.step))
     offsets = {k.step: np.array(k.offset) for k in kidnaps}
     if len(offsets) < len(kidnaps):
-        raise ValueError("simulate: two kidnaps at the same step")
+        raise DisturbanceError("simulate: two kidnaps at the same step")
 
     poses_true = true_poses(world.path, world.speed, world.closed, world.laps, steps, max_turn,
                             offsets)
@@ -365,16 +371,16 @@ def _check_kidnaps(world: World, poses_true: np.ndarray, kidnaps: tuple[Kidnap, 
     region, _ = free_region(world)
     bounds = [k.step for k in kidnaps] + [len(poses_true)]
     for kidnap, end in zip(kidnaps, bounds[1:], strict=True):
+        where = f"kidnap at step {kidnap.step}"
         if kidnap.step >= len(poses_true):
-            raise ValueError(f"kidnap at step {kidnap.step}: the run has only "
-                             f"{len(poses_true)} steps")
+            raise DisturbanceError(f"{where}: the run has only {len(poses_true)} steps")
         track = poses_true[kidnap.step:end, :2]
         if not region.covers(shapely.points(track[0])):
-            raise ValueError(f"kidnap at step {kidnap.step}: the offset {list(kidnap.offset)} "
-                             "puts the robot inside a wall or outside the world")
+            raise DisturbanceError(f"{where}: the offset {list(kidnap.offset)} puts the robot "
+                                   "inside a wall or outside the world")
         if len(track) > 1 and not region.covers(shapely.linestrings(track)):
-            raise ValueError(f"kidnap at step {kidnap.step}: driving back to the path from "
-                             f"there crosses a wall (offset {list(kidnap.offset)})")
+            raise DisturbanceError(f"{where}: driving back to the path from there crosses a "
+                                   f"wall (offset {list(kidnap.offset)})")
 
 
 def log_header(simulation: Simulation) -> str:
