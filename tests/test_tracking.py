@@ -170,6 +170,12 @@ def test_a_kidnap_needs_confirmation_and_a_trusted_registration():
     steps = [good, quiet_fail, kidnap_step(2, far), kidnap_step(3, far)]
     reports = [monitor.update(k, 0.2 * k, 500, s, STEP) for k, s in enumerate(steps)]
     assert [(r.reason, r.step, r.detected_step) for r in reports if r] == [(KIDNAP, 2, 3)]
+    # far beyond the covariance but not by a kidnap's size (0.4 m, 17 deg): an odometry jump
+    small = np.array([0.4, 0.0, math.radians(17.0)])
+    jump = TrackingMonitor()
+    steps = [good, kidnap_step(1, small), kidnap_step(2, small), good]
+    assert registration_innovation(steps[1], STEP, LaserOdometryConfig())[0] > 30.66
+    assert not any(jump.update(k, 0.2 * k, 500, s, STEP) for k, s in enumerate(steps))
     # one contradicting scan alone is not a kidnap
     single = TrackingMonitor()
     assert not any(single.update(k, 0.2 * k, 500, s, STEP) for k, s in
@@ -238,7 +244,7 @@ def test_a_kidnap_is_detected_at_its_scan(world):
 
 
 @pytest.mark.slow
-def test_run_reports_the_losses_in_summary_json(worlds_dir, tmp_path):
+def test_run_reports_the_losses_in_summary_json(worlds_dir, tmp_path, capsys):
     import json
 
     from vorslam.cli.main import main
@@ -261,3 +267,9 @@ def test_run_reports_the_losses_in_summary_json(worlds_dir, tmp_path):
         got = [(loss["step"], loss["timestamp"], loss["reason"])
                for loss in summary["tracking_losses"]]
         assert got == losses, name
+        printed = capsys.readouterr().out
+        if losses:
+            step, _, reason = losses[0]
+            assert f"tracking lost 1 time(s): scan {step} ({reason})" in printed
+        else:
+            assert "tracking lost" not in printed

@@ -50,6 +50,7 @@ class Progress:
     features: int
     elapsed_s: float
     loops: int = 0
+    tracking_losses: int = 0
 
 
 @dataclass(frozen=True)
@@ -202,9 +203,11 @@ def run_log(
             last_stamp = scan.timestamp
             if progress is not None:
                 loops = getattr(slam, "loops", None)
+                tracking = getattr(slam, "tracking", None)
                 progress(Progress(slam.steps_done, record.features,
                                   time.perf_counter() - started,
-                                  0 if loops is None else loops.stats["events"]))
+                                  0 if loops is None else loops.stats["events"],
+                                  0 if tracking is None else len(tracking.losses)))
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
     except Exception as exc:

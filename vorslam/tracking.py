@@ -23,11 +23,13 @@ reports a :class:`TrackingLoss` for:
     the registration contradicts the prediction far beyond both their covariances: the
     difference ``d`` between the registered pose and the wheel-odometry guess, with
     ``S`` the registration's covariance (scaled as the laser odometry scales it; a
-    degenerate direction left free) plus the guess's, has ``dᵀ S⁻¹ d > kidnap_chi2`` on
-    scans in a row, ``kidnap_confirm_scans`` of them with a registration good in itself
-    (converged or slid far from its start, at least ``kidnap_min_inlier_ratio`` of the
-    points paired): a poor one contradicts the odometry by chance. Reported at the first
-    contradicting scan of the run.
+    degenerate direction left free) plus the guess's, has ``dᵀ S⁻¹ d > kidnap_chi2`` and
+    ``d`` is at least ``kidnap_min_offset_xy`` or ``kidnap_min_offset_theta`` (a real log's
+    odometry can jump by more than its covariance says, not by a kidnap's metres and tens
+    of degrees) on scans in a row, ``kidnap_confirm_scans`` of them with a registration
+    good in itself (converged or slid far from its start, at least
+    ``kidnap_min_inlier_ratio`` of the points paired): a poor one contradicts the odometry
+    by chance. Reported at the first contradicting scan of the run.
 
 After a loss the monitor is *lost* until a scan registers again (or, without laser
 odometry, has enough points); while lost it reports no further ``odometry_failed`` or
@@ -98,6 +100,14 @@ class TrackingConfig:
         doc="a kidnap when the registration differs from the wheel-odometry guess by a "
             "chi-square(3) above this (30.66: probability 1e-6; undisturbed simulated runs "
             "stay below 4, the Intel log below 21; 0 = off) ...")
+    kidnap_min_offset_xy: float = param(
+        1.0, unit="m", min=0.0,
+        doc="... and by at least this much translation ...")
+    kidnap_min_offset_theta: float = param(
+        math.radians(20.0), unit="rad", min=0.0,
+        doc="... or this much heading (beyond what wheel odometry errs by in a step: the "
+            "MIT CSAIL log's odometry jumps up to 19 deg and 0.63 m, which the chi-square "
+            "alone calls kidnaps) ...")
     kidnap_confirm_scans: int = param(
         2, unit="scans", min=1,
         doc="... on this many scans in a row (a carried robot stays off the map; a wrong "
@@ -251,7 +261,7 @@ class TrackingMonitor:
         tested = None
         if cfg.kidnap_chi2 > 0 and odometry is not None and wheel is not None:
             tested = registration_innovation(odometry, wheel, self.odometry_config)
-        if tested is None or tested[0] <= cfg.kidnap_chi2:
+        if tested is None or not self._contradicts(*tested):
             self._kidnap_run.clear()
             return None
         registration = odometry.registration
@@ -272,6 +282,13 @@ class TrackingMonitor:
             f"the scan contradicts the odometry by ({d[0]:.2f} m, {d[1]:.2f} m, "
             f"{math.degrees(d[2]):.1f} deg): chi-square {chi2:.1f} > {cfg.kidnap_chi2:g}, "
             f"{run} scans in a row", chi2)
+
+    def _contradicts(self, chi2: float, d: np.ndarray) -> bool:
+        """Whether a registration ``d`` (3,) off the guess with this chi-square is a kidnap's."""
+        cfg = self.config
+        return chi2 > cfg.kidnap_chi2 and (
+            math.hypot(float(d[0]), float(d[1])) >= cfg.kidnap_min_offset_xy
+            or abs(float(d[2])) >= cfg.kidnap_min_offset_theta)
 
     def _failures(self, step: int, timestamp: float, failed: bool,
                   odometry: OdometryResult | None, num_points: int) -> TrackingLoss | None:

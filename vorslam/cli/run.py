@@ -64,7 +64,9 @@ class ProgressLine:
         self._last = now
         rate = progress.scans / progress.elapsed_s if progress.elapsed_s > 0 else 0.0
         sys.stderr.write(f"\r  {progress.scans} scans  {rate:6.1f} scans/s  "
-                         f"{progress.features} features  {progress.loops} loops   ")
+                         f"{progress.features} features  {progress.loops} loops"
+                         + (f"  tracking lost {progress.tracking_losses}x"
+                            if progress.tracking_losses else "") + "   ")
         sys.stderr.flush()
 
     def close(self) -> None:
@@ -109,6 +111,12 @@ def run(args: argparse.Namespace) -> int:
     if loops.get("events"):
         print(f"{loops['events']} loop closures; the pose graph's trajectory is in "
               "trajectory_smoothed.tum")
+    losses = summary.get("tracking_losses") or []
+    if losses:
+        where = ", ".join(f"scan {loss['step']} ({loss['reason']})" for loss in losses[:5])
+        more = f" and {len(losses) - 5} more" if len(losses) > 5 else ""
+        print(f"tracking lost {len(losses)} time(s): {where}{more} (summary.json, "
+              "tracking_losses)")
     bad = (summary.get("log_stats") or {}).get("bad_lines", 0)
     if bad:
         print(f"--lenient: {bad} bad lines skipped (each with its line in summary.json, "
