@@ -10,6 +10,9 @@ table: per world and condition, on how many seeds the expected loss was reported
 right scan, and how many other losses were reported.
 
     python examples/tracking_detection.py --seeds 10 --steps 150
+    python examples/tracking_detection.py --log ../shared/data/intel/intel-910scans-odom.clf
+
+With ``--log`` (repeatable) it runs on those logs instead and lists their losses.
 """
 
 from __future__ import annotations
@@ -29,13 +32,14 @@ from vorslam.tracking import KIDNAP, SCAN_GAP, TrackingMonitor
 WORLDS = Path(__file__).resolve().parents[1] / "data" / "worlds"
 
 
-def losses_of(run) -> list:
-    """The tracking losses of a simulated run (laser odometry guessed by wheel odometry)."""
+def losses_of(scans) -> list:
+    """The tracking losses of a run's scans (laser odometry guessed by wheel odometry)."""
     odometry = LaserOdometry()
     monitor = TrackingMonitor()
     previous = None
-    for scan in run.scans:
-        wheel = None if previous is None else relative(previous, scan.odometry)
+    for scan in scans:
+        wheel = (None if previous is None or scan.odometry is None
+                 else relative(previous, scan.odometry))
         previous = scan.odometry
         points = scan.points_robot()
         step = odometry.step(points, wheel, scan.laser_pose[:2])
@@ -48,7 +52,18 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--blackout", type=float, default=10.0, help="seconds")
+    parser.add_argument("--log", action="append", default=[], help="a real log instead")
     args = parser.parse_args()
+    if args.log:
+        from vorslam.io import open_log
+
+        for path in args.log:
+            losses = losses_of(open_log(path))
+            print(f"{path}: {len(losses)} losses")
+            for loss in losses:
+                print(f"  scan {loss.step} (decided at {loss.detected_step}): {loss.reason}: "
+                      f"{loss.detail}")
+        return
     kidnap = Kidnap(75, (2.0, 0.0, math.radians(45.0)))
     print("| world | condition | expected loss found at its scan | other losses |")
     print("|---|---|---|---|")
@@ -58,16 +73,16 @@ def main() -> None:
                 "kidnap 2 m / 45°": [0, 0]}
         for seed in range(args.seeds):
             plain = simulate(world, seed, steps=args.steps)
-            rows["undisturbed"][1] += len(losses_of(plain))
+            rows["undisturbed"][1] += len(losses_of(plain.scans))
             dark = simulate(world, seed, steps=args.steps,
                             blackouts=[TimeWindow(15.0, args.blackout)])
             after = int(np.flatnonzero(dark.timestamps >= 15.0 + args.blackout - 1e-9)[0])
-            found = losses_of(dark)
+            found = losses_of(dark.scans)
             hit = [loss for loss in found if (loss.reason, loss.step) == (SCAN_GAP, after)]
             rows[f"blackout {args.blackout:g} s"][0] += bool(hit)
             rows[f"blackout {args.blackout:g} s"][1] += len(found) - len(hit)
             carried = simulate(world, seed, steps=args.steps, kidnaps=[kidnap])
-            found = losses_of(carried)
+            found = losses_of(carried.scans)
             hit = [loss for loss in found if (loss.reason, loss.step) == (KIDNAP, kidnap.step)]
             rows["kidnap 2 m / 45°"][0] += bool(hit)
             rows["kidnap 2 m / 45°"][1] += len(found) - len(hit)

@@ -299,7 +299,9 @@ class TrackingMonitor:
         if num_points < cfg.min_points:
             why = "too_few_points"
         elif odometry is not None and odometry.registration is not None:
-            why = odometry.registration.failure or "implausible"
+            # a usable outcome (converged, degenerate) failed only by differing from the guess
+            failure = odometry.registration.failure
+            why = "implausible" if failure in (None, "degenerate") else failure
         else:
             why = "failed"
         self._failed_run.append((step, timestamp, why))
