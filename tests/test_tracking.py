@@ -273,3 +273,10 @@ def test_run_reports_the_losses_in_summary_json(worlds_dir, tmp_path, capsys):
             assert f"tracking lost 1 time(s): scan {step} ({reason})" in printed
         else:
             assert "tracking lost" not in printed
+    # the particle filters watch their scans the same way
+    out = tmp_path / "blackout" / "fastslam"
+    assert main(["run", str(tmp_path / "blackout" / "log.clf"), "-o", str(out), "--quiet",
+                 "--method", "fastslam2", "--set", "fastslam.particles=8"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(loss["step"], loss["reason"]) for loss in summary["tracking_losses"]] == [
+        (20, SCAN_GAP)]

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from vorslam._version import __version__
+from vorslam.backend.protocol import Estimator
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
 from vorslam.io.logs import open_log
 from vorslam.io.maps import (
@@ -30,7 +31,13 @@ from vorslam.io.maps import (
     write_map_pgm_yaml,
 )
 from vorslam.io.options import LogOptions
-from vorslam.io.results import StepFiles, atomic_write_json, atomic_write_text, write_features_csv
+from vorslam.io.results import (
+    StepFiles,
+    atomic_write_json,
+    atomic_write_text,
+    write_features_csv,
+    write_pose_covariance_csv,
+)
 from vorslam.io.tum import write_tum
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
@@ -59,7 +66,7 @@ class RunResult:
 
     out_dir: Path
     summary: dict[str, Any]
-    slam: SLAM
+    slam: Estimator
 
 
 def _versions() -> dict[str, str]:
@@ -99,9 +106,12 @@ def _poses_by_stamp(trajectory_text: str) -> dict[str, np.ndarray]:
     return poses
 
 
-def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None):
-    """The filter of the configured method: :class:`SLAM` (EKF methods) or a particle
-    filter (``fastslam2``, ``ufastslam``); both take scans through ``step(scan)``."""
+def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None
+              ) -> Estimator:
+    """The estimator of the configured method: :class:`SLAM` (the EKF methods, with the
+    factor graph unless ``backend.kind = "ekf"``) or a particle filter (``fastslam2``,
+    ``ufastslam``); the run needs only their :class:`~vorslam.backend.protocol.Estimator`
+    interface."""
     if config.pipeline.method in PARTICLE_METHODS:
         from vorslam.fastslam import FastSLAM
 
@@ -158,7 +168,7 @@ def run_log(
     if resume:
         for name, text in saved.files.items():
             atomic_write_text(out / name, text)
-        earlier_poses = _poses_by_stamp(saved.files["trajectory.tum"])
+        earlier_poses = _poses_by_stamp(saved.files["trajectory_online.tum"])
     files = StepFiles(out, append=bool(resume))
     interrupted = False
     first_stamp: float | None = None
@@ -202,12 +212,9 @@ def run_log(
             first_stamp = scan.timestamp if first_stamp is None else first_stamp
             last_stamp = scan.timestamp
             if progress is not None:
-                loops = getattr(slam, "loops", None)
-                tracking = getattr(slam, "tracking", None)
                 progress(Progress(slam.steps_done, record.features,
-                                  time.perf_counter() - started,
-                                  0 if loops is None else loops.stats["events"],
-                                  0 if tracking is None else len(tracking.losses)))
+                                  time.perf_counter() - started, slam.loop_events(),
+                                  len(slam.tracking_losses())))
     except (KeyboardInterrupt, Interrupted):
         interrupted = True
     except Exception as exc:
@@ -255,7 +262,7 @@ def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
     return grid
 
 
-def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
+def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float],
             interrupted: bool,
             first_stamp: float | None, last_stamp: float | None, config: Config,
             drawn_poses: dict[int, np.ndarray] | None,
@@ -265,20 +272,26 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     ``drawn_poses`` (log index -> published pose; None: no occupancy grid) are the poses
     the grid is drawn at unless the pose graph's smoothed poses replace them."""
     slam.finish()
-    smoothed = slam.smoothed_trajectory() if hasattr(slam, "smoothed_trajectory") else None
-    map_source = "filtered"
+    final = slam.final_trajectory()
+    map_source = "online"
     grid_indices: list[int] = []
     grid_poses = np.zeros((0, 3))
     if drawn_poses:
         grid_indices = list(drawn_poses)
         grid_poses = np.array([drawn_poses[i] for i in grid_indices]).reshape(-1, 3)
-    if smoothed is not None:
-        # trajectory.tum holds the filtered poses as they were produced; the pose graph's
-        # answer for every scan, loops included, can only be known at the end.
-        write_tum(out / "trajectory_smoothed.tum", smoothed[0], smoothed[1])
-        if drawn_poses is not None and not interrupted:
-            grid_indices, grid_poses = list(slam.scan_indices), smoothed[1]
-            map_source = "smoothed"
+    if final is not None:
+        # The graph's answer for every scan, loops included, is known only at the end;
+        # trajectory_online.tum keeps what the run estimated at each scan.
+        write_tum(out / "trajectory.tum", final[0], final[1])
+        covariances = slam.final_pose_covariances()
+        if covariances is not None:
+            write_pose_covariance_csv(out / "pose_covariance.csv", final[0], covariances)
+        if drawn_poses is not None:
+            grid_indices, grid_poses = list(slam.scan_indices), final[1]
+            map_source = "final"
+    else:
+        online = (out / "trajectory_online.tum").read_text(encoding="utf-8")
+        atomic_write_text(out / "trajectory.tum", online)
     grid = None
     if drawn_poses is not None and reopen is not None:
         # The grid, not the scans, is what a run keeps: the log is read once more.
@@ -291,9 +304,9 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
     write_cells_geojson(out / "cells.geojson", table["features"], table["ids"], bounds,
                         slam.local_maps)
     if grid is not None:
-        if map_source == "filtered":
-            # Local-map points live in the filter's frame: they sharpen only its map.
-            grid.add_occupied(map_points)
+        # The local maps are anchored to the features of the answer, so they lie in the
+        # frame of the poses the grid was drawn at.
+        grid.add_occupied(map_points)
         write_map_pgm_yaml(out / "map", grid.grid())
     wall = time.perf_counter() - started[0]
     # The process's CPU time, all its threads (BLAS, kiss-icp's): on a shared machine it
@@ -320,12 +333,11 @@ def _finish(out: Path, slam: SLAM, reader: Any, started: tuple[float, float],
         "cpu_time_s": cpu,
         "real_time_factor_cpu": duration / cpu if cpu > 0 else None,
         "peak_memory_mb": _peak_memory_mb(),
-        "predict_source": getattr(slam, "predict_source", None),
+        "predict_source": slam.predict_source,
         "map_source": map_source if grid is not None else None,
-        "tracking_losses": getattr(slam, "tracking_losses", []),
-        **getattr(slam, "registrations", {
-            kind: {"attempted": 0, "succeeded": 0, "failures": {}}
-            for kind in ("icp", "odometry", "loops")}),
+        "backend": slam.backend_stats(),
+        "tracking_losses": slam.tracking_losses(),
+        **slam.registrations,
         "config": config_to_dict(config),
         "versions": _versions(),
     }

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vorslam.association import Observations
+from vorslam.errors import VorSLAMError
 from vorslam.fastslam.config import FastSLAMConfig
 from vorslam.fastslam.evolution import evolve
 from vorslam.fastslam.gaussian import (
@@ -94,6 +95,7 @@ from vorslam.pipeline import (
     take_pending_motion,
 )
 from vorslam.scan import Scan
+from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps
 
 DECISIONS = (MATCHED, NEW, REJECTED)
@@ -183,6 +185,7 @@ class FastSLAM:
 
             self.laser_odometry = LaserOdometry(config.odometry)
         self._last_odometry: np.ndarray | None = None
+        self.tracking = TrackingMonitor(config.tracking, config.odometry)
         self._pending = np.zeros(3)
         self._pending_cov = np.zeros((3, 3))
         self._feature_ids: dict[tuple, int] = {}
@@ -292,9 +295,11 @@ class FastSLAM:
         if scan.odometry is not None:
             self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
         if self.laser_odometry is None:
+            self._watch_tracking(scan, wheel, None)
             return (np.zeros(3) if wheel is None else wheel), None
         with self.timer("odometry"):
             result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
+        self._watch_tracking(scan, wheel, result)
         stats = self.registrations["odometry"]
         stats["attempted"] += 1
         reason = None if result.registration is None else result.registration.failure
@@ -673,6 +678,53 @@ class FastSLAM:
     # ------------------------------------------------------------------ results
     def finish(self) -> None:
         """End of the run: nothing to do (the particle filters keep no local maps)."""
+
+    def final_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """The run's answer: the final best particle's own path at every scan stepped (its
+        pose at a skipped scan's time), with the scans' timestamp texts; the online file
+        holds each step's best particle, a patchwork of lineages."""
+        records = self.best_records()
+        if not records:
+            return None
+        return [r.stamp for r in records], np.array([r.pose for r in records]).reshape(-1, 3)
+
+    def final_pose_covariances(self) -> np.ndarray | None:
+        """None: the particle spread of each step (the online file's) is all there is."""
+        return None
+
+    def loop_events(self) -> int:
+        """0: the particle filters close no loops by registration."""
+        return 0
+
+    def _watch_tracking(self, scan: Scan, wheel: np.ndarray | None, odometry) -> None:
+        """Tell the tracking-loss monitor about every scan, as the EKF pipeline does."""
+        self.tracking.update(scan.index, scan.timestamp, int(np.count_nonzero(scan.valid)),
+                             odometry, wheel)
+
+    def tracking_losses(self) -> list[dict]:
+        """The tracking losses so far, ``{step, timestamp, reason, detected_step, detail}``."""
+        return [loss.as_dict() for loss in self.tracking.losses]
+
+    def backend_stats(self) -> dict:
+        """The estimator for ``summary.json``: the particle filter and its particle count."""
+        return {"kind": self.method, "particles": self.particles}
+
+    @property
+    def scan_indices(self) -> list[int]:
+        """Log index of every scan stepped."""
+        return [entry.index for entry in self._history]
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Not available: a particle filter's state is not saved."""
+        raise VorSLAMError(f"--save/--resume/--localize are not available for {self.method}")
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Not available (see :meth:`state_dict`)."""
+        self.state_dict()
+
+    def start_localization(self) -> None:
+        """Not available (see :meth:`state_dict`)."""
+        self.state_dict()
 
     @property
     def num_features(self) -> int:
