@@ -15,6 +15,7 @@ from vorslam.alignment import (
     AlignmentConfig,
     AlignmentRefused,
     align_se2,
+    align_to_fixes,
     principal_extent,
 )
 from vorslam.geometry import compose, inverse, transform_points, wrap_angle
@@ -167,3 +168,64 @@ def test_principal_extent():
     pts = transform_points(inverse_pose, np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 1.0]]))
     assert principal_extent(pts) == pytest.approx(
         principal_extent(np.array([[0.0, 0.0], [6.0, 0.0], [3.0, 1.0]])))
+
+
+# --------------------------------------------------------------------------- with fixes
+
+
+def corridor_truth(worlds_dir):
+    from vorslam.sim.motion import true_poses
+    from vorslam.sim.world import load_world
+
+    world = load_world(worlds_dir / "arched_corridor.geojson")
+    poses = true_poses(world.path, world.speed, world.closed, world.laps, steps=300)
+    return np.round(np.arange(300) * 0.2, 9), poses[:, :2]
+
+
+def test_alignment_to_simulated_fixes_is_consistent(worlds_dir):
+    from vorslam.fixes import interpolate_fixes
+    from vorslam.sim.simulate import FixModel, simulate_fixes
+
+    times, truth = corridor_truth(worlds_dir)
+    transform = np.array([5.0, -3.0, 0.6])  # the trajectory's frame in the fixes' frame
+    positions = transform_points(inverse(transform), truth)
+    model = FixModel(rate=1.0, sigma=0.5)
+    rng = np.random.default_rng(5)
+    runs = 300
+    nees = np.empty(runs)
+    nees_all_scans = np.empty(runs)
+    for k in range(runs):
+        fixes = simulate_fixes(times, truth, model, rng)
+        result = align_to_fixes(times, positions, fixes)
+        assert result.pairs == len(fixes) == 60  # one pair per fix: the scans at its time
+        error = result.transform - transform
+        error[2] = wrap_angle(error[2])
+        nees[k] = error @ np.linalg.solve(result.covariance, error)
+        # Negative control: every scan paired, the fixes' errors counted up to five times.
+        at = interpolate_fixes(fixes, times, 2.0)
+        every = align_se2(positions[at.valid], at.xy[at.valid], at.sigma[at.valid])
+        error = every.transform - transform
+        error[2] = wrap_angle(error[2])
+        nees_all_scans[k] = error @ np.linalg.solve(every.covariance, error)
+    bound = 3 * math.sqrt(6 / runs)
+    assert abs(nees.mean() - 3.0) < bound
+    assert nees_all_scans.mean() > 3.0 + bound
+
+
+def test_alignment_to_fixes_with_an_outage_and_sparse_keyframes(worlds_dir):
+    from vorslam.sim.simulate import FixModel, TimeWindow, simulate_fixes
+
+    times, truth = corridor_truth(worlds_dir)
+    transform = np.array([-2.0, 7.0, -1.2])
+    positions = transform_points(inverse(transform), truth)
+    # exact fixes, none from 10 s to 50 s: only the first 10 s and last 10 s pair
+    model = FixModel(rate=2.0, sigma=0.0, outages=(TimeWindow(10.0, 40.0),))
+    fixes = simulate_fixes(times, truth, model, None)
+    keyframes = np.arange(0, 300, 7)  # 1.4 s apart: each between its own two fixes
+    result = align_to_fixes(times[keyframes], positions[keyframes], fixes)
+    np.testing.assert_allclose(result.transform, transform, atol=1e-9)
+    inside = (times[keyframes] >= 10.0) & (times[keyframes] < 50.0)
+    assert result.pairs == int((~inside).sum()) - 1  # not the keyframe past the last fix
+    with pytest.raises(AlignmentRefused, match="at least 3"):
+        align_to_fixes(times[:10], positions[:10], fixes.__class__(
+            fixes.timestamps[:2], fixes.xy[:2], np.ones(2)))

@@ -20,7 +20,8 @@ least ``min_baseline`` m along their principal axis (the source positions' exten
 heading's standard deviation is about ``σ / baseline``, so pairs bunched in one spot fix
 the translation but not the rotation. Collinear pairs are *not* degenerate in 2D: two
 distinct points already fix a rigid planar transform. Otherwise :class:`AlignmentRefused`
-says why. Pure: numpy only, no I/O.
+says why. :func:`align_to_fixes` pairs a trajectory with absolute fixes first. Pure:
+numpy only, no I/O.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vorslam.errors import VorSLAMError
+from vorslam.fixes import Fixes, interpolate_fixes
 from vorslam.geometry import wrap_angle
 from vorslam.params import param
 
@@ -174,3 +176,54 @@ def align_se2(
         covariance=covariance, pairs=n, baseline=baseline,
         rms=float(math.sqrt(np.mean(squared))), chi2=float(np.sum(weight * squared)),
     )
+
+
+def align_to_fixes(
+    times: np.ndarray,
+    positions: np.ndarray,
+    fixes: Fixes,
+    config: AlignmentConfig | None = None,
+    position_sigma: np.ndarray | float = 0.0,
+) -> Alignment:
+    """The transform from a trajectory's frame to the fixes' frame (``fixes ≈ transform ⊕
+    positions``): the fixes interpolated to the trajectory's times (seed Fig. 3, at most
+    ``config.max_fix_gap`` s between the two fixes used), then :func:`align_se2`.
+
+    Each fix enters at most one pair: a time whose fixes an earlier pair already used is
+    skipped, so scans denser than the fixes do not count one fix's error several times
+    (five scans between two 1 Hz fixes would make the covariance five times too small).
+    At a fix's own time the pair is that fix alone; the scans at the fixes' times are thus
+    chosen first when they exist.
+
+    Args:
+        times: ``(K,)`` the trajectory's times, s (increasing).
+        positions: ``(K, 2)`` its positions in its own frame, m.
+        fixes: the absolute fixes.
+        config: preconditions and ``max_fix_gap``.
+        position_sigma: ``(K,)`` or scalar standard deviation per coordinate of
+            ``positions``, m.
+
+    Raises:
+        AlignmentRefused: too few pairs, or too short a baseline (see :func:`align_se2`).
+    """
+    config = config if config is not None else AlignmentConfig()
+    times = np.asarray(times, dtype=float).reshape(-1)
+    positions = np.asarray(positions, dtype=float).reshape(-1, 2)
+    if len(times) != len(positions):
+        raise ValueError(f"align_to_fixes: {len(times)} times for {len(positions)} positions")
+    at = interpolate_fixes(fixes, times, config.max_fix_gap)
+    exact = np.isin(times, fixes.timestamps)
+    after = np.searchsorted(fixes.timestamps, times, side="right")
+    # Exact hits first, so that a scan at a fix's time claims it before its neighbours do.
+    order = np.concatenate((np.flatnonzero(at.valid & exact), np.flatnonzero(at.valid & ~exact)))
+    used: set[int] = set()
+    keep = []
+    for k in order:
+        needs = {int(after[k]) - 1} if exact[k] else {int(after[k]) - 1, int(after[k])}
+        if needs & used:
+            continue
+        used |= needs
+        keep.append(k)
+    keep = np.sort(np.array(keep, dtype=int))
+    sigma = np.broadcast_to(np.asarray(position_sigma, dtype=float), times.shape)
+    return align_se2(positions[keep], at.xy[keep], at.sigma[keep], config, sigma[keep])
