@@ -280,3 +280,48 @@ def test_run_reports_the_losses_in_summary_json(worlds_dir, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert [(loss["step"], loss["reason"]) for loss in summary["tracking_losses"]] == [
         (20, SCAN_GAP)]
+
+
+def test_a_saved_monitor_continues_as_if_never_stopped():
+    far = np.array([0.4, 0.0, 0.7])
+    good = result(pose=STEP, increment=STEP)
+    failed = result(failed=True, failure="low_inlier_ratio", inlier_ratio=0.1)
+    steps = ([good] * 5 + [failed] * 12 + [good] * 3 + [kidnap_step(0, far)] * 3 + [good] * 4)
+    times = [0.2 * k for k in range(len(steps))]
+    times[12:] = [t + 3.0 for t in times[12:]]  # a gap at scan 12, inside the failures
+    config = TrackingConfig(max_failed_scans=4, gap_min_motion=0.1)
+    whole = TrackingMonitor(config)
+    for k, s in enumerate(steps):
+        whole.update(k, times[k], 500, s, STEP)
+    assert [x.reason for x in whole.losses] == [ODOMETRY_FAILED, SCAN_GAP, KIDNAP]
+    for cut in (3, 7, 10, 13, 21, 22):
+        first = TrackingMonitor(config)
+        for k in range(cut):
+            first.update(k, times[k], 500, steps[k], STEP)
+        saved = {k: np.array(v) for k, v in first.state_dict().items()}
+        resumed = TrackingMonitor(config)
+        resumed.load_state_dict(saved)
+        for k in range(cut, len(steps)):
+            resumed.update(k, times[k], 500, steps[k], STEP)
+        assert resumed.losses == whole.losses, cut
+
+
+@pytest.mark.slow
+def test_a_resumed_run_keeps_the_losses_before_the_save(worlds_dir, tmp_path):
+    import json
+
+    from vorslam.cli.main import main
+
+    world = str(worlds_dir / "arched_corridor.geojson")
+    assert main(["simulate", world, "-o", str(tmp_path / "sim"), "--steps", "50", "--seed", "3",
+                 "--blackout", "4:4"]) == 0
+    log = str(tmp_path / "sim" / "log.clf")
+    state = tmp_path / "state.npz"
+    assert main(["run", log, "-o", str(tmp_path / "whole"), "--quiet"]) == 0
+    assert main(["run", log, "-o", str(tmp_path / "first"), "--quiet", "--stop-after", "25",
+                 "--save", str(state)]) == 0
+    assert main(["run", log, "-o", str(tmp_path / "resumed"), "--quiet", "--resume",
+                 str(state)]) == 0
+    losses = [json.loads((tmp_path / name / "summary.json").read_text())["tracking_losses"]
+              for name in ("whole", "resumed")]
+    assert losses[0] == losses[1] and [x["step"] for x in losses[0]] == [20]

@@ -1089,6 +1089,7 @@ class SLAM:
             state.update({f"loops/{k}": v for k, v in self.loops.state_dict().items()})
         if self.back_end is not None:
             state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
+        state.update({f"tracking/{k}": v for k, v in self.tracking.state_dict().items()})
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -1133,6 +1134,10 @@ class SLAM:
         self.predict_source = str(state["pipeline/predict_source"])
         self.laser_odometry = (LaserOdometry.from_state_dict(odometry, self.config.odometry)
                                if odometry else None)
+        tracking = {k.split("/", 1)[1]: v for k, v in state.items()
+                    if k.startswith("tracking/")}
+        if tracking:  # states saved before the monitor existed start it afresh
+            self.tracking.load_state_dict(tracking)
         loops = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("loops/")}
         if loops and self.config.loops.enabled:
             from vorslam.loops import LoopCloser

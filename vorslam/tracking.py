@@ -228,6 +228,52 @@ class TrackingMonitor:
             self.lost = False
         return loss
 
+    # ------------------------------------------------------------------ saving
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The monitor's whole state as plain arrays (for ``--save``)."""
+        losses = self.losses
+        failed = self._failed_run
+        kidnap = self._kidnap_run
+        return {
+            "loss_steps": np.array([[x.step, x.detected_step] for x in losses],
+                                   dtype=np.int64).reshape(-1, 2),
+            "loss_numbers": np.array([[x.timestamp, x.statistic] for x in losses],
+                                     dtype=float).reshape(-1, 2),
+            "loss_text": np.array([[x.reason, x.detail] for x in losses],
+                                  dtype=str).reshape(-1, 2),
+            "lost": np.array(self.lost),
+            "last_timestamp": np.array(np.nan if self._last_timestamp is None
+                                       else self._last_timestamp),
+            "periods": np.array(self._periods, dtype=float),
+            "failed_steps": np.array([f[0] for f in failed], dtype=np.int64),
+            "failed_times": np.array([f[1] for f in failed], dtype=float),
+            "failed_why": np.array([f[2] for f in failed], dtype=str),
+            "kidnap_steps": np.array([k[0] for k in kidnap], dtype=np.int64),
+            "kidnap_numbers": np.array([[k[1], k[2], *k[3]] for k in kidnap],
+                                       dtype=float).reshape(-1, 5),
+            "kidnap_trusted": np.array([k[4] for k in kidnap], dtype=bool),
+        }
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Continue from a :meth:`state_dict` (the configuration stays this monitor's)."""
+        self.losses = [
+            TrackingLoss(int(steps[0]), float(numbers[0]), str(text[0]), int(steps[1]),
+                         str(text[1]), float(numbers[1]))
+            for steps, numbers, text in zip(state["loss_steps"], state["loss_numbers"],
+                                            state["loss_text"], strict=True)]
+        self.lost = bool(state["lost"])
+        last = float(state["last_timestamp"])
+        self._last_timestamp = None if math.isnan(last) else last
+        self._periods = deque((float(v) for v in state["periods"]),
+                              maxlen=self.config.gap_window)
+        self._failed_run = [(int(a), float(b), str(c)) for a, b, c in zip(
+            state["failed_steps"], state["failed_times"], state["failed_why"], strict=True)]
+        self._kidnap_run = [
+            (int(a), float(n[0]), float(n[1]), np.array(n[2:5]), bool(t)) for a, n, t in zip(
+                state["kidnap_steps"], state["kidnap_numbers"], state["kidnap_trusted"],
+                strict=True)]
+
     # ------------------------------------------------------------------ the tests
 
     def _gap(self, step: int, timestamp: float, wheel: np.ndarray | None) -> TrackingLoss | None:
