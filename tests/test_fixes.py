@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vorslam.errors import LogFormatError
 from vorslam.fixes import (
@@ -248,3 +250,29 @@ def test_carmen_gga_malformed_lines(tmp_path, line, reason):
     assert len(list(lenient)) == 2 and lenient.stats.bad_lines == 1
     assert len(lenient.fixes) == 1
     assert len(read_carmen_fixes(path, LogOptions(lenient=True))) == 1
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**31), max_gap=st.floats(0.2, 3.0))
+def test_interpolation_properties(seed, max_gap):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 12))
+    t_fix = np.cumsum(rng.uniform(0.05, 2.5, n))
+    fixes = Fixes(t_fix, rng.normal(0, 10, (n, 2)), rng.uniform(0.1, 1.0, n))
+    times = np.concatenate((rng.uniform(t_fix[0] - 1, t_fix[-1] + 1, 30), t_fix[:3]))
+    result = interpolate_fixes(fixes, times, max_gap)
+    for k, t in enumerate(times):
+        if t in t_fix:
+            j = int(np.flatnonzero(t_fix == t)[0])
+            assert result.valid[k] and (result.xy[k] == fixes.xy[j]).all()
+            continue
+        b = int(np.searchsorted(t_fix, t))
+        bracketed = 0 < b < n and t_fix[b] - t_fix[b - 1] <= max_gap
+        assert result.valid[k] == bracketed
+        if bracketed:
+            # on the segment between the two fixes, at the time's fraction of the way
+            f = (t - t_fix[b - 1]) / (t_fix[b] - t_fix[b - 1])
+            np.testing.assert_allclose(result.xy[k], fixes.xy[b - 1]
+                                       + f * (fixes.xy[b] - fixes.xy[b - 1]), atol=1e-9)
+            low, high = sorted((fixes.sigma[b - 1], fixes.sigma[b]))
+            assert low - 1e-12 <= result.sigma[k] <= high + 1e-12
