@@ -1,15 +1,17 @@
 """Tracking-loss detection on simulated blackouts and kidnaps: is the loss found, at its scan,
 and nothing on the undisturbed runs?
 
-For each world and seed, three runs of the same path: undisturbed, a blackout (no scans
-for ``--blackout`` s from t = 15 s) and a kidnap (at scan 75 the robot is carried 2 m
-forward and turned 45°). Each run's scans go through laser odometry (with the wheel
-odometry as its guess) and the tracking monitor (:mod:`vorslam.tracking`), as
-``vorslam run`` does with ``pipeline.predict_source = "scanmatch"``. Prints a Markdown
-table: per world and condition, on how many seeds the expected loss was reported at the
-right scan, and how many other losses were reported.
+For each world and seed, four runs of the same path: undisturbed, a blackout (no scans
+for ``--blackout`` s from t = 15 s), a kidnap (at scan 75 the robot is carried 2 m
+forward and turned 45°), and both (the kidnap 5 s after the blackout ends). Each run's
+scans go through laser odometry (with the wheel odometry as its guess) and the tracking
+monitor (:mod:`vorslam.tracking`), as ``vorslam run`` does with
+``pipeline.predict_source = "scanmatch"``. Prints a Markdown table: per world and
+condition, on how many seeds the expected losses were reported at their scans with their
+reason, on how many within two scans with any reason, and how many other losses were
+reported.
 
-    python examples/tracking_detection.py --seeds 10 --steps 150
+    python examples/tracking_detection.py --seeds 10 --steps 200
     python examples/tracking_detection.py --log ../shared/data/intel/intel-910scans-odom.clf
 
 With ``--log`` (repeatable) it runs on those logs instead and lists their losses.
@@ -20,8 +22,6 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-
-import numpy as np
 
 from vorslam.geometry import relative
 from vorslam.odometry import LaserOdometry
@@ -50,7 +50,7 @@ def losses_of(scans) -> list:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--blackout", type=float, default=10.0, help="seconds")
     parser.add_argument("--log", action="append", default=[], help="a real log instead")
     args = parser.parse_args()
@@ -64,32 +64,45 @@ def main() -> None:
                 print(f"  scan {loss.step} (decided at {loss.detected_step}): {loss.reason}: "
                       f"{loss.detail}")
         return
-    kidnap = Kidnap(75, (2.0, 0.0, math.radians(45.0)))
-    print("| world | condition | expected loss found at its scan | other losses |")
-    print("|---|---|---|---|")
+    offset = (2.0, 0.0, math.radians(45.0))
+    dark_label = f"blackout {args.blackout:g} s"
+    print("| world | condition | expected losses found at their scans | ... or within 2 scans, "
+          "any reason | other losses |")
+    print("|---|---|---|---|---|")
     for name in ("arched_corridor", "loop"):
         world = load_world(WORLDS / f"{name}.geojson")
-        rows = {"undisturbed": [0, 0], f"blackout {args.blackout:g} s": [0, 0],
-                "kidnap 2 m / 45°": [0, 0]}
-        for seed in range(args.seeds):
-            plain = simulate(world, seed, steps=args.steps)
-            rows["undisturbed"][1] += len(losses_of(plain.scans))
-            dark = simulate(world, seed, steps=args.steps,
-                            blackouts=[TimeWindow(15.0, args.blackout)])
-            after = int(np.flatnonzero(dark.timestamps >= 15.0 + args.blackout - 1e-9)[0])
-            found = losses_of(dark.scans)
-            hit = [loss for loss in found if (loss.reason, loss.step) == (SCAN_GAP, after)]
-            rows[f"blackout {args.blackout:g} s"][0] += bool(hit)
-            rows[f"blackout {args.blackout:g} s"][1] += len(found) - len(hit)
-            carried = simulate(world, seed, steps=args.steps, kidnaps=[kidnap])
-            found = losses_of(carried.scans)
-            hit = [loss for loss in found if (loss.reason, loss.step) == (KIDNAP, kidnap.step)]
-            rows["kidnap 2 m / 45°"][0] += bool(hit)
-            rows["kidnap 2 m / 45°"][1] += len(found) - len(hit)
-        for condition, (hits, others) in rows.items():
-            expected = "-" if condition == "undisturbed" else f"{hits}/{args.seeds}"
-            print(f"| {name} | {condition} | {expected} | {others} |")
-
+        conditions = {
+            "undisturbed": {},
+            dark_label: {"blackouts": [TimeWindow(15.0, args.blackout)]},
+            "kidnap 2 m / 45°": {"kidnaps": [Kidnap(75, offset)]},
+            # the kidnap 5 s after the blackout ends, on a map rebuilt since
+            f"{dark_label}, then kidnap": {
+                "blackouts": [TimeWindow(15.0, args.blackout)],
+                "kidnaps": [Kidnap(int(round((20.0 + args.blackout) / 0.2)), offset)]},
+        }
+        for condition, disturbances in conditions.items():
+            hits = near = others = 0
+            for seed in range(args.seeds):
+                run = simulate(world, seed, steps=args.steps, **disturbances)
+                expected = set()
+                index = {round(scan.timestamp, 6): scan.index for scan in run.scans}
+                for window in disturbances.get("blackouts", []):
+                    first = min(t for t in index if t >= window.start + window.duration - 1e-9)
+                    expected.add((SCAN_GAP, index[first]))
+                for kidnap in disturbances.get("kidnaps", []):
+                    expected.add((KIDNAP, index[round(kidnap.step * 0.2, 6)]))
+                found = {(loss.reason, loss.step) for loss in losses_of(run.scans)}
+                hits += expected <= found
+                close = {e for e in expected
+                         if any(0 <= step - e[1] <= 2 for _, step in found)}
+                near += close == expected
+                others += sum(1 for _, step in found
+                              if not any(0 <= step - e[1] <= 2 for e in expected))
+            if condition == "undisturbed":
+                print(f"| {name} | {condition} | - | - | {others} |")
+            else:
+                print(f"| {name} | {condition} | {hits}/{args.seeds} | {near}/{args.seeds} | "
+                      f"{others} |")
 
 if __name__ == "__main__":
     main()

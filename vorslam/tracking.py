@@ -23,13 +23,13 @@ reports a :class:`TrackingLoss` for:
     the registration contradicts the prediction far beyond both their covariances: the
     difference ``d`` between the registered pose and the wheel-odometry guess, with
     ``S`` the registration's covariance (scaled as the laser odometry scales it; a
-    degenerate direction left free) plus the guess's, has ``dᵀ S⁻¹ d > kidnap_chi2`` and
-    ``d`` is at least ``kidnap_min_offset_xy`` or ``kidnap_min_offset_theta`` (a real log's
-    odometry can jump by more than its covariance says, not by a kidnap's metres and tens
-    of degrees) on scans in a row, ``kidnap_confirm_scans`` of them with a registration
-    good in itself (converged or slid far from its start, at least
-    ``kidnap_min_inlier_ratio`` of the points paired): a poor one contradicts the odometry
-    by chance. Reported at the first contradicting scan of the run.
+    degenerate direction left free) plus the guess's, has ``dᵀ S⁻¹ d > kidnap_chi2`` on
+    scans in a row, ``kidnap_confirm_scans`` of which are *confirming*: ``d`` at least
+    ``kidnap_min_offset_xy`` or ``kidnap_min_offset_theta`` (a real log's odometry can jump
+    by more than its covariance says, not by a kidnap's metres and tens of degrees) and a
+    registration good in itself (converged or slid far from its start, at least
+    ``kidnap_min_inlier_ratio`` of the points paired: a poor one contradicts the odometry
+    by chance). Reported at the first contradicting scan of the run.
 
 After a loss the monitor is *lost* until a scan registers again (or, without laser
 odometry, has enough points); while lost it reports no further ``odometry_failed`` or
@@ -307,17 +307,18 @@ class TrackingMonitor:
         tested = None
         if cfg.kidnap_chi2 > 0 and odometry is not None and wheel is not None:
             tested = registration_innovation(odometry, wheel, self.odometry_config)
-        if tested is None or not self._contradicts(*tested):
+        if tested is None or not tested[0] > cfg.kidnap_chi2:
             self._kidnap_run.clear()
             return None
         registration = odometry.registration
-        trusted = (registration.failure in _TRUSTED_OUTCOMES
-                   and registration.inlier_ratio >= cfg.kidnap_min_inlier_ratio)
-        self._kidnap_run.append((step, timestamp, tested[0], tested[1], trusted))
+        confirms = (self._large(tested[1]) and registration.failure in _TRUSTED_OUTCOMES
+                    and registration.inlier_ratio >= cfg.kidnap_min_inlier_ratio)
+        self._kidnap_run.append((step, timestamp, tested[0], tested[1], confirms))
         confirming = [entry for entry in self._kidnap_run if entry[4]]
         if len(confirming) < cfg.kidnap_confirm_scans or self.lost:
             return None
-        # Contradicting scans too poor to confirm a kidnap still say where it began.
+        # Contradicting scans too poor or too small to confirm a kidnap (a registration that
+        # slid halfway) still say where it began.
         first_step, first_time = self._kidnap_run[0][:2]
         _, _, chi2, d, _ = confirming[0]
         run = len(self._kidnap_run)
@@ -329,12 +330,11 @@ class TrackingMonitor:
             f"{math.degrees(d[2]):.1f} deg): chi-square {chi2:.1f} > {cfg.kidnap_chi2:g}, "
             f"{run} scans in a row", chi2)
 
-    def _contradicts(self, chi2: float, d: np.ndarray) -> bool:
-        """Whether a registration ``d`` (3,) off the guess with this chi-square is a kidnap's."""
+    def _large(self, d: np.ndarray) -> bool:
+        """Whether a registration ``d`` (3,) off the guess is as far off as a kidnap."""
         cfg = self.config
-        return chi2 > cfg.kidnap_chi2 and (
-            math.hypot(float(d[0]), float(d[1])) >= cfg.kidnap_min_offset_xy
-            or abs(float(d[2])) >= cfg.kidnap_min_offset_theta)
+        return (math.hypot(float(d[0]), float(d[1])) >= cfg.kidnap_min_offset_xy
+                or abs(float(d[2])) >= cfg.kidnap_min_offset_theta)
 
     def _failures(self, step: int, timestamp: float, failed: bool,
                   odometry: OdometryResult | None, num_points: int) -> TrackingLoss | None:
