@@ -20,7 +20,7 @@ import vorslam
 
 
 def pillared_corridor(length: float = 30.0, width: float = 3.0, pitch: float = 2.0) -> dict:
-    """A GeoJSON world (DESIGN section 5): two walls, square pillars along one of them."""
+    """A GeoJSON world (docs/method.md section 5): two walls, square pillars along one of them."""
     half = width / 2
     walls = [
         {"type": "Feature", "properties": {"role": "wall"},
@@ -69,7 +69,7 @@ def main() -> None:
                                                 {"pipeline.method": method})
                 run_dir = tmp / f"run{seed}-{method}"
                 vorslam.run_log(sim_dir / "log.clf", run_dir, config)
-                report = vorslam.evaluate_truth(run_dir, sim_dir)
+                report = vorslam.evaluate_run_truth(run_dir, sim_dir).as_dict()
                 a = report["association"]
                 print(f"| {method} | {seed} | {a['precision']:.3f} | {a['recall']:.3f} | "
                       f"{a['wrong_accepted']} | {report['trajectory']['ate_rmse_m']:.3f} |")

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -38,16 +39,17 @@ import numpy as np
 from vorslam.evaluate.trajectory import (
     absolute_trajectory_error,
     match_times,
-    read_relations,
     relations_error,
 )
 from vorslam.geometry import compose, compose_jacobians, relative
 from vorslam.io.logs import open_log
+from vorslam.io.runs import read_relations
 from vorslam.io.tum import write_tum
 from vorslam.loops import LoopCloser, LoopConfig
 from vorslam.odometry import LaserOdometry, LaserOdometryConfig
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("VORSLAM_SHARED_DATA",
+                          Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 MATCH_TOLERANCE = 1e-3  # s
 
 # name: (log, kind of reference, reference file or the corrected log to perturb)
@@ -108,7 +110,7 @@ def run_laser_loops(scans: list, odometry_config: LaserOdometryConfig,
 def score(name: str, kind: str, reference: Path, times: np.ndarray, poses: np.ndarray) -> dict:
     """The error of ``poses`` ``(N, 3)`` at ``times`` ``(N,)`` against the log's reference."""
     if kind == "relations":
-        return relations_error(times, poses, read_relations(str(reference)),
+        return relations_error(times, poses, read_relations(reference),
                                MATCH_TOLERANCE).as_dict()
     if kind == "carmen":
         ref = list(open_log(reference))

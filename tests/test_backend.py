@@ -110,6 +110,7 @@ def test_noise_free_measurements_give_back_the_truth():
     np.testing.assert_allclose(backend.landmark_estimates(np.arange(5)), LANDMARKS, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_final_pose_marginals_are_consistent_monte_carlo():
     """Average NEES over 40 runs of every pose inside the 95 % band of chi²(3·40)/40 on at
     least 90 % of the poses, and not on the over-confident side overall."""
@@ -166,6 +167,7 @@ def test_a_replayed_state_gives_the_same_estimates():
     np.testing.assert_array_equal(copy.poses(), backend.poses())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("world", "method", "steps"), [
     ("arched_corridor.geojson", "vorslam", 160), ("square_room.geojson", "nn", None)])
 def test_the_final_answer_is_never_worse_than_online_or_odometry(worlds_dir, world, method,

@@ -66,7 +66,7 @@ def test_a_run_at_the_paths_laps_lasts_500_to_900_steps(world) -> None:
 def test_corners_are_extracted_where_the_true_corners_are(world) -> None:
     """The first 60 noise-free scans: the extractor finds true corners, and nearly only
     (a detection is of a true corner within 0.15 m, the association ground truth's
-    radius, DESIGN section 5)."""
+    radius, docs/method.md section 5)."""
     sim = simulate(world, None, steps=60, noise="none", range_noise=False)
     tree = cKDTree(world.corners.xy)
     found, detections, far = set(), 0, 0

@@ -4,7 +4,7 @@ Variables (GTSAM ``Pose2``, world frame, m and rad):
 
 - ``X(n)``: the robot at the n-th processed scan (every processed scan is a node, so the
   trajectory needs no interpolation and a corner factor joins the pose it was seen from);
-- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (DESIGN section 2).
+- ``L(f)``: corner feature ``f`` as an SE(2) landmark ``(x, y, phi)`` (docs/method.md section 2).
 
 Factors, each with its own covariance:
 
@@ -43,6 +43,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from vorslam.backend.config import BackendConfig
+from vorslam.factors import robust_kernel, tangent_covariance
 
 # Kinds of factor (``stats["factors"]`` keys).
 PRIOR = 0
@@ -58,16 +59,6 @@ _OP_VALUE = 0
 _OP_FACTOR = 1
 _OP_REMOVE = 2
 _OP_UPDATE = 3
-
-
-def tangent_covariance(measured: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-    """The covariance ``(3, 3)`` of a between-factor residual in GTSAM's tangent space at
-    ``measured`` ``(3,)``, from a covariance ``(3, 3)`` of the measurement's plain
-    ``(x, y, theta)`` components (first order: the translation rotated by ``-theta``)."""
-    c, s = math.cos(float(measured[2])), math.sin(float(measured[2]))
-    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    out = rot @ np.asarray(covariance, dtype=float) @ rot.T
-    return 0.5 * (out + out.T)
 
 
 def _spd(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
@@ -205,11 +196,12 @@ class GraphBackend:
     def _gtsam_factor(self, factor: _Factor):
         noise = gtsam.noiseModel.Gaussian.Covariance(factor.covariance)
         if factor.kind == LANDMARK and self.config.landmark_kernel != "none":
-            noise = gtsam.noiseModel.Robust.Create(
-                _kernel(self.config.landmark_kernel, self.config.landmark_kernel_scale), noise)
+            kernel = robust_kernel(self.config.landmark_kernel,
+                                   self.config.landmark_kernel_scale)
+            noise = gtsam.noiseModel.Robust.Create(kernel, noise)
         elif factor.kind == LOOP and self.loop_kernel != "none":
             noise = gtsam.noiseModel.Robust.Create(
-                _kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
+                robust_kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
         pose = gtsam.Pose2(*map(float, factor.measured))
         if factor.kind == PRIOR:
             return gtsam.PriorFactorPose2(factor.key1, pose, noise)
@@ -377,10 +369,16 @@ class GraphBackend:
 
     # ------------------------------------------------------------------ final solve
 
-    def _active_graph(self) -> gtsam.NonlinearFactorGraph:
+    def _active_graph(self, robust_loops: bool = True) -> gtsam.NonlinearFactorGraph:
+        """Every active factor; the loops as plain Gaussian factors unless
+        ``robust_loops``."""
         graph = gtsam.NonlinearFactorGraph()
         for index in sorted(self._factors):
-            graph.add(self._gtsam_factor(self._factors[index]))
+            factor = self._factors[index]
+            if factor.kind == LOOP and not robust_loops:
+                factor = _Factor(LOOP_GAUSSIAN, factor.key1, factor.key2, factor.measured,
+                                 factor.covariance)
+            graph.add(self._gtsam_factor(factor))
         return graph
 
     @staticmethod
@@ -391,15 +389,32 @@ class GraphBackend:
         return values
 
     def finish(self) -> None:
-        """The final batch solve (Levenberg-Marquardt over the whole graph from iSAM2's
-        estimate, robust kernels included); kept only when it lowers the graph's cost."""
+        """The final batch solve: as for a new loop, Levenberg-Marquardt over the whole
+        graph with every loop a plain factor, then from that solution with the robust
+        loops (incrementally, a loop the kernel once turned down stays down even after the
+        map has come its way), loops still inconsistent removed; kept only when its robust
+        cost is below that of iSAM2's estimate. Then the retractions."""
         if self._pending or self._remove:
             self.update()
         if not self.node_scan:
             return
-        best = self.isam.calculateEstimate()
+        incremental = self.isam.calculateEstimate()
+        best = incremental
         if self.config.final_solve:
-            best = self._batch_solve(best)
+            candidate = self._batch_solve(self._batch_solve(incremental, robust_loops=False))
+            loops = [index for index, factor in self._factors.items() if factor.kind == LOOP]
+            outliers = [index for index in loops
+                        if self.factor_chi2(index, candidate) > self.outlier_chi2]
+            if outliers:
+                for index in outliers:
+                    self._removed[index] = self._factors.pop(index)
+                self.counts["loops_rejected"] += len(outliers)
+                self.counts["loops_added"] -= len(outliers)
+                candidate = self._batch_solve(candidate)
+            graph = self._active_graph()
+            if graph.error(candidate) < graph.error(incremental):
+                best = candidate
+                self.counts["final_solve_kept"] = 1
         for _ in range(5):  # a retraction moves the map: the next solve may expose more
             if self.config.retract_chi2 <= 0.0 or not self._retract(best):
                 break
@@ -407,10 +422,10 @@ class GraphBackend:
         self._final_graph_error = float(self._active_graph().error(best))
         self.final = _values_dict(best)
 
-    def _batch_solve(self, start: gtsam.Values) -> gtsam.Values:
+    def _batch_solve(self, start: gtsam.Values, robust_loops: bool = True) -> gtsam.Values:
         """Levenberg-Marquardt over the active graph from ``start``; ``start`` itself when
         the solve does not lower the cost."""
-        graph = self._active_graph()
+        graph = self._active_graph(robust_loops)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.config.final_max_iterations)
         params.setRelativeErrorTol(1e-9)
@@ -419,10 +434,7 @@ class GraphBackend:
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, params)
         solved = optimizer.optimize()
         self.counts["final_solve_iterations"] += int(optimizer.iterations())
-        if graph.error(solved) < graph.error(start):
-            self.counts["final_solve_kept"] = 1
-            return solved
-        return start
+        return solved if graph.error(solved) < graph.error(start) else start
 
     def _retract(self, estimate: gtsam.Values) -> bool:
         """Remove the corner factors that fail ``retract_chi2`` at ``estimate`` (never a
@@ -529,20 +541,6 @@ def _isam(relinearize_threshold: float) -> gtsam.ISAM2:
     params.relinearizeSkip = 1
     params.setFactorization("QR")
     return gtsam.ISAM2(params)
-
-
-def _kernel(name: str, scale: float, squared: bool = False):
-    """A GTSAM m-estimator; ``scale`` is in sigmas, or in squared sigmas when ``squared``
-    (the loop closer's convention: Φ of dcs, c² of Cauchy and Huber)."""
-    estimators = gtsam.noiseModel.mEstimator
-    if name == "dcs":
-        return estimators.DCS.Create(scale)
-    c = math.sqrt(scale) if squared else scale
-    if name == "cauchy":
-        return estimators.Cauchy.Create(c)
-    if name == "huber":
-        return estimators.Huber.Create(c)
-    raise ValueError(f"unknown robust kernel {name!r}")
 
 
 def _array(pose: gtsam.Pose2) -> np.ndarray:

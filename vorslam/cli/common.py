@@ -1,19 +1,24 @@
-"""Options shared by several commands: log reading (DESIGN section 5) and configuration."""
+"""Options shared by several commands: log reading (docs/method.md section 5) and configuration."""
 
 from __future__ import annotations
 
 import argparse
+import math
 
 from vorslam.io.options import LogOptions
 
 
 def pose_triplet(text: str) -> tuple[float, float, float]:
+    """``X,Y,THETA`` (m, m, rad) as three finite floats (argparse type)."""
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"expected X,Y,THETA (m, m, rad), got {text!r}")
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,THETA (m, m, "
+                                         f"rad), got {text!r}")
     return values  # type: ignore[return-value]
 
 
@@ -43,7 +48,8 @@ def add_log_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--scan-topic", metavar="TOPIC",
                        help="ROS bags: the sensor_msgs/LaserScan topic (default: the only one)")
     group.add_argument("--odom-topic", metavar="TOPIC",
-                       help="ROS bags: the nav_msgs/Odometry topic (default: no odometry)")
+                       help="ROS bags: the nav_msgs/Odometry topic (default: the only one, if "
+                            "the bag has exactly one; 'none': no odometry)")
     defaults = LogOptions()
     group.add_argument("--wheel-radius", type=_positive, metavar="M",
                        help=f"URG-04LX mines logs: wheel radius (default {defaults.wheel_radius})")

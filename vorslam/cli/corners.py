@@ -1,5 +1,5 @@
 """``vorslam corners LOG -o FILE.csv``: the corner features of every scan of a log, with
-their covariance (DESIGN sections 3 step 2 and 5)."""
+their covariance (docs/method.md step 2 and section 5)."""
 
 from __future__ import annotations
 
@@ -81,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
                 out.write(row + "\n")
     elapsed = time.perf_counter() - started
     scans = len(per_scan)
+    if scans == 0:
+        from vorslam.errors import LogFormatError
+
+        raise LogFormatError(str(args.log), 0, "no laser scans in the log")
     total = int(sum(per_scan))
     median = float(np.median(per_scan)) if scans else 0.0
     mean = total / scans if scans else 0.0

@@ -1,4 +1,4 @@
-"""The result files of a run (DESIGN section 5): written as they are produced, so an
+"""The result files of a run (docs/method.md section 5): written as they are produced, so an
 interrupted run keeps everything it finished, and read back for evaluation and plots."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from vorslam.geometry import yaw_to_quaternion
 
 ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
                        "decision")
-# Columns after the eleven of the contract (DESIGN section 5 allows further columns).
+# Columns after the eleven of the contract (docs/method.md section 5 allows further columns).
 ASSOCIATION_EXTRA = ("kind", "angle", "d2", "check", "icp_outlier", "icp_shift", "icp_d2",
                      "refined", "rx", "ry", "rphi", "reason")
 POSE_COVARIANCE_COLUMNS = ("timestamp", "cxx", "cxy", "cxth", "cyy", "cyth", "cthth")
@@ -34,11 +34,21 @@ def number(value: float) -> str:
     return text[:-2] if text.endswith(".0") else text
 
 
+def default_file_mode() -> int:
+    """The mode ``open()`` gives a new file: 0666 less the process's umask (``mkstemp``
+    files are 0600 whatever the umask, so atomic writes set this mode themselves)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write a whole text file atomically (a temporary file renamed over the target)."""
+    """Write a whole text file atomically (a temporary file renamed over the target),
+    with the mode a plain ``open()`` would give it (the user's umask)."""
     path = Path(path)
     handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(handle, default_file_mode())
         with os.fdopen(handle, "w", encoding="utf-8") as out:
             out.write(text)
         os.replace(tmp, path)
