@@ -20,6 +20,7 @@ from typing import Any
 
 from scanmatch import ICPConfig
 from segmentation import SegmentationConfig
+from vorslam.alignment import AlignmentConfig
 from vorslam.association.check import ShapeCheckConfig
 from vorslam.association.config import AssociationConfig
 from vorslam.backend.config import BackendConfig
@@ -32,6 +33,7 @@ from vorslam.odometry import LaserOdometryConfig
 from vorslam.params import CHOICES, DOC, HIGH, LOW, UNIT, check_section, coerce, invalid_reason
 from vorslam.pipeline import PipelineConfig
 from vorslam.refinement import RefineConfig
+from vorslam.tracking import TrackingConfig
 from vorslam.voronoi import LocalMapConfig
 
 PRESETS = ("default", "paper")
@@ -52,6 +54,8 @@ class Config:
     odometry: LaserOdometryConfig = dataclasses.field(default_factory=LaserOdometryConfig)
     loops: LoopConfig = dataclasses.field(default_factory=LoopConfig)
     backend: BackendConfig = dataclasses.field(default_factory=BackendConfig)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    alignment: AlignmentConfig = dataclasses.field(default_factory=AlignmentConfig)
     fastslam: FastSLAMConfig = dataclasses.field(default_factory=FastSLAMConfig)
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
 

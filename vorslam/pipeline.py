@@ -44,6 +44,7 @@ from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F40
 from vorslam.params import param
 from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
+from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps, partition_scan
 
 # Per-observation decisions (docs/method.md section 5, associations.csv).
@@ -277,6 +278,7 @@ class SLAM:
                                          config.loops.kernel_scale, config.loops.outlier_chi2)
             if self.loops is not None:
                 self.loops.back_end = self.back_end
+        self.tracking = TrackingMonitor(config.tracking, config.odometry)
 
     def _resolve_predict_source(self) -> str:
         """docs/method.md step 1: wheel odometry for simulated logs, laser odometry for real ones
@@ -442,13 +444,24 @@ class SLAM:
         if scan.odometry is not None:
             self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
         if self.laser_odometry is None:
+            self._watch_tracking(scan, wheel, None)
             return (np.zeros(3) if wheel is None else wheel), None
         with self.timer("odometry"):
             result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
         self._count_registration(
             "odometry", result.failed,
             None if result.registration is None else result.registration.failure)
+        self._watch_tracking(scan, wheel, result)
         return result.increment, result.covariance
+
+    def _watch_tracking(self, scan: Scan, wheel: np.ndarray | None, odometry) -> None:
+        """Tell the tracking-loss monitor about every scan (its losses: summary.json)."""
+        self.tracking.update(scan.index, scan.timestamp, int(np.count_nonzero(scan.valid)),
+                             odometry, wheel)
+
+    def tracking_losses(self) -> list[dict]:
+        """The tracking losses so far, ``{step, timestamp, reason, detected_step, detail}``."""
+        return [loss.as_dict() for loss in self.tracking.losses]
 
     def _count_registration(self, kind: str, failed: bool, reason: str | None) -> None:
         """Count a registration (``icp``, ``odometry``, ``loops``) and, when it failed,
@@ -1074,6 +1087,7 @@ class SLAM:
             state.update({f"loops/{k}": v for k, v in self.loops.state_dict().items()})
         if self.back_end is not None:
             state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
+        state.update({f"tracking/{k}": v for k, v in self.tracking.state_dict().items()})
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -1118,6 +1132,10 @@ class SLAM:
         self.predict_source = str(state["pipeline/predict_source"])
         self.laser_odometry = (LaserOdometry.from_state_dict(odometry, self.config.odometry)
                                if odometry else None)
+        tracking = {k.split("/", 1)[1]: v for k, v in state.items()
+                    if k.startswith("tracking/")}
+        if tracking:  # states saved before the monitor existed start it afresh
+            self.tracking.load_state_dict(tracking)
         loops = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("loops/")}
         if loops and self.config.loops.enabled:
             from vorslam.loops import LoopCloser

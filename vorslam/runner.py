@@ -69,6 +69,7 @@ class Progress:
     elapsed_s: float
     loops: int = 0
     total: int | None = None
+    tracking_losses: int = 0
 
 
 @dataclass(frozen=True)
@@ -251,7 +252,8 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
             if progress is not None:
                 progress(Progress(slam.steps_done, record.features,
                                   time.perf_counter() - started, slam.loop_events(),
-                                  total=total))
+                                  total=total,
+                                  tracking_losses=len(slam.tracking_losses())))
         if reader.stats.scans == 0 and stop_after != 0:
             used = ", ".join(sorted({**reader.stats.used, **reader.stats.skipped})) or "none"
             raise LogFormatError(str(log_path), 0, f"no laser scans in the log (its lines: "
@@ -413,6 +415,7 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
         "predict_source": slam.predict_source,
         "map_source": map_source if grid is not None else None,
         "backend": slam.backend_stats(),
+        "tracking_losses": slam.tracking_losses(),
         **slam.registrations,
         "config": config_to_dict(config),
         "versions": _versions(),
