@@ -33,7 +33,6 @@ from vorslam.ekf import EKF, motion_noise
 from vorslam.errors import ConfigError
 from vorslam.geometry import (
     compose,
-    compose_jacobians,
     compose_with_covariance,
     inverse,
     inverse_jacobian,
@@ -41,11 +40,13 @@ from vorslam.geometry import (
     relative,
     wrap_angle,
 )
+from vorslam.loops.measurement import loop_as_feature_observation
 from vorslam.mapjoin import JoinConfig, MapJoiner, start_local_map
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
 from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
+from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps, partition_scan
 
 # Per-observation decisions (docs/method.md section 5, associations.csv).
@@ -279,6 +280,7 @@ class SLAM:
                                          config.loops.kernel_scale, config.loops.outlier_chi2)
             if self.loops is not None:
                 self.loops.back_end = self.back_end
+        self.tracking = TrackingMonitor(config.tracking, config.odometry)
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -457,13 +459,24 @@ class SLAM:
         if scan.odometry is not None:
             self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
         if self.laser_odometry is None:
+            self._watch_tracking(scan, wheel, None)
             return (np.zeros(3) if wheel is None else wheel), None
         with self.timer("odometry"):
             result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
         self._count_registration(
             "odometry", result.failed,
             None if result.registration is None else result.registration.failure)
+        self._watch_tracking(scan, wheel, result)
         return result.increment, result.covariance
+
+    def _watch_tracking(self, scan: Scan, wheel: np.ndarray | None, odometry) -> None:
+        """Tell the tracking-loss monitor about every scan (its losses: summary.json)."""
+        self.tracking.update(scan.index, scan.timestamp, int(np.count_nonzero(scan.valid)),
+                             odometry, wheel)
+
+    def tracking_losses(self) -> list[dict]:
+        """The tracking losses so far, ``{step, timestamp, reason, detected_step, detail}``."""
+        return [loss.as_dict() for loss in self.tracking.losses]
 
     def _count_registration(self, kind: str, failed: bool, reason: str | None) -> None:
         """Count a registration (``icp``, ``odometry``, ``loops``) and, when it failed,
@@ -581,16 +594,9 @@ class SLAM:
         if feature_id < 0 or feature_id not in self.features or not ekf.has(feature_id):
             self.counters["loops_without_anchor"] += 1
             return
-        robot_in_feature = compose(anchor_pose, event.relative)
-        jac_anchor, jac_relative = compose_jacobians(anchor_pose, event.relative)
-        cov_in_feature = jac_relative @ event.relative_cov @ jac_relative.T
-        anchor_cov = self._anchor_covs.get(int(event.keyframe))
-        if anchor_cov is not None:
-            cov_in_feature = cov_in_feature + jac_anchor @ anchor_cov @ jac_anchor.T
-        jac = inverse_jacobian(robot_in_feature)
-        z = inverse(robot_in_feature)
-        z_cov = jac @ cov_in_feature @ jac.T
-        z_cov = 0.5 * (z_cov + z_cov.T)
+        z, z_cov = loop_as_feature_observation(
+            anchor_pose, self._anchor_covs.get(int(event.keyframe)), event.relative,
+            event.relative_cov)
         slot = ekf.slot(feature_id)
         z_hat, hph = ekf.predict_observations(np.array([slot]))
         innovation = z - z_hat[0]
@@ -1102,6 +1108,7 @@ class SLAM:
             state.update({f"loops/{k}": v for k, v in self.loops.state_dict().items()})
         if self.back_end is not None:
             state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
+        state.update({f"tracking/{k}": v for k, v in self.tracking.state_dict().items()})
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -1146,6 +1153,10 @@ class SLAM:
         self.predict_source = str(state["pipeline/predict_source"])
         self.laser_odometry = (LaserOdometry.from_state_dict(odometry, self.config.odometry)
                                if odometry else None)
+        tracking = {k.split("/", 1)[1]: v for k, v in state.items()
+                    if k.startswith("tracking/")}
+        if tracking:  # states saved before the monitor existed start it afresh
+            self.tracking.load_state_dict(tracking)
         loops = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("loops/")}
         if loops and self.config.loops.enabled:
             from vorslam.loops import LoopCloser

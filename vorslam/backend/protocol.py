@@ -72,6 +72,10 @@ class Estimator(Protocol):
         """The back end's figures for ``summary.json`` (``kind`` first)."""
         ...
 
+    def tracking_losses(self) -> list[dict]:
+        """The tracking losses so far (:class:`vorslam.tracking.TrackingLoss` as dicts)."""
+        ...
+
     def state_dict(self) -> dict[str, np.ndarray]:
         """The whole state as plain arrays (``--save``)."""
         ...

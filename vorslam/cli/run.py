@@ -74,6 +74,8 @@ class ProgressDisplay:
             # Resumed runs start with the scans of the state: the rate is of this run's.
             self._first = progress.scans - 1
         postfix = f"features={progress.features}, loops={progress.loops}"
+        if progress.tracking_losses:
+            postfix += f", tracking lost={progress.tracking_losses}"
         if self.live:
             self._live(progress, postfix)
         else:
@@ -160,6 +162,12 @@ def run(args: argparse.Namespace) -> int:
     if backend.get("kind") == "graph":
         print("trajectory.tum: the factor graph's final answer; trajectory_online.tum: "
               "the estimate at each scan")
+    losses = summary.get("tracking_losses") or []
+    if losses:
+        where = ", ".join(f"scan {loss['step']} ({loss['reason']})" for loss in losses[:5])
+        more = f" and {len(losses) - 5} more" if len(losses) > 5 else ""
+        print(f"tracking lost {len(losses)} time(s): {where}{more} (summary.json, "
+              "tracking_losses)")
     bad = (summary.get("log_stats") or {}).get("bad_lines", 0)
     if bad:
         print(f"--lenient: {bad} bad lines skipped (each with its line in summary.json, "

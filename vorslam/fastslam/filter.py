@@ -96,6 +96,7 @@ from vorslam.pipeline import (
     take_pending_motion,
 )
 from vorslam.scan import Scan
+from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps
 
 DECISIONS = (MATCHED, NEW, REJECTED)
@@ -185,6 +186,7 @@ class FastSLAM:
 
             self.laser_odometry = LaserOdometry(config.odometry)
         self._last_odometry: np.ndarray | None = None
+        self.tracking = TrackingMonitor(config.tracking, config.odometry)
         self._pending = np.zeros(3)
         self._pending_cov = np.zeros((3, 3))
         self._feature_ids: dict[tuple, int] = {}
@@ -294,9 +296,11 @@ class FastSLAM:
         if scan.odometry is not None:
             self._last_odometry = np.asarray(scan.odometry, dtype=float).copy()
         if self.laser_odometry is None:
+            self._watch_tracking(scan, wheel, None)
             return (np.zeros(3) if wheel is None else wheel), None
         with self.timer("odometry"):
             result = self.laser_odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
+        self._watch_tracking(scan, wheel, result)
         stats = self.registrations["odometry"]
         stats["attempted"] += 1
         reason = None if result.registration is None else result.registration.failure
@@ -696,6 +700,15 @@ class FastSLAM:
     def loop_events(self) -> int:
         """0: the particle filters close no loops by registration."""
         return 0
+
+    def _watch_tracking(self, scan: Scan, wheel: np.ndarray | None, odometry) -> None:
+        """Tell the tracking-loss monitor about every scan, as the EKF pipeline does."""
+        self.tracking.update(scan.index, scan.timestamp, int(np.count_nonzero(scan.valid)),
+                             odometry, wheel)
+
+    def tracking_losses(self) -> list[dict]:
+        """The tracking losses so far, ``{step, timestamp, reason, detected_step, detail}``."""
+        return [loss.as_dict() for loss in self.tracking.losses]
 
     def backend_stats(self) -> dict:
         """The estimator for ``summary.json``: the particle filter and its particle count."""
