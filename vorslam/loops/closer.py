@@ -830,46 +830,18 @@ class LoopCloser:
         edges = [self._add_edge(a.keyframe, current, a.relative, a.relative_cov, LOOP)
                  for a in accepted]
         corrections = optimized_pose = optimization = None
-        if cfg.optimize_on_loop and self.back_end is not None:
+        if cfg.optimize_on_loop:
             before = self.graph.poses.copy()
-            kept = self.back_end.close_loops(
-                [(self._keyframes[a.keyframe].index, self._keyframes[current].index,
-                  a.relative, a.relative_cov) for a in accepted])
-            self._counts["optimizations"] += 1
-            for edge, ok in zip(edges, kept, strict=True):
-                if not ok:
-                    self.graph.deactivate(edge)
-                    self._unlink(edge)
-                    self._failures["rejected_by_graph"] += 1
+            if self.back_end is not None:
+                kept = self.back_end.close_loops(
+                    [(self._keyframes[a.keyframe].index, self._keyframes[current].index,
+                      a.relative, a.relative_cov) for a in accepted])
+                self._counts["optimizations"] += 1
+                self._reject_edges(edges, kept)
+                self.sync_keyframe_poses()
+            else:
+                optimization, kept = self._optimize_own_graph(edges, before)
             accepted = [a for a, ok in zip(accepted, kept, strict=True) if ok]
-            self.sync_keyframe_poses()
-            if not accepted:
-                return None
-            after = self.graph.poses
-            corrections = {node: compose(after[node], inverse(before[node]))
-                           for node in range(len(after))}
-            optimized_pose = after[current].copy()
-        elif cfg.optimize_on_loop:
-            before = self.graph.poses.copy()
-            optimization = self.graph.optimize(cfg.graph_max_iterations)
-            self._counts["optimizations"] += 1
-            keep = []
-            chi2_now = self._edge_chi2(edges)
-            for attempt, edge, value in zip(accepted, edges, chi2_now, strict=True):
-                if value > cfg.outlier_chi2:
-                    self.graph.deactivate(edge)
-                    self._unlink(edge)
-                    self._failures["rejected_by_graph"] += 1
-                else:
-                    keep.append(attempt)
-            if len(keep) < len(accepted):
-                # Without the rejected loops, from where the graph stood before them.
-                for node, pose in enumerate(before):
-                    self.graph.set_pose(node, pose)
-                if keep:
-                    optimization = self.graph.optimize(cfg.graph_max_iterations)
-                    self._counts["optimizations"] += 1
-            accepted = keep
             if not accepted:
                 return None
             after = self.graph.poses
@@ -894,6 +866,32 @@ class LoopCloser:
             score=best.score, ambiguity=best.ambiguity, innovation_chi2=best.innovation_chi2,
             accepted_keyframes=tuple(a.keyframe for a in accepted), corrections=corrections,
             optimized_pose=optimized_pose, optimization=optimization)
+
+    def _reject_edges(self, edges: list[int], kept: list[bool]) -> None:
+        """Take the loop edges not ``kept`` out of the graph (``rejected_by_graph``)."""
+        for edge, ok in zip(edges, kept, strict=True):
+            if not ok:
+                self.graph.deactivate(edge)
+                self._unlink(edge)
+                self._failures["rejected_by_graph"] += 1
+
+    def _optimize_own_graph(self, edges: list[int], before: np.ndarray
+                            ) -> tuple[OptimizationResult, list[bool]]:
+        """Without a back end: solve the closer's own graph, take out the new loop edges the
+        robust solve leaves above ``outlier_chi2`` and solve again without them, from
+        where the graph stood before them; the solve's result and per edge whether kept."""
+        cfg = self.config
+        optimization = self.graph.optimize(cfg.graph_max_iterations)
+        self._counts["optimizations"] += 1
+        kept = [value <= cfg.outlier_chi2 for value in self._edge_chi2(edges)]
+        self._reject_edges(edges, kept)
+        if not all(kept):
+            for node, pose in enumerate(before):
+                self.graph.set_pose(node, pose)
+            if any(kept):
+                optimization = self.graph.optimize(cfg.graph_max_iterations)
+                self._counts["optimizations"] += 1
+        return optimization, kept
 
     def _edge_chi2(self, edges: list[int]) -> list[float]:
         poses = self.graph.poses
