@@ -279,9 +279,6 @@ class GraphBackend:
     def _next_factor_index(self) -> int:
         """The iSAM2 index the next new factor gets (indices are handed out in order and
         removed slots are not reused)."""
-        return self._next_index_after_pending()
-
-    def _next_index_after_pending(self) -> int:
         used = max(self._factors.keys() | self._removed.keys(), default=-1) + 1
         return used + len(self._pending)
 
@@ -295,10 +292,11 @@ class GraphBackend:
         return float(residual @ np.linalg.solve(factor.covariance, residual))
 
     def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
-        plain = _Factor(MOTION, factor.key1, factor.key2, factor.measured, factor.covariance)
-        gfactor = self._gtsam_factor(plain) if factor.kind != PRIOR else \
-            self._gtsam_factor(factor)
-        return np.asarray(gfactor.unwhitenedError(values), dtype=float)
+        """A factor's residual ``(3,)`` in the tangent space (robust kernels play no part)."""
+        if factor.kind != PRIOR:  # the same measurement as a plain between factor
+            factor = _Factor(MOTION, factor.key1, factor.key2, factor.measured,
+                             factor.covariance)
+        return np.asarray(self._gtsam_factor(factor).unwhitenedError(values), dtype=float)
 
     def _estimate_of(self, keys) -> gtsam.Values:
         values = gtsam.Values()
