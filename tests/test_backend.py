@@ -214,3 +214,36 @@ def test_retracted_associations_are_marked_in_the_csv(tmp_path):
     lines = [line.split(",") for line in path.read_text().splitlines()[1:]]
     assert [line[10] for line in lines] == ["matched", "retracted", "new"]
     assert lines[1][-1] == "retracted_at:99"
+
+
+def test_a_solver_failure_leaves_the_run_on_the_ekf(worlds_dir, tmp_path, monkeypatch):
+    """GTSAM giving up mid-run (an indeterminate system) costs the graph, not the run: the
+    EKF goes on, trajectory.tum is the online estimate and summary.json says why."""
+    import json
+
+    from vorslam.backend import graph as graph_module
+    from vorslam.io.tum import read_tum
+    from vorslam.runner import run_log
+    from vorslam.sim import write_simulation
+
+    sim = simulate(load_world(worlds_dir / "square_room.geojson"), np.random.default_rng(5),
+                   steps=60)
+    paths = write_simulation(sim, tmp_path / "sim")
+    real_update = graph_module.GraphBackend._run_update
+
+    def failing_update(self, iterations):
+        if self.counts["updates"] >= 30:
+            raise RuntimeError("Indeterminate linear system detected (test)\nmore text")
+        real_update(self, iterations)
+
+    monkeypatch.setattr(graph_module.GraphBackend, "_run_update", failing_update)
+    result = run_log(paths["log"], tmp_path / "run", preset("default"))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["counts"]["backend_failed"] == 1
+    assert summary["backend"] == {"kind": "ekf",
+                                  "error": "Indeterminate linear system detected (test)"}
+    final = read_tum(tmp_path / "run" / "trajectory.tum")
+    online = read_tum(tmp_path / "run" / "trajectory_online.tum")
+    assert len(final.poses) == len(sim.scans)
+    np.testing.assert_array_equal(final.poses, online.poses)
+    assert result.slam.back_end is None

@@ -275,6 +275,7 @@ class SLAM:
         self._anchor_covs: dict[int, np.ndarray] = {}
         self._graph_cov = np.zeros((3, 3))
         self.back_end: GraphBackend | None = None
+        self.backend_error = ""
         if config.backend.kind == "graph":
             self.back_end = GraphBackend(config.backend, config.loops.robust_kernel,
                                          config.loops.kernel_scale, config.loops.outlier_chi2)
@@ -414,9 +415,23 @@ class SLAM:
             else:
                 continue
             seen.append(row.chosen)
-        back_end.update()
+        try:
+            back_end.update()
+        except RuntimeError as exc:
+            self._drop_back_end(exc)
+            return
         if self.config.backend.reanchor == "step":
             self._reanchor(np.asarray(seen, dtype=int))
+
+    def _drop_back_end(self, error: RuntimeError) -> None:
+        """GTSAM gave up on the graph (an indeterminate system): the run goes on with the
+        EKF alone, whose online trajectory is then the answer; summary.json counts it
+        (``backend_failed``) and keeps the solver's first line (``backend_error``)."""
+        self.counters["backend_failed"] += 1
+        self.backend_error = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        self.back_end = None
+        if self.loops is not None:
+            self.loops.back_end = None
 
     def _reanchor(self, feature_ids: np.ndarray | None = None) -> None:
         """Set the EKF's robot (and the features ``feature_ids``, all when None) to the
@@ -573,10 +588,14 @@ class SLAM:
             self._graph_pose, self._graph_cov = compose_with_covariance(
                 self._graph_pose, self._graph_cov, self._last_increment,
                 self._last_increment_cov)
-        event = self.loops.add_scan(scan.index, self._graph_pose, self._graph_cov,
-                                    points_robot, self._last_increment,
-                                    self._last_increment_cov, anchor=anchor,
-                                    sensor_origin=scan.laser_pose[:2])
+        try:
+            event = self.loops.add_scan(scan.index, self._graph_pose, self._graph_cov,
+                                        points_robot, self._last_increment,
+                                        self._last_increment_cov, anchor=anchor,
+                                        sensor_origin=scan.laser_pose[:2])
+        except RuntimeError as exc:  # only the back end's solver raises it here
+            self._drop_back_end(exc)
+            return
         if self.loops.num_keyframes > keyframes_before and anchor_cov is not None:
             self._anchor_covs[self.loops.num_keyframes - 1] = 0.5 * (anchor_cov + anchor_cov.T)
         if event is None:
@@ -631,8 +650,14 @@ class SLAM:
         return 0 if self.loops is None else int(self.loops.stats["events"])
 
     def backend_stats(self) -> dict:
-        """The back end's figures for ``summary.json`` (the graph's, or ``kind: ekf``)."""
-        return {"kind": "ekf"} if self.back_end is None else self.back_end.stats()
+        """The back end's figures for ``summary.json`` (the graph's, or ``kind: ekf``; with
+        ``error`` when the graph was given up during the run)."""
+        if self.back_end is not None:
+            return self.back_end.stats()
+        stats: dict = {"kind": "ekf"}
+        if self.counters.get("backend_failed"):
+            stats["error"] = self.backend_error
+        return stats
 
     def final_pose_covariances(self) -> np.ndarray | None:
         """The graph's marginal covariance ``(K, 3, 3)`` of every scan stepped (world-frame
@@ -655,8 +680,11 @@ class SLAM:
         estimates (docs/method.md step 9: when results are written)."""
         self._join_local_map(final=True)
         if self._smoothing and self.ekf is not None:
-            self.back_end.finish()
-            self._reanchor()
+            try:
+                self.back_end.finish()
+                self._reanchor()
+            except RuntimeError as exc:
+                self._drop_back_end(exc)
         if self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
         if self.loops is not None:
@@ -1168,6 +1196,8 @@ class SLAM:
             self.back_end = GraphBackend.from_state_dict(backend, self.config.backend,
                                                          cfg.robust_kernel, cfg.kernel_scale,
                                                          cfg.outlier_chi2)
+        else:  # saved without a graph (the EKF alone, or the graph given up): none now
+            self.back_end = None
         if self.loops is not None:
             self.loops.back_end = self.back_end
         if "pipeline/scan_indices" in state:
