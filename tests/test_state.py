@@ -97,3 +97,19 @@ def test_bad_state_files_are_clear_errors(tmp_path, room, capsys) -> None:
     assert main(["run", str(room), "-o", str(tmp_path / "x"), "--resume", str(junk),
                  "--method", "nn", "--quiet"]) == 1
     assert "configuration saved in the state" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("order", ["sequential", "tree"])
+def test_resume_with_map_joining_equals_a_single_run(room, tmp_path, order) -> None:
+    # Saved after several local maps were closed (the joiner's stack, the joined dense
+    # maps) and in the middle of an open one: the resumed run must carry them all.
+    options = ["--method", "nn", "--set", "backend.kind=ekf", "--set",
+               "ekf.local_map_features=3", "--set", f"ekf.map_joining={order}"]
+    run(str(room), "-o", str(tmp_path / "whole"), *options, "--stop-after", "90")
+    state = tmp_path / "state.npz"
+    run(str(room), "-o", str(tmp_path / "first"), *options, "--stop-after", "40",
+        "--save", str(state))
+    saved = load_state(state)
+    assert any(k.startswith("joiner/") for k in saved.slam), "no local map closed before --save"
+    run(str(room), "-o", str(tmp_path / "resumed"), "--resume", str(state), "--stop-after", "90")
+    assert_same_run(tmp_path / "whole", tmp_path / "resumed")

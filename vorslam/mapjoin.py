@@ -343,6 +343,31 @@ class MapJoiner:
             moved.update(removed)
         return moved
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The stack as plain arrays (``--save``): every map's EKF state under ``{k}/``,
+        the local maps joined into each (``sizes (k,)``), the order and the counters."""
+        state: dict[str, np.ndarray] = {
+            "order": np.array(self.order),
+            "sizes": np.asarray(self._sizes, dtype=np.int64),
+            "counts": np.array([self.joins, self.pairs], dtype=np.int64)}
+        for k, ekf in enumerate(self.maps):
+            state.update({f"{k}/{key}": v for key, v in ekf.state_dict().items()})
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, np.ndarray], compatible: Compatible | None = None,
+                        config: JoinConfig | None = None) -> MapJoiner:
+        """Rebuild a stack saved by :meth:`state_dict` (``compatible`` and ``config`` are
+        not saved: the caller's, as when it was made)."""
+        joiner = cls(str(state["order"]), compatible, config)
+        joiner._sizes = [int(v) for v in state["sizes"]]
+        joiner.joins, joiner.pairs = (int(v) for v in state["counts"])
+        for k in range(len(joiner._sizes)):
+            part = {key.split("/", 1)[1]: v for key, v in state.items()
+                    if key.startswith(f"{k}/")}
+            joiner.maps.append(EKF.from_state_dict(part, capacity=max(len(part["ids"]), 1)))
+        return joiner
+
     @property
     def next_id(self) -> int:
         """The first id no stacked map has used (the next local map's ``first_id``)."""

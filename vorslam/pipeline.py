@@ -1137,6 +1137,11 @@ class SLAM:
         if self.back_end is not None:
             state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
         state.update({f"tracking/{k}": v for k, v in self.tracking.state_dict().items()})
+        if self.joiner is not None:  # map joining: the closed local maps and their dense maps
+            state.update({f"joiner/{k}": v for k, v in self.joiner.state_dict().items()})
+            state.update({f"joined_dense/{k}": v
+                          for k, v in self._joined_dense.state_dict().items()})
+            state["pipeline/local_travel"] = np.array(self._local_travel)
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -1200,6 +1205,15 @@ class SLAM:
             self.back_end = None
         if self.loops is not None:
             self.loops.back_end = self.back_end
+        joiner = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("joiner/")}
+        self.joiner, self._joined_dense, self._local_travel = None, None, 0.0
+        if joiner:
+            self.joiner = MapJoiner.from_state_dict(joiner, self._descriptors_compatible,
+                                                    self._join_config())
+            dense = {k.split("/", 1)[1]: v for k, v in state.items()
+                     if k.startswith("joined_dense/")}
+            self._joined_dense = LocalMaps.from_state_dict(dense, self.config.local_maps)
+            self._local_travel = float(state["pipeline/local_travel"])
         if "pipeline/scan_indices" in state:
             self.scan_indices = [int(v) for v in state["pipeline/scan_indices"]]
             self.scan_stamps = [str(v) for v in state["pipeline/scan_stamps"]]
@@ -1300,10 +1314,8 @@ class SLAM:
             return  # the run never closed a local map: it is the global map already
         with self.timer("map_joining"):
             if self.joiner is None:
-                assoc = self.config.association
                 self.joiner = MapJoiner(cfg.map_joining, self._descriptors_compatible,
-                                        JoinConfig(gate_probability=cfg.join_gate_probability,
-                                                   max_nodes=assoc.jcbb_max_nodes))
+                                        self._join_config())
                 self._joined_dense = LocalMaps(self.config.local_maps)
             merged = self.joiner.add(self.ekf)
             if final:
@@ -1328,6 +1340,11 @@ class SLAM:
             self.local_maps = LocalMaps(self.config.local_maps)
             self._label_to_feature = {}  # the oracle's corners are new in each local map
             self._local_travel = 0.0
+
+    def _join_config(self) -> JoinConfig:
+        """The joins' joint-compatibility test from the configuration."""
+        return JoinConfig(gate_probability=self.config.ekf.join_gate_probability,
+                          max_nodes=self.config.association.jcbb_max_nodes)
 
     def _descriptors_compatible(self, a: int, b: int) -> bool:
         """Whether features ``a`` and ``b`` may be one corner: same kind, opening angles
