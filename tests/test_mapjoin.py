@@ -19,6 +19,7 @@ from vorslam.mapjoin import (
     JoinConfig,
     MapJoiner,
     join,
+    pairable_submap,
     robot_in_world,
     start_local_map,
     transform_jacobians,
@@ -269,3 +270,22 @@ def test_join_config_gate_rejects_far_pairs(joined_run) -> None:
     result = join(first, second, config=JoinConfig(max_distance=0.0))
     assert result.pairs == []
     assert result.map.num_features == first.num_features + second.num_features
+
+
+def test_robot_joined_on_the_pairable_submap_equals_the_whole_join(joined_run) -> None:
+    # The on-line answer joins only the global features that can pair: it must be the
+    # whole join's robot, and on the corridor it must leave most features out.
+    first, second, world, result = joined_run[2], joined_run[4], joined_run[6], joined_run[7]
+    sub = pairable_submap(first, second)
+    assert set(p[1] for p in result.pairs) <= set(int(i) for i in sub.ids)
+    if world == "arched_corridor.geojson":
+        assert sub.num_features < first.num_features / 2
+    joiner = MapJoiner()
+    joiner.add(first)
+    pose, cov = joiner.robot_joined(second)
+    np.testing.assert_allclose(pose, result.map.robot, atol=1e-9)
+    np.testing.assert_allclose(cov, result.map.robot_covariance, atol=1e-12)
+    # And it improves on chaining the two robots (the base pose before the identities).
+    _, chained = robot_in_world([first, second])
+    assert np.linalg.eigvalsh(chained - cov).min() > -1e-12
+    assert np.trace(cov) < np.trace(chained)

@@ -278,6 +278,41 @@ def join(global_map: EKF, local_map: EKF, compatible: Compatible | None = None,
     return JoinResult(joined, ids, identity_pairs, float(nis) if pairs else 0.0, truncated)
 
 
+def pairable_submap(global_map: EKF, local_map: EKF, config: JoinConfig | None = None) -> EKF:
+    """The marginal of ``global_map`` on its robot and the features a join with
+    ``local_map`` could pair (those within the individual gate's reach of a local feature,
+    as :func:`join` prefilters them); the others are left out.
+
+    Joining this submap instead of the whole map gives the same pairs and the same joined
+    robot and local features (the identity update touches the subset only, and a Gaussian
+    update of a subset leaves its marginal depending on the subset's prior alone), at a cost
+    of O(n m) for the selection instead of O(n²) for the join."""
+    config = config or JoinConfig()
+    n, m = global_map.num_features, local_map.num_features
+    keep = np.zeros(n, dtype=bool)
+    if n and m:
+        robot_only = EKF.from_state_dict({"x": global_map.x[:3], "P": global_map.P[:3, :3],
+                                          "ids": np.zeros(0, dtype=int),
+                                          "next_id": np.array(global_map.next_id)})
+        x_l, p_l = _stack(robot_only, local_map)  # the moved local map: as in the join
+        diag_g = np.diagonal(global_map.P)
+        g_sigma = np.sqrt(diag_g[3::3] + diag_g[4::3])
+        l_sigma = np.sqrt(np.diagonal(p_l)[3::3] + np.diagonal(p_l)[4::3])
+        g_xy = global_map.x[3:].reshape(n, 3)[:, :2]
+        l_xy = x_l[3:].reshape(m, 3)[:, :2]
+        gate = float(chi2.ppf(config.gate_probability, 3))
+        reach = np.minimum(config.max_distance,
+                           np.sqrt(gate) * (g_sigma[:, None] + l_sigma[None, :]) + 1e-9)
+        dist = np.hypot(g_xy[:, None, 0] - l_xy[None, :, 0], g_xy[:, None, 1] - l_xy[None, :, 1])
+        keep = np.any(dist <= reach, axis=1)
+    slots = np.flatnonzero(keep)
+    idx = np.concatenate([np.arange(3), (3 + 3 * slots[:, None] + np.arange(3)).ravel()])
+    return EKF.from_state_dict({"x": global_map.x[idx], "P": global_map.P[np.ix_(idx, idx)],
+                                "ids": global_map.ids[slots],
+                                "next_id": np.array(global_map.next_id)},
+                               capacity=max(len(slots), 1))
+
+
 def robot_in_world(maps: list[EKF]) -> tuple[np.ndarray, np.ndarray]:
     """The robot ``(3,)`` and its covariance ``(3, 3)`` at the end of a chain of
     independent maps, each in the frame of the previous one's robot (the first in the world)."""
@@ -377,6 +412,25 @@ class MapJoiner:
         """The robot pose and covariance in the world at the end of the stack (and of the
         open ``current`` local map)."""
         return robot_in_world(self.maps + ([current] if current is not None else []))
+
+    def robot_joined(self, current: EKF) -> tuple[np.ndarray, np.ndarray]:
+        """The robot pose ``(3,)`` and covariance ``(3, 3)`` in the world that joining the
+        open ``current`` local map into the stack would give (the on-line answer of map
+        joining, as the full EKF's at every step), at a cost of O(n m): the join is made
+        with the last map's :func:`pairable_submap` only; nothing is modified.
+
+        Composing the last map's robot with ``current``'s (:meth:`robot_in_world`) is
+        the estimate before the identities: the base pose keeps the uncertainty and the
+        error it had when the local map was opened until the next join."""
+        if not self.maps:
+            return current.robot.copy(), current.robot_covariance.copy()
+        sub = pairable_submap(self.maps[-1], current, self.config)
+        result = join(sub, current, self.compatible, self.config)
+        if len(self.maps) == 1:
+            return result.map.robot.copy(), result.map.robot_covariance.copy()
+        base, base_cov = robot_in_world(self.maps[:-1])
+        return compose_with_covariance(base, base_cov, result.map.robot,
+                                       result.map.robot_covariance)
 
     def joined(self, current: EKF | None = None) -> tuple[EKF, dict[int, int]]:
         """The whole map in the world frame (the stack and the open ``current`` map joined

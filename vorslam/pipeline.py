@@ -1105,7 +1105,7 @@ class SLAM:
             if row.decision == REJECTED:
                 self.counters["rejected"] += 1
         pose, pose_cov = ((self.ekf.robot, self.ekf.robot_covariance) if self.joiner is None
-                          else self.joiner.robot_in_world(self.ekf))
+                          else self.joiner.robot_joined(self.ekf))
         return StepRecord(
             index=scan.index, timestamp=scan.timestamp, stamp=scan.stamp,
             pose=pose, pose_covariance=pose_cov,
