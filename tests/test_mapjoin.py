@@ -289,3 +289,46 @@ def test_robot_joined_on_the_pairable_submap_equals_the_whole_join(joined_run) -
     _, chained = robot_in_world([first, second])
     assert np.linalg.eigvalsh(chained - cov).min() > -1e-12
     assert np.trace(cov) < np.trace(chained)
+
+
+def test_bounded_joined_maps_chain_consistently(worlds_dir) -> None:
+    # Six local maps of the corridor, joined maps bounded to 60 features: the stack keeps
+    # several joined maps chained by their robots; read without joining them, every
+    # feature must agree with the whole join within the two estimates' covariances, and
+    # be less certain than the whole join makes it (the boundary identities are missing).
+    poses, inc, q, corners, obs = simulate_corners(worlds_dir, 300, seed=4,
+                                                   world="arched_corridor.geojson")
+    maps, next_id = [], 0
+    for a in range(0, 300, 50):
+        ekf = EKF(poses[0], np.zeros((3, 3))) if a == 0 else start_local_map(first_id=next_id)
+        if a:
+            ekf.predict(inc[a - 1], q)
+        run_ekf(ekf, inc, q, obs, a, a + 50, {})
+        next_id = ekf.next_id
+        maps.append(ekf)
+    bounded, whole = MapJoiner(max_features=60), MapJoiner()
+    moved: dict[int, int] = {}
+    for ekf in maps:
+        bounded.add(ekf)
+        moved.update(whole.add(ekf))
+    assert len(bounded.maps) >= 2 and len(whole.maps) == 1
+    assert all(m.num_features < 60 + maps[1].num_features + 10 for m in bounded.maps)
+    ids, feats, covs = bounded.world_features()
+    np.testing.assert_allclose(feats[: bounded.maps[0].num_features],
+                               bounded.maps[0].features(), atol=1e-12)
+    reference = whole.maps[0]
+    checked = 0
+    for fid, f, c in zip(ids, feats, covs, strict=True):
+        target = moved.get(int(fid), int(fid))
+        if not reference.has(target):
+            continue
+        err = f - reference.feature(target)
+        err[2] = wrap_angle(err[2])
+        assert err @ np.linalg.solve(c + reference.feature_covariance(target), err) < chi2.ppf(
+            0.999, 3)
+        assert np.trace(c) >= np.trace(reference.feature_covariance(target)) - 1e-12
+        checked += 1
+    assert checked == len(ids)
+    # The bound survives saving.
+    again = MapJoiner.from_state_dict(bounded.state_dict())
+    assert again.max_features == 60 and len(again.maps) == len(bounded.maps)

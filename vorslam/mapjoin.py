@@ -334,13 +334,24 @@ class MapJoiner:
     The stack holds independent maps, each in the frame of the previous map's final robot
     (the first in the world frame); sequential joining keeps one map, the tree order keeps
     at most log2(k) maps of 1, 2, 4, ... local maps each.
+
+    ``max_features`` > 0 bounds the joined maps (the two-level map of Estrada, Neira and
+    Tardós 2005 without its loop constraints): a map that holds that many features takes
+    no more joins, the next local maps start a new one chained to it through its final
+    robot. Memory is O(n · max_features) instead of O(n²) and a join costs at most
+    O(max_features²) per pairing; the price is the identities between two such maps (the
+    corners seen on both sides of their boundary stay twice, each copy with its own
+    estimate). :meth:`world_features` reads such a stack without joining it.
     """
 
     def __init__(self, order: str = "sequential", compatible: Compatible | None = None,
-                 config: JoinConfig | None = None) -> None:
+                 config: JoinConfig | None = None, max_features: int = 0) -> None:
         if order not in ("sequential", "tree"):
             raise ValueError(f"map joining order must be 'sequential' or 'tree', got {order!r}")
+        if max_features < 0:
+            raise ValueError(f"map joining max_features must be >= 0, got {max_features}")
         self.order = order
+        self.max_features = max_features
         self.compatible = compatible
         self.config = config or JoinConfig()
         self.maps: list[EKF] = []
@@ -365,7 +376,8 @@ class MapJoiner:
 
     def _reduce(self, should_join: Callable[[], bool]) -> dict[int, int]:
         moved: dict[int, int] = {}
-        while len(self.maps) > 1 and should_join():
+        while (len(self.maps) > 1 and should_join()
+               and not (self.max_features and self.maps[-2].num_features >= self.max_features)):
             local = self.maps.pop()
             size = self._sizes.pop()
             result = join(self.maps[-1], local, self.compatible, self.config)
@@ -384,7 +396,7 @@ class MapJoiner:
         state: dict[str, np.ndarray] = {
             "order": np.array(self.order),
             "sizes": np.asarray(self._sizes, dtype=np.int64),
-            "counts": np.array([self.joins, self.pairs], dtype=np.int64)}
+            "counts": np.array([self.joins, self.pairs, self.max_features], dtype=np.int64)}
         for k, ekf in enumerate(self.maps):
             state.update({f"{k}/{key}": v for key, v in ekf.state_dict().items()})
         return state
@@ -394,9 +406,11 @@ class MapJoiner:
                         config: JoinConfig | None = None) -> MapJoiner:
         """Rebuild a stack saved by :meth:`state_dict` (``compatible`` and ``config`` are
         not saved: the caller's, as when it was made)."""
-        joiner = cls(str(state["order"]), compatible, config)
+        counts = [int(v) for v in state["counts"]]
+        joiner = cls(str(state["order"]), compatible, config,
+                     max_features=counts[2] if len(counts) > 2 else 0)
         joiner._sizes = [int(v) for v in state["sizes"]]
-        joiner.joins, joiner.pairs = (int(v) for v in state["counts"])
+        joiner.joins, joiner.pairs = counts[:2]
         for k in range(len(joiner._sizes)):
             part = {key.split("/", 1)[1]: v for key, v in state.items()
                     if key.startswith(f"{k}/")}
@@ -412,6 +426,26 @@ class MapJoiner:
         """The robot pose and covariance in the world at the end of the stack (and of the
         open ``current`` local map)."""
         return robot_in_world(self.maps + ([current] if current is not None else []))
+
+    def world_features(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every stacked map's features in the world without joining the stack: ids
+        ``(n,)``, features ``(n, 3)`` and their marginal covariances ``(n, 3, 3)`` (each
+        map's ``b ⊕ f``, ``b`` the chain of the previous maps' robots, independent of it)."""
+        ids, feats, covs = [], [], []
+        base, base_cov = np.zeros(3), np.zeros((3, 3))
+        for ekf in self.maps:
+            local = ekf.features()
+            world = compose(base, local)
+            jac_b, jac_f = compose_jacobians(base, local)
+            covs.append(jac_b @ base_cov @ jac_b.transpose(0, 2, 1)
+                        + jac_f @ ekf.feature_covariances() @ np.swapaxes(jac_f, 1, 2))
+            world[:, 2] = wrap_angle(world[:, 2])
+            feats.append(world)
+            ids.append(ekf.ids)
+            base, base_cov = compose_with_covariance(base, base_cov, ekf.robot,
+                                                     ekf.robot_covariance)
+        return (np.concatenate(ids), np.concatenate(feats).reshape(-1, 3),
+                np.concatenate(covs).reshape(-1, 3, 3))
 
     def robot_joined(self, current: EKF) -> tuple[np.ndarray, np.ndarray]:
         """The robot pose ``(3,)`` and covariance ``(3, 3)`` in the world that joining the
