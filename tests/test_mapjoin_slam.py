@@ -97,3 +97,21 @@ def test_set_works_under_the_paper_preset() -> None:
     assert config.pipeline.method == "vorslam"
     with pytest.raises(Exception, match="local_map_features"):
         resolve_config("paper", ["ekf.local_map_features=-1"])
+
+
+def test_bounded_joined_maps_in_the_pipeline(square_room) -> None:
+    # Joined maps of at most 6 features: the room's corners end in a chain of joined maps
+    # whose table has every corner where it is, within its marginal covariance.
+    slam, records, _ = run(square_room, {"ekf.local_map_features": 3,
+                                         "ekf.join_max_features": 6})
+    assert slam.joiner is not None and len(slam.joiner.maps) >= 2
+    table = slam.feature_table()
+    assert slam.num_features == len(table["ids"])
+    corners = square_room.corners.features
+    labels = np.array([slam.features[int(i)].label for i in table["ids"]])
+    assert set(labels.tolist()) == set(range(len(corners)))
+    err = table["features"] - corners[labels]
+    err[:, 2] = wrap_angle(err[:, 2])
+    z2 = (err / table["std"]) ** 2
+    assert z2.mean() < chi2.ppf(0.999, z2.size) / z2.size
+    assert set(slam.local_maps.ids()) <= set(int(i) for i in table["ids"])

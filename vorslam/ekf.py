@@ -94,6 +94,12 @@ class EKFConfig:
         "sequential", unit="", choices=("sequential", "tree"),
         doc="order of the joins: 'sequential' (each local map into the global one) or "
             "'tree' (divide and conquer: maps of equal size joined pairwise)")
+    join_max_features: int = param(
+        0, unit="features", min=0,
+        doc="map joining: a joined map that holds this many features takes no more joins; "
+            "the next local maps make a new one chained to it through its robot (memory "
+            "O(n * this) instead of O(n^2); the corners on both sides of a boundary stay "
+            "twice); 0 = one joined map")
     join_gate_probability: float = param(
         0.999, unit="", min=0.5, max=0.999999,
         doc="map joining: chi-square probability of the individual and joint gates that "

@@ -447,6 +447,18 @@ class MapJoiner:
         return (np.concatenate(ids), np.concatenate(feats).reshape(-1, 3),
                 np.concatenate(covs).reshape(-1, 3, 3))
 
+    def world_table(self, current: EKF | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The map as :meth:`world_features` reads it once ``current`` (the open local
+        map) is added and the stack joined as far as the order and ``max_features`` allow;
+        nothing is modified (the joins make new maps)."""
+        probe = MapJoiner(self.order, self.compatible, self.config, self.max_features)
+        probe.maps, probe._sizes = list(self.maps), list(self._sizes)
+        if current is not None:
+            probe.add(current)
+        probe.collapse()
+        return probe.world_features()
+
     def robot_joined(self, current: EKF) -> tuple[np.ndarray, np.ndarray]:
         """The robot pose ``(3,)`` and covariance ``(3, 3)`` in the world that joining the
         open ``current`` local map into the stack would give (the on-line answer of map

@@ -685,7 +685,11 @@ class SLAM:
                 self._reanchor()
             except RuntimeError as exc:
                 self._drop_back_end(exc)
-        if self.ekf is not None and self.ekf.num_features:
+        if self.joiner is not None:  # a chain of bounded joined maps stays after the end
+            table = self.feature_table()
+            if len(table["ids"]):
+                self.local_maps.repartition(table["features"], table["ids"])
+        elif self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
         if self.loops is not None:
             stats = self.loops.stats
@@ -1255,8 +1259,12 @@ class SLAM:
     # ------------------------------------------------------------------ results
     @property
     def num_features(self) -> int:
-        """Features in the map."""
-        return 0 if self.ekf is None else self.ekf.num_features
+        """Features in the map (with map joining: the joined maps' and the open local
+        map's, whose duplicates of joined features count until its join removes them)."""
+        open_map = 0 if self.ekf is None else self.ekf.num_features
+        if self.joiner is None:
+            return open_map
+        return open_map + sum(ekf.num_features for ekf in self.joiner.maps)
 
     def feature_table(self) -> dict[str, np.ndarray]:
         """The map: ids ``(n,)``, features ``(n, 3)`` world frame, marginal stds ``(n, 3)``,
@@ -1267,6 +1275,13 @@ class SLAM:
                     "angle": np.zeros(0)}
         # With map joining the map is the closed local maps and the open one joined (the
         # filter itself is left alone: that join is done again when the local map closes).
+        if self.joiner is not None and self.joiner.max_features:
+            # A chain of bounded joined maps: each feature's world marginal, no dense joint.
+            ids, features, covs = self.joiner.world_table(self.ekf)
+            std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
+            kinds, angles, _ = self._descriptor_arrays(ids)
+            return {"ids": ids, "features": features, "std": std, "kind": kinds,
+                    "angle": angles}
         ekf = self.ekf if self.joiner is None else self.joiner.joined(self.ekf)[0]
         covs = ekf.feature_covariances()
         if self._smoothing and self.back_end.final is not None and ekf.num_features:
@@ -1315,7 +1330,7 @@ class SLAM:
         with self.timer("map_joining"):
             if self.joiner is None:
                 self.joiner = MapJoiner(cfg.map_joining, self._descriptors_compatible,
-                                        self._join_config())
+                                        self._join_config(), cfg.join_max_features)
                 self._joined_dense = LocalMaps(self.config.local_maps)
             merged = self.joiner.add(self.ekf)
             if final:
@@ -1331,6 +1346,12 @@ class SLAM:
             self._joined_dense.absorb(self.local_maps, merged)
             self.counters["local_maps_closed"] += 1
             self.counters["map_joining_pairs"] += len(merged)
+            if final and len(self.joiner.maps) > 1:
+                # Joined maps bounded (ekf.join_max_features): the chain stays, read by
+                # feature_table(); the filter is an empty local map at the last robot.
+                self.ekf = start_local_map(cfg.initial_capacity, first_id=self.joiner.next_id)
+                self.local_maps = self._joined_dense
+                return
             if final:
                 self.ekf = self.joiner.maps[0]
                 self.local_maps = self._joined_dense
