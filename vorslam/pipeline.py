@@ -1108,12 +1108,15 @@ class SLAM:
         for row in rows or []:
             if row.decision == REJECTED:
                 self.counters["rejected"] += 1
-        pose, pose_cov = ((self.ekf.robot, self.ekf.robot_covariance) if self.joiner is None
-                          else self.joiner.robot_joined(self.ekf))
+        if self.joiner is None:
+            pose, pose_cov = self.ekf.robot, self.ekf.robot_covariance
+        else:  # the open local map joined: the answer the full EKF would give
+            with self.timer("map_joining"):
+                pose, pose_cov = self.joiner.robot_joined(self.ekf)
         return StepRecord(
             index=scan.index, timestamp=scan.timestamp, stamp=scan.stamp,
             pose=pose, pose_covariance=pose_cov,
-            skipped=skipped, associations=rows or [], features=self.ekf.num_features,
+            skipped=skipped, associations=rows or [], features=self.num_features,
         )
 
     # ------------------------------------------------------------------ saving
