@@ -40,6 +40,7 @@ def run(corners, poses, increments, p: int, order: str, max_features: int,
     label_to_id: dict[int, int] = {}
     label_of: dict[int, int] = {}
     largest = 0
+    false_pairs = 0
     start = time.process_time()
     for k in range(len(poses)):
         z_true = relative(poses[k], corners)
@@ -49,6 +50,7 @@ def run(corners, poses, increments, p: int, order: str, max_features: int,
             ekf.predict(increments[k - 1], q)
         if joiner is not None and ekf.num_features >= p:
             for dup, survivor in joiner.add(ekf).items():
+                false_pairs += label_of.get(dup, -1) != label_of.get(survivor, -1)
                 label_of.setdefault(survivor, label_of.get(dup, -1))
             largest = max(largest, max(m.num_features for m in joiner.maps))
             ekf = start_local_map(first_id=joiner.next_id)
@@ -62,8 +64,9 @@ def run(corners, poses, increments, p: int, order: str, max_features: int,
                 label_to_id[int(lab)] = fid = ekf.augment(z[j], r)
                 label_of[fid] = int(lab)
     if joiner is not None:
-        joiner.add(ekf)
-        joiner.collapse()
+        moved = joiner.add(ekf)
+        moved.update(joiner.collapse())
+        false_pairs += sum(label_of.get(d, -1) != label_of.get(v, -1) for d, v in moved.items())
         ids, feats, covs = joiner.world_features()
         largest = max(largest, max(m.num_features for m in joiner.maps))
     else:
@@ -74,9 +77,13 @@ def run(corners, poses, increments, p: int, order: str, max_features: int,
     err = feats - corners[labels]
     err[:, 2] = wrap_angle(err[:, 2])
     nees = np.einsum("ni,ni->n", err, np.linalg.solve(covs, err[..., None])[..., 0])
+    sizes = [len(ids)] if joiner is None else [m.num_features for m in joiner.maps]
+    bounds = np.cumsum([0] + sizes)
     return {"ms": 1e3 * cpu / len(poses), "mb": (3 + 3 * largest) ** 2 * 8 / 1e6,
-            "features": len(ids), "maps": 1 if joiner is None else len(joiner.maps),
-            "nees": float(nees.mean())}
+            "features": len(ids), "maps": len(sizes), "nees": float(nees.mean()),
+            "false_pairs": int(false_pairs),
+            "nees_by_map": [float(nees[a:b].mean()) for a, b in zip(bounds[:-1], bounds[1:],
+                                                                    strict=True)]}
 
 
 def main() -> None:

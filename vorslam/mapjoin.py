@@ -20,6 +20,7 @@ like a binary counter). Nothing here reads files or prints.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -125,11 +126,17 @@ def _stack(global_map: EKF, local_map: EKF) -> tuple[np.ndarray, np.ndarray]:
     return x, P
 
 
+@functools.lru_cache(maxsize=1024)
+def _chi2_gate(probability: float, dof: int) -> float:
+    """``chi²(dof)``'s ``probability`` quantile (JCBB asks for it at every node)."""
+    return float(chi2.ppf(probability, dof))
+
+
 def _candidates(x: np.ndarray, P: np.ndarray, n: int, m: int, global_ids: np.ndarray,
                 local_ids: np.ndarray, compatible: Compatible | None, config: JoinConfig
                 ) -> list[np.ndarray]:
     """Individually compatible global slots of every local feature, nearest first."""
-    gate = float(chi2.ppf(config.gate_probability, 3))
+    gate = _chi2_gate(config.gate_probability, 3)
     out = []
     if n == 0:
         return [np.zeros(0, dtype=int) for _ in range(m)]
@@ -229,22 +236,36 @@ def impose_identities(x: np.ndarray, P: np.ndarray, g_idx: np.ndarray, l_idx: np
 
 
 def join(global_map: EKF, local_map: EKF, compatible: Compatible | None = None,
-         config: JoinConfig | None = None) -> JoinResult:
+         config: JoinConfig | None = None,
+         known_pairs: list[tuple[int, int]] | None = None) -> JoinResult:
     """Join ``local_map`` (in its base frame) into ``global_map``, whose robot is that base.
 
     Returns the joined map in the global frame, its robot the local map's last robot pose;
-    the inputs are not modified. ``compatible`` restricts the pairings by descriptor."""
+    the inputs are not modified. ``compatible`` restricts the pairings by descriptor.
+    ``known_pairs`` ``(local id, global id)``: the pairs a previous join of the same two
+    maps found; kept without a new search when they are still jointly compatible."""
     config = config or JoinConfig()
     n, m = global_map.num_features, local_map.num_features
     x, P = _stack(global_map, local_map)
     global_ids, local_ids = global_map.ids, local_map.ids
-    candidates = _candidates(x, P, n, m, global_ids, local_ids, compatible, config)
     nis_of = _joint_nis(x, P, n)
     def gate(dof: int) -> float:
-        return float(chi2.ppf(config.gate_probability, dof))
+        return _chi2_gate(config.gate_probability, dof)
 
-    pairs, nis, _, truncated = branch_and_bound(candidates, nis_of, gate, config.max_nodes)
-    pairs, nis = _extend(pairs, nis, candidates, nis_of, gate)
+    pairs: list[tuple[int, int]] | None = None
+    truncated = False
+    if known_pairs:
+        local_slot = {int(v): i for i, v in enumerate(local_ids)}
+        global_slot = {int(v): s for s, v in enumerate(global_ids)}
+        pairs = [(local_slot[a], global_slot[b]) for a, b in known_pairs
+                 if a in local_slot and b in global_slot]
+        nis = nis_of(pairs) if pairs else float("inf")
+        if not (len(pairs) == len(known_pairs) and nis < gate(3 * len(pairs))):
+            pairs = None
+    if pairs is None:
+        candidates = _candidates(x, P, n, m, global_ids, local_ids, compatible, config)
+        pairs, nis, _, truncated = branch_and_bound(candidates, nis_of, gate, config.max_nodes)
+        pairs, nis = _extend(pairs, nis, candidates, nis_of, gate)
     pairs = sorted(pairs)
     if pairs:
         g_idx = np.concatenate([3 + 3 * s + np.arange(3) for _, s in pairs])
@@ -300,7 +321,7 @@ def pairable_submap(global_map: EKF, local_map: EKF, config: JoinConfig | None =
         l_sigma = np.sqrt(np.diagonal(p_l)[3::3] + np.diagonal(p_l)[4::3])
         g_xy = global_map.x[3:].reshape(n, 3)[:, :2]
         l_xy = x_l[3:].reshape(m, 3)[:, :2]
-        gate = float(chi2.ppf(config.gate_probability, 3))
+        gate = _chi2_gate(config.gate_probability, 3)
         reach = np.minimum(config.max_distance,
                            np.sqrt(gate) * (g_sigma[:, None] + l_sigma[None, :]) + 1e-9)
         dist = np.hypot(g_xy[:, None, 0] - l_xy[None, :, 0], g_xy[:, None, 1] - l_xy[None, :, 1])
@@ -358,6 +379,7 @@ class MapJoiner:
         self._sizes: list[int] = []  # local maps joined into each stacked map
         self.joins = 0
         self.pairs = 0
+        self._answer_pairs: tuple[tuple[int, ...] | None, list[tuple[int, int]]] = (None, [])
 
     def add(self, local_map: EKF) -> dict[int, int]:
         """Close ``local_map`` (in the frame of the previous map's robot; the first in the
@@ -399,6 +421,9 @@ class MapJoiner:
             "counts": np.array([self.joins, self.pairs, self.max_features], dtype=np.int64)}
         for k, ekf in enumerate(self.maps):
             state.update({f"{k}/{key}": v for key, v in ekf.state_dict().items()})
+        key, pairs = self._answer_pairs
+        state["answer_key"] = np.asarray(key or (), dtype=np.int64)
+        state["answer_pairs"] = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         return state
 
     @classmethod
@@ -415,6 +440,9 @@ class MapJoiner:
             part = {key.split("/", 1)[1]: v for key, v in state.items()
                     if key.startswith(f"{k}/")}
             joiner.maps.append(EKF.from_state_dict(part, capacity=max(len(part["ids"]), 1)))
+        if len(state.get("answer_key", ())):
+            joiner._answer_pairs = (tuple(int(v) for v in state["answer_key"]),
+                                    [(int(a), int(b)) for a, b in state["answer_pairs"]])
         return joiner
 
     @property
@@ -470,8 +498,13 @@ class MapJoiner:
         error it had when the local map was opened until the next join."""
         if not self.maps:
             return current.robot.copy(), current.robot_covariance.copy()
+        # The pairs change when the open map gains a feature or the stack is joined: until
+        # then the last search's pairs are kept (checked jointly again), JCBB is not rerun.
+        key = (self.joins, len(self.maps), *(int(v) for v in current.ids))
+        known = self._answer_pairs[1] if self._answer_pairs[0] == key else None
         sub = pairable_submap(self.maps[-1], current, self.config)
-        result = join(sub, current, self.compatible, self.config)
+        result = join(sub, current, self.compatible, self.config, known_pairs=known)
+        self._answer_pairs = (key, result.pairs)
         if len(self.maps) == 1:
             return result.map.robot.copy(), result.map.robot_covariance.copy()
         base, base_cov = robot_in_world(self.maps[:-1])
