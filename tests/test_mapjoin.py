@@ -285,6 +285,11 @@ def test_robot_joined_on_the_pairable_submap_equals_the_whole_join(joined_run) -
     pose, cov = joiner.robot_joined(second)
     np.testing.assert_allclose(pose, result.map.robot, atol=1e-9)
     np.testing.assert_allclose(cov, result.map.robot_covariance, atol=1e-12)
+    # Asked again (the pairs kept: only the base, the paired features and the robot are
+    # joined), the answer is the same.
+    again, again_cov = joiner.robot_joined(second)
+    np.testing.assert_allclose(again, result.map.robot, atol=1e-9)
+    np.testing.assert_allclose(again_cov, result.map.robot_covariance, atol=1e-12)
     # And it improves on chaining the two robots (the base pose before the identities).
     _, chained = robot_in_world([first, second])
     assert np.linalg.eigvalsh(chained - cov).min() > -1e-12

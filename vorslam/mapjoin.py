@@ -334,6 +334,16 @@ def pairable_submap(global_map: EKF, local_map: EKF, config: JoinConfig | None =
                                capacity=max(len(slots), 1))
 
 
+def _marginal(ekf: EKF, ids: list[int]) -> EKF:
+    """``ekf``'s marginal on its robot and the features ``ids`` (in that order)."""
+    slots = np.array([ekf.slot(int(i)) for i in ids], dtype=int)
+    idx = np.concatenate([np.arange(3), (3 + 3 * slots[:, None] + np.arange(3)).ravel()])
+    return EKF.from_state_dict({"x": ekf.x[idx], "P": ekf.P[np.ix_(idx, idx)],
+                                "ids": np.asarray(ids, dtype=int),
+                                "next_id": np.array(ekf.next_id)},
+                               capacity=max(len(ids), 1))
+
+
 def robot_in_world(maps: list[EKF]) -> tuple[np.ndarray, np.ndarray]:
     """The robot ``(3,)`` and its covariance ``(3, 3)`` at the end of a chain of
     independent maps, each in the frame of the previous one's robot (the first in the world)."""
@@ -502,8 +512,18 @@ class MapJoiner:
         # then the last search's pairs are kept (checked jointly again), JCBB is not rerun.
         key = (self.joins, len(self.maps), *(int(v) for v in current.ids))
         known = self._answer_pairs[1] if self._answer_pairs[0] == key else None
-        sub = pairable_submap(self.maps[-1], current, self.config)
-        result = join(sub, current, self.compatible, self.config, known_pairs=known)
+        result = None
+        if known is not None:
+            # The robot's marginal after the identities depends only on the prior of the
+            # base, the paired features and the local robot: join those alone.
+            tiny = join(_marginal(self.maps[-1], [g for _, g in known]),
+                        _marginal(current, [loc for loc, _ in known]), self.compatible,
+                        self.config, known_pairs=known)
+            if tiny.pairs == known:
+                result = tiny
+        if result is None:
+            sub = pairable_submap(self.maps[-1], current, self.config)
+            result = join(sub, current, self.compatible, self.config, known_pairs=known)
         self._answer_pairs = (key, result.pairs)
         if len(self.maps) == 1:
             return result.map.robot.copy(), result.map.robot_covariance.copy()
