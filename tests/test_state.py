@@ -99,12 +99,15 @@ def test_bad_state_files_are_clear_errors(tmp_path, room, capsys) -> None:
     assert "configuration saved in the state" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("order", ["sequential", "tree"])
-def test_resume_with_map_joining_equals_a_single_run(room, tmp_path, order) -> None:
+@pytest.mark.parametrize(("order", "bound"), [("sequential", 0), ("tree", 0),
+                                              ("sequential", 4)])
+def test_resume_with_map_joining_equals_a_single_run(room, tmp_path, order, bound) -> None:
     # Saved after several local maps were closed (the joiner's stack, the joined dense
-    # maps) and in the middle of an open one: the resumed run must carry them all.
+    # maps; with a bound, a chain of joined maps) and in the middle of an open one: the
+    # resumed run must carry them all.
     options = ["--method", "nn", "--set", "backend.kind=ekf", "--set",
-               "ekf.local_map_features=3", "--set", f"ekf.map_joining={order}"]
+               "ekf.local_map_features=3", "--set", f"ekf.map_joining={order}",
+               "--set", f"ekf.join_max_features={bound}"]
     run(str(room), "-o", str(tmp_path / "whole"), *options, "--stop-after", "90")
     state = tmp_path / "state.npz"
     run(str(room), "-o", str(tmp_path / "first"), *options, "--stop-after", "40",
