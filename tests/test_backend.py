@@ -231,10 +231,10 @@ def test_a_solver_failure_leaves_the_run_on_the_ekf(worlds_dir, tmp_path, monkey
     paths = write_simulation(sim, tmp_path / "sim")
     real_update = graph_module.GraphBackend._run_update
 
-    def failing_update(self, iterations):
+    def failing_update(self, iterations, relinearize=False):
         if self.counts["updates"] >= 30:
             raise RuntimeError("Indeterminate linear system detected (test)\nmore text")
-        real_update(self, iterations)
+        real_update(self, iterations, relinearize)
 
     monkeypatch.setattr(graph_module.GraphBackend, "_run_update", failing_update)
     result = run_log(paths["log"], tmp_path / "run", preset("default"))

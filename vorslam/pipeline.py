@@ -580,14 +580,27 @@ class SLAM:
         keyframes_before = self.loops.num_keyframes
         if self._smoothing:
             # The closer's keyframes live in the graph's frame: so does the pose it is given.
+            # Its covariance is the motion chained since the last loop, not the filter's:
+            # on real logs the corner updates leave the filter claiming centimetres where
+            # the drift is metres (MIT CSAIL, scan 1891: σ 0.07 m against 2.3 m of error),
+            # and windows that small miss the loop that would correct it.
+            previous = self._graph_pose
             self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
-            self._graph_cov = ekf.robot_covariance.copy()
+            if previous is None:
+                self._graph_cov = ekf.robot_covariance.copy()
+            else:
+                self._graph_cov = compose_with_covariance(
+                    previous, self._graph_cov, self._last_increment,
+                    self._last_increment_cov)[1]
         elif self._graph_pose is None:
             self._graph_pose, self._graph_cov = ekf.robot.copy(), ekf.robot_covariance.copy()
         else:
             self._graph_pose, self._graph_cov = compose_with_covariance(
                 self._graph_pose, self._graph_cov, self._last_increment,
                 self._last_increment_cov)
+        setting = self.config.loops.keyframe_registration
+        self.loops.register_keyframes = self._smoothing and (
+            setting == "on" or (setting == "auto" and self.predict_source == "odometry"))
         try:
             event = self.loops.add_scan(scan.index, self._graph_pose, self._graph_cov,
                                         points_robot, self._last_increment,

@@ -43,6 +43,13 @@ class BackendConfig:
     relinearize_threshold: float = param(
         0.01, unit="m or rad", min=1e-6,
         doc="iSAM2 relinearizes a variable whose update exceeds this")
+    relinearize_skip: int = param(
+        1, unit="updates", min=1,
+        doc="iSAM2 checks for variables to relinearize every this many updates (a loop's "
+            "updates always do). 10, GTSAM's default, makes the whole Intel log's updates "
+            "4x cheaper (replayed: 0.62 against 2.30 ms median, estimates within 3.5 mm) "
+            "but MIT CSAIL then misses its end-of-run closure (relations 0.367 against "
+            "0.038 m): every update checks")
     loop_iterations: int = param(
         3, unit="updates", min=0,
         doc="extra iSAM2 iterations after a loop factor (a metre-sized correction is not "

@@ -13,7 +13,9 @@ Factors, each with its own covariance:
   covariance the EKF's prediction used);
 - a corner factor ``X(n) → L(f)`` per accepted association and per new feature, measuring
   ``z = ⊖x_r ⊕ f`` with the corner's covariance (robust kernel ``landmark_kernel``);
-- a loop factor ``X(a) → X(b)`` per accepted loop closure, robust (the loop closer's kernel).
+- a loop factor ``X(a) → X(b)`` per accepted loop closure, robust (the loop closer's kernel);
+- a registration factor ``X(a) → X(b)`` between consecutive keyframes (the laser's
+  measurement of the motion when the prediction is wheel odometry; plain Gaussian).
 
 GTSAM's residual of a between factor is ``Local(z, ⊖x_a ⊕ x_b)``, in the tangent space at
 the measurement, i.e. rotated by ``-z_theta`` with respect to the plain difference in which
@@ -51,8 +53,9 @@ MOTION = 1
 LANDMARK = 2
 LOOP_GAUSSIAN = 3
 LOOP = 4
+REGISTRATION = 5
 FACTOR_NAMES = {PRIOR: "prior", MOTION: "motion", LANDMARK: "landmark",
-                LOOP_GAUSSIAN: "loop", LOOP: "loop"}
+                LOOP_GAUSSIAN: "loop", LOOP: "loop", REGISTRATION: "registration"}
 
 # Logged operations.
 _OP_VALUE = 0
@@ -113,7 +116,7 @@ class GraphBackend:
         self._final_graph_error: float | None = None
 
     def _new_isam(self) -> None:
-        self.isam = _isam(self.config.relinearize_threshold)
+        self.isam = _isam(self.config.relinearize_threshold, self.config.relinearize_skip)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending: list[_Factor] = []
@@ -207,18 +210,20 @@ class GraphBackend:
             return gtsam.PriorFactorPose2(factor.key1, pose, noise)
         return gtsam.BetweenFactorPose2(factor.key1, factor.key2, pose, noise)
 
-    def update(self, iterations: int = 0) -> None:
+    def update(self, iterations: int = 0, relinearize: bool = False) -> None:
         """Hand the pending factors and values to iSAM2 (one Gauss-Newton step), then
-        ``iterations`` more steps without new factors."""
-        self._log_int.append((_OP_UPDATE, 0, int(iterations), 0))
+        ``iterations`` more steps without new factors; ``relinearize``: every step
+        relinearizes what moved beyond the threshold, whatever ``relinearize_skip`` says."""
+        self._log_int.append((_OP_UPDATE, 0, int(iterations), int(relinearize)))
         self._log_float.append(np.zeros(12))
-        self._run_update(iterations)
+        self._run_update(iterations, relinearize)
 
-    def _run_update(self, iterations: int) -> None:
+    def _run_update(self, iterations: int, relinearize: bool = False) -> None:
         start = time.perf_counter()
-        if self._remove:
+        if self._remove or relinearize:
             params = gtsam.ISAM2UpdateParams()
             params.removeFactorIndices = list(self._remove)
+            params.force_relinearize = relinearize
             result = self.isam.update(self._graph, self._values, params)
         else:
             result = self.isam.update(self._graph, self._values)
@@ -230,13 +235,31 @@ class GraphBackend:
             if factor is not None:
                 self._removed[index] = factor
         for _ in range(iterations):
-            self.isam.update()
+            if relinearize:
+                # A metre-sized loop correction: the extra steps are only Gauss-Newton
+                # iterations if the linearization follows them.
+                params = gtsam.ISAM2UpdateParams()
+                params.force_relinearize = True
+                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
+            else:
+                self.isam.update()
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending = []
         self._remove = []
         self.counts["updates"] += 1
         self.update_ms.append((time.perf_counter() - start) * 1e3)
+
+    def add_registration(self, scan_a: int, scan_b: int, relative: np.ndarray,
+                         covariance: np.ndarray) -> None:
+        """A registration factor: processed scan ``scan_b``'s pose in scan ``scan_a``'s
+        frame ``relative`` ``(3,)`` (m, rad) with ``covariance`` ``(3, 3)``, then an
+        update (so that the graph is never left with a factor pending between steps)."""
+        node_a, node_b = self._scan_node[int(scan_a)], self._scan_node[int(scan_b)]
+        self._add_factor(REGISTRATION, X(node_a), X(node_b), relative,
+                         tangent_covariance(relative, covariance)
+                         + np.diag([1e-10, 1e-10, 1e-12]))
+        self.update()
 
     # ------------------------------------------------------------------ loops
 
@@ -253,7 +276,7 @@ class GraphBackend:
             self._add_factor(LOOP_GAUSSIAN, X(node_a), X(node_b), relative,
                              tangent_covariance(relative, covariance)
                              + np.diag([1e-10, 1e-10, 1e-12]))
-        self.update(iterations)
+        self.update(iterations, relinearize=True)
         gaussian = list(range(first, first + len(loops)))
         robust_first = self._next_factor_index()
         for index in gaussian:
@@ -261,7 +284,7 @@ class GraphBackend:
             self._remove_factor(index)
             self._add_factor(LOOP, factor.key1, factor.key2, factor.measured,
                              factor.covariance)
-        self.update(iterations)
+        self.update(iterations, relinearize=True)
         robust = list(range(robust_first, robust_first + len(loops)))
         kept = []
         for index in robust:
@@ -271,7 +294,7 @@ class GraphBackend:
             if not ok:
                 self._remove_factor(index)
         if not all(kept):
-            self.update(iterations)
+            self.update(iterations, relinearize=True)
         self.counts["loops_added"] += sum(kept)
         self.counts["loops_rejected"] += len(kept) - sum(kept)
         return kept
@@ -517,7 +540,7 @@ class GraphBackend:
             elif op == _OP_REMOVE:
                 backend._remove.append(key1)
             else:
-                backend._run_update(key1)
+                backend._run_update(key1, bool(key2))
         backend._log_int = [tuple(int(v) for v in row) for row in log_int]
         backend._log_float = [row.copy() for row in log_float]
         backend.node_scan = [int(v) for v in state["node_scan"]]
@@ -529,14 +552,14 @@ class GraphBackend:
         return backend
 
 
-def _isam(relinearize_threshold: float) -> gtsam.ISAM2:
+def _isam(relinearize_threshold: float, relinearize_skip: int = 1) -> gtsam.ISAM2:
     """An iSAM2 that factorizes by QR: with Cholesky, a simulated corner's information
     (σ ≈ 0.3 mm: 1e7) beside the odometry's (1e4) was declared an indeterminate system on
     two of the first simulated runs tried (office loop seed 1, loop world seed 3); QR solved
     both, at 0.21 ms per update median on the loop world."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
-    params.relinearizeSkip = 1
+    params.relinearizeSkip = relinearize_skip
     params.setFactorization("QR")
     return gtsam.ISAM2(params)
 

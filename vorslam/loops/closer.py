@@ -68,6 +68,7 @@ from vorslam.geometry import (
 from vorslam.loops.config import LoopConfig
 from vorslam.loops.graph import LOOP, ODOMETRY, OptimizationResult, PoseGraph
 from vorslam.loops.search import LikelihoodField, SearchWindow, correlative_search
+from vorslam.odometry import UNCONSTRAINED_VARIANCE
 
 FAILURE_REASONS = ("low_score", "ambiguous", "too_few_points", "low_overlap", "high_rms",
                    "degenerate", "unstable", "registration_failed", "inconsistent",
@@ -205,6 +206,12 @@ class LoopBackEnd(Protocol):
         """The current world pose ``(3,)`` of a processed scan."""
         ...
 
+    def add_registration(self, scan_a: int, scan_b: int, relative: np.ndarray,
+                         covariance: np.ndarray) -> None:
+        """Add scan ``b``'s pose in scan ``a``'s frame ``(3,)`` measured by registration,
+        covariance ``(3, 3)``."""
+        ...
+
 
 class LoopCloser:
     """Keyframes, place recognition and the pose-graph back end (see the module docstring).
@@ -236,11 +243,15 @@ class LoopCloser:
         self._path_length = 0.0
         self._tree: _Tree | None = None               # cache of _tree_for
         self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
-                        "accepted": 0, "events": 0, "optimizations": 0}
+                        "accepted": 0, "events": 0, "optimizations": 0,
+                        "keyframe_registrations": 0, "keyframe_registrations_failed": 0}
         self._failures = {reason: 0 for reason in FAILURE_REASONS}
         # The run's factor graph (vorslam.backend.GraphBackend) when it has one: it then
         # solves the loops and the keyframes take its poses; not part of the state.
         self.back_end: LoopBackEnd | None = None
+        # Whether a new keyframe is registered against the previous one for the back end
+        # (set by the caller: only when its motion does not come from the laser already).
+        self.register_keyframes = False
 
     # ------------------------------------------------------------------ public API
 
@@ -335,6 +346,9 @@ class LoopCloser:
         chained, chained_cov = self._chain_pose, self._chain_cov
         current = self._make_keyframe(index, pose_world, pose_cov, points_robot, anchor)
         self._add_edge(previous, current, chained, chained_cov, ODOMETRY)
+        if self.back_end is not None and self.register_keyframes:
+            self._register_to_previous(previous, current, chained, chained_cov,
+                                       sensor_origin)
         if not cfg.enabled:
             return None
         return self._close_loops(current, pose_cov, sensor_origin)
@@ -463,8 +477,9 @@ class LoopCloser:
         closer._chain_cov = np.array(state["chain_cov"], dtype=float)
         closer._chain_motion = float(state["chain_motion"])
         closer._path_length = float(state["path_length"])
-        closer._counts = {str(k): int(v) for k, v in zip(state["count_names"],
-                                                         state["count_values"], strict=True)}
+        # States saved before a count existed start it at zero.
+        closer._counts.update({str(k): int(v) for k, v in zip(
+            state["count_names"], state["count_values"], strict=True)})
         closer._failures = {str(k): int(v) for k, v in zip(state["failure_names"],
                                                            state["failure_values"],
                                                            strict=True)}
@@ -503,6 +518,50 @@ class LoopCloser:
         self._chain_motion = 0.0
         self._counts["keyframes"] += 1
         return node
+
+    def _register_to_previous(self, previous: int, current: int, guess: np.ndarray,
+                              guess_cov: np.ndarray, sensor_origin: np.ndarray | None
+                              ) -> None:
+        """The new keyframe's scan registered (ICP from the chained motion ``guess``
+        ``(3,)``, covariance ``guess_cov``) against the previous keyframe's; a good result
+        becomes a registration factor of the back end with the loops' covariance model (a
+        degenerate one, in a corridor, with the direction it leaves free unconstrained).
+        One that fails the loops' acceptance tests or is inconsistent with the motion
+        (``consistency_gate``) adds nothing."""
+        cfg = self.config
+        source = self._keyframes[current].points_robot
+        target_points = self._keyframes[previous].points_robot
+        if len(source) < cfg.min_points or len(target_points) < cfg.min_points:
+            self._counts["keyframe_registrations_failed"] += 1
+            return
+        result = match_target(even_subsample(source, cfg.icp_max_points),
+                              Target(target_points, self.icp_config), guess,
+                              self.icp_config, source_origin=sensor_origin)
+        if (result.failure not in (None, "degenerate")
+                or result.correspondences < cfg.min_points
+                or result.inlier_ratio < cfg.min_inlier_ratio or result.rms > cfg.max_rms):
+            self._counts["keyframe_registrations_failed"] += 1
+            return
+        floor = np.diag([cfg.covariance_floor_xy**2, cfg.covariance_floor_xy**2,
+                         cfg.covariance_floor_theta**2])
+        covariance = _spd(cfg.covariance_scale * result.covariance) + floor
+        if result.failure == "degenerate":
+            # A corridor still fixes the heading and the lateral offset; along the
+            # direction it leaves free the match says nothing (as in the laser odometry).
+            weak = np.linalg.eigh(covariance)[1][:, -1]
+            covariance = covariance + UNCONSTRAINED_VARIANCE * np.outer(weak, weak)
+        # The difference is in the guess's frame, as is the chained covariance.
+        innovation = relative(guess, result.pose)
+        frame = np.eye(3)
+        frame[:2, :2] = rotation(-guess[2])
+        spread = frame @ (cfg.search_covariance_scale * guess_cov + covariance) @ frame.T
+        if float(innovation @ np.linalg.solve(spread, innovation)) > cfg.consistency_gate:
+            self._counts["keyframe_registrations_failed"] += 1
+            return
+        self.back_end.add_registration(self._keyframes[previous].index,
+                                       self._keyframes[current].index, result.pose,
+                                       covariance)
+        self._counts["keyframe_registrations"] += 1
 
     def _add_edge(self, i: int, j: int, measured: np.ndarray, covariance: np.ndarray,
                   kind: int) -> int:
