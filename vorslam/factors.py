@@ -44,3 +44,58 @@ def between_noise(measured: np.ndarray, covariance: np.ndarray, kernel: str = "n
     if kernel == "none":
         return noise
     return gtsam.noiseModel.Robust.Create(robust_kernel(kernel, scale, squared), noise)
+
+
+# --------------------------------------------------------------------------- position fixes
+#
+# GTSAM has no 2D position ("GPS") factor on Pose2 in Python. A PriorFactorPose2 with a huge
+# heading variance is not one: its residual is Pose2.Logmap(z⁻¹ x), whose translation part
+# is the position difference multiplied by V(Δθ)⁻¹ (the SE(2) "left Jacobian" of the heading
+# difference), so a free heading still bends and scales the position error. The factor
+# below measures the position alone, through the frame the fixes are in.
+
+
+def fix_residual(pose: np.ndarray, frame: np.ndarray, measured: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The residual ``(2,)`` of a position fix and its Jacobians ``(2, 3)``.
+
+    ``pose`` ``(3,)`` is the robot in the map frame, ``frame`` ``(3,)`` the map frame's pose
+    in the fixes' frame (m, m, rad), ``measured`` ``(2,)`` the fix (fixes' frame, m):
+    ``r = R(frame_θ) t_pose + t_frame - measured``. The Jacobians are with respect to GTSAM's
+    Pose2 tangent (a perturbation ``δ`` in the body frame, ``x ⊕ Exp(δ)``): first the pose's,
+    then the frame's."""
+    ct, st = math.cos(float(frame[2])), math.sin(float(frame[2]))
+    cx, sx = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    r_frame = np.array([[ct, -st], [st, ct]])
+    r_pose = np.array([[cx, -sx], [sx, cx]])
+    p = np.asarray(pose[:2], dtype=float)
+    residual = r_frame @ p + np.asarray(frame[:2], dtype=float) - np.asarray(measured, float)
+    j_pose = np.zeros((2, 3))
+    j_pose[:, :2] = r_frame @ r_pose
+    j_frame = np.zeros((2, 3))
+    j_frame[:, :2] = r_frame
+    j_frame[:, 2] = r_frame @ np.array([-p[1], p[0]])
+    return residual, j_pose, j_frame
+
+
+def fix_factor(pose_key: int, frame_key: int, measured: np.ndarray,
+               covariance: np.ndarray) -> gtsam.CustomFactor:
+    """A GTSAM factor of one position fix ``measured`` ``(2,)`` (fixes' frame, m, with
+    ``covariance`` ``(2, 2)``) on the robot pose ``pose_key`` and the map frame's pose in the
+    fixes' frame ``frame_key`` (:func:`fix_residual`)."""
+    measured = np.asarray(measured, dtype=float).reshape(2).copy()
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        keys = this.keys()
+        pose = values.atPose2(keys[0])
+        frame = values.atPose2(keys[1])
+        residual, j_pose, j_frame = fix_residual(
+            np.array([pose.x(), pose.y(), pose.theta()]),
+            np.array([frame.x(), frame.y(), frame.theta()]), measured)
+        if jacobians is not None:
+            jacobians[0] = j_pose
+            jacobians[1] = j_frame
+        return residual
+
+    return gtsam.CustomFactor(noise, [int(pose_key), int(frame_key)], error)

@@ -31,6 +31,7 @@ from vorslam.association.check import FAIL, PASS, UNKNOWN, PairScore, ShapeCheck
 from vorslam.backend import GraphBackend
 from vorslam.ekf import EKF, motion_noise
 from vorslam.errors import ConfigError
+from vorslam.fixes import Fixes
 from vorslam.geometry import (
     compose,
     compose_with_covariance,
@@ -44,6 +45,7 @@ from vorslam.loops.measurement import loop_as_feature_observation
 from vorslam.mapjoin import JoinConfig, MapJoiner, start_local_map
 from vorslam.methods import METHODS, PARTICLE_METHODS, USER_METHODS  # noqa: F401 - re-exported
 from vorslam.params import param
+from vorslam.recovery import FixPairing, SegmentTracker
 from vorslam.refinement import refine_observation
 from vorslam.scan import Scan
 from vorslam.tracking import TrackingMonitor
@@ -227,7 +229,8 @@ class SLAM:
         oracle: association truth, used when ``config.pipeline.method == "oracle"``.
     """
 
-    def __init__(self, config, *, simulated: bool = False, oracle: Oracle | None = None) -> None:
+    def __init__(self, config, *, simulated: bool = False, oracle: Oracle | None = None,
+                 fixes: Fixes | None = None) -> None:
         self.config = config
         self.simulated = simulated
         self.method = config.pipeline.method
@@ -282,6 +285,17 @@ class SLAM:
             if self.loops is not None:
                 self.loops.back_end = self.back_end
         self.tracking = TrackingMonitor(config.tracking, config.odometry)
+        # Map recovery (vorslam.recovery): segments on tracking losses, absolute fixes.
+        if fixes is not None and self.back_end is None:
+            raise ConfigError("backend.kind", "absolute fixes (--fixes) need the factor "
+                                              "graph: backend.kind = 'graph'")
+        self.fix_pairing = (None if fixes is None
+                            else FixPairing(fixes, config.alignment.max_fix_gap))
+        self.segments = SegmentTracker()
+        self._loss_pending = None  # a tracking loss the graph has not split at yet
+        self._inflate_pending = False
+        self._landmark_node: dict[int, int] = {}  # feature id -> the node that made it
+        self._step_timestamp = 0.0
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -306,6 +320,7 @@ class SLAM:
     # ------------------------------------------------------------------ the step
     def step(self, scan: Scan) -> StepRecord:
         """Process one scan (docs/method.md step 1-10) and say what happened."""
+        self._step_timestamp = float(scan.timestamp)
         if self.ekf is None:
             return self._first_step(scan)
         if self._restart_robot:
@@ -400,12 +415,22 @@ class SLAM:
         back_end, ekf = self.back_end, self.ekf
         if first:
             node = back_end.add_first_pose(index, ekf.robot)
+            self.segments.start(index, node)
+        elif self._loss_pending is not None and self._starts_segment(index):
+            node = back_end.add_segment_start(index, ekf.robot)
         else:
             node = back_end.add_motion(index, self._last_increment, self._last_increment_cov,
                                        ekf.robot)
+        self._loss_pending = None
+        segment = self.segments.current
         seen = []
         for row in rows:
+            if row.decision == MATCHED and row.chosen in self._landmark_node:
+                made_in = self.segments.segment_of_node(self._landmark_node[row.chosen])
+                if made_in != segment:  # the new segment found an older one's map
+                    self._segment_joined(segment, made_in, "map", index)
             if row.decision == NEW:
+                self._landmark_node[row.chosen] = node
                 back_end.add_landmark(row.chosen, ekf.feature(row.chosen))
                 back_end.add_observation(node, row.chosen, observations.z[row.obs],
                                          observations.cov[row.obs])
@@ -417,10 +442,13 @@ class SLAM:
             seen.append(row.chosen)
         try:
             back_end.update()
+            moved = self._link_fixes(node, index)
         except RuntimeError as exc:
             self._drop_back_end(exc)
             return
-        if self.config.backend.reanchor == "step":
+        if moved and self.config.backend.reanchor != "never":
+            self._reanchor()  # a segment moved as a whole: the filter's map follows it
+        elif self.config.backend.reanchor == "step":
             self._reanchor(np.asarray(seen, dtype=int))
 
     def _drop_back_end(self, error: RuntimeError) -> None:
@@ -447,6 +475,116 @@ class SLAM:
             ekf.set_features(np.array([ekf.slot(int(f)) for f in feature_ids]),
                              np.array([back_end.landmark(int(f)) for f in feature_ids]))
 
+    # ------------------------------------------------------------------ recovery
+    @property
+    def _segmenting(self) -> bool:
+        """Whether a tracking loss starts a new map segment (graph back end only)."""
+        return self._smoothing and self.config.backend.segments
+
+    def _inflate_robot(self) -> None:
+        """A tracking loss: the EKF's robot covariance grows by ``backend.loss_inflation_*``
+        (a PSD addition: P stays SPD), so the new segment's first scans are associated with
+        gates that admit where the robot may now be rather than forced onto the old map."""
+        self._inflate_pending = False
+        cfg = self.config.backend
+        self.ekf.P[0:3, 0:3] += np.diag([cfg.loss_inflation_xy**2, cfg.loss_inflation_xy**2,
+                                         cfg.loss_inflation_theta**2])
+
+    def _starts_segment(self, index: int) -> bool:
+        """Start a new segment for the pending loss. When the loss began at an earlier
+        processed scan (a kidnap is decided a scan later, a run of failures ten scans
+        later), the segment starts there: that node's motion factor is removed and the
+        node held by the weak prior (True is then not returned: this scan's node follows
+        by its motion). True when this scan's node is to start the segment itself."""
+        loss = self._loss_pending
+        back_end = self.back_end
+        scans = back_end.node_scan
+        first = int(np.searchsorted(np.asarray(scans), loss.step, side="left"))
+        if first < len(scans) and scans[first] < index and back_end.split_at(first):
+            self.segments.start(scans[first], first, loss.reason, scans[first - 1])
+            self.counters["segments_started"] += 1
+            return False
+        self.segments.start(index, back_end.num_nodes, loss.reason)
+        self.counters["segments_started"] += 1
+        return True
+
+    def _segment_joined(self, segment: int, other: int, how: str, scan: int) -> None:
+        """Tie two segments (or a segment and the fixes' frame, ``other = -1``); fixes
+        buffered by segments now tied to the fixes' frame go into the graph at the next
+        :meth:`_link_fixes`."""
+        if self.segments.join(segment, other, how, scan):
+            self.counters[f"segment_joins_{how}"] += 1
+
+    def _loop_joins(self, scan: int) -> None:
+        """Every loop factor between two segments ties them."""
+        back_end = self.back_end
+        for scan_a, scan_b in back_end.loop_scans():
+            a = self.segments.segment_of_node(back_end.node_of(scan_a))
+            b = self.segments.segment_of_node(back_end.node_of(scan_b))
+            if a != b:
+                self._segment_joined(max(a, b), min(a, b), "loop", scan)
+
+    def _link_fixes(self, node: int, index: int) -> bool:
+        """The fix of this scan, if any (:class:`vorslam.recovery.FixPairing`), and the
+        fix factors that can now go into the graph: a segment's fixes wait until they
+        determine its pose in the fixes' frame (:meth:`SegmentTracker.fixes_determine`) or
+        the segment is tied to that frame otherwise; the frame variable itself starts at
+        the alignment (:func:`vorslam.alignment.align_se2`) of the first such segment's
+        poses with its fixes. Returns whether a segment was newly tied (the graph was
+        iterated as after a loop)."""
+        if self.fix_pairing is None:
+            return False
+        segments, back_end = self.segments, self.back_end
+        current = segments.current
+        pair = self.fix_pairing.at(self._step_timestamp)
+        if pair is not None:
+            segments.add_fix(current, node, index, pair[0], pair[1])
+            self.counters["fixes_paired"] += 1
+        added = 0
+        newly_tied = False
+        for segment in range(len(segments.segments)):
+            if not segments.pending_fixes[segment]:
+                continue
+            if not segments.tied_to_fixes(segment):
+                if not segments.fixes_determine(segment, self.config.alignment):
+                    continue
+                if not back_end.has_fix_frame:
+                    back_end.add_fix_frame(self._initial_fix_frame(segment))
+                self._segment_joined(segment, -1, "fixes", index)
+                newly_tied = True
+            for fix_node, _, x, y, sigma in segments.take_fixes(segment):
+                back_end.add_fix(fix_node, np.array([x, y]), np.eye(2) * sigma**2)
+                added += 1
+        if added:
+            back_end.update(self.config.backend.loop_iterations if newly_tied else 0)
+        return newly_tied
+
+    def _initial_fix_frame(self, segment: int) -> np.ndarray:
+        """The map frame's pose ``(3,)`` in the fixes' frame from a segment's buffered fixes
+        and the graph's estimates of their nodes (weighted least squares)."""
+        from vorslam.alignment import align_se2
+
+        pending = self.segments.pending_fixes[segment]
+        source = np.array([self.back_end.pose(p[0])[:2] for p in pending])
+        target = np.array([[p[2], p[3]] for p in pending])
+        sigma = np.array([p[4] for p in pending])
+        return align_se2(source, target, sigma, self.config.alignment).transform
+
+    def segment_rows(self) -> list[dict] | None:
+        """The map segments for ``segments.csv`` (:meth:`SegmentTracker.rows`), or None
+        when the run has none (no graph, or segments off)."""
+        if self.back_end is None or not self.config.backend.segments or not self.segments.segments:
+            return None
+        return self.segments.rows()
+
+    def segments_summary(self) -> dict:
+        """For ``summary.json`` ``segments``."""
+        if self.back_end is None or not self.config.backend.segments:
+            return {"enabled": False,
+                    "note": "map segments need the factor graph (backend.kind = 'graph', "
+                            "backend.segments = true); tracking losses are only reported"}
+        return {"enabled": True, **self.segments.summary()}
+
     # ------------------------------------------------------------------ 1. predict
     def _predict(self, scan: Scan) -> bool:
         """Step 1: predict with the motion since the last processed scan; False when the
@@ -459,6 +597,8 @@ class SLAM:
             self._pending, self._pending_cov = motion, noise
             return False
         self.ekf.predict(motion, noise)
+        if self._inflate_pending:
+            self._inflate_robot()
         self._last_increment = motion
         self._last_increment_cov = noise
         self._pending = np.zeros(3)
@@ -486,8 +626,16 @@ class SLAM:
 
     def _watch_tracking(self, scan: Scan, wheel: np.ndarray | None, odometry) -> None:
         """Tell the tracking-loss monitor about every scan (its losses: summary.json)."""
-        self.tracking.update(scan.index, scan.timestamp, int(np.count_nonzero(scan.valid)),
-                             odometry, wheel)
+        loss = self.tracking.update(scan.index, scan.timestamp,
+                                    int(np.count_nonzero(scan.valid)), odometry, wheel)
+        if loss is not None and self._segmenting:
+            self._loss_pending = loss
+            self._inflate_pending = True
+            if odometry is not None and self.laser_odometry is not None:
+                # The laser odometry's own map is of where the robot was: start it afresh
+                # from this scan, as the new segment starts afresh.
+                self.laser_odometry.reset()
+                self.laser_odometry.step(scan.points_robot(), None, scan.laser_pose[:2])
 
     def tracking_losses(self) -> list[dict]:
         """The tracking losses so far, ``{step, timestamp, reason, detected_step, detail}``."""
@@ -600,6 +748,8 @@ class SLAM:
             self._anchor_covs[self.loops.num_keyframes - 1] = 0.5 * (anchor_cov + anchor_cov.T)
         if event is None:
             return
+        if self._smoothing:
+            self._loop_joins(scan.index)
         self._graph_pose = (event.optimized_pose if event.optimized_pose is not None
                             else event.measured_pose).copy()
         self._graph_cov = event.absolute_covariance.copy()
@@ -1097,6 +1247,8 @@ class SLAM:
     # ------------------------------------------------------------------ records
     def _record(self, scan: Scan, skipped: bool, rows: list[AssociationRow] | None = None
                 ) -> StepRecord:
+        if not skipped and self.segments.segments:
+            self.segments.saw_scan(scan.index)
         self.steps_done += 1
         self.last_index = scan.index
         self.scan_indices.append(int(scan.index))
@@ -1156,6 +1308,12 @@ class SLAM:
         state["pipeline/labels"] = np.asarray(labels, dtype=np.int64).reshape(-1, 2)
         state["pipeline/steps"] = np.array([self.steps_done, self.last_index])
         state["pipeline/predict_source"] = np.array(self.predict_source)
+        state["pipeline/recovery_json"] = np.array(json.dumps({
+            "segments": self.segments.state_json(),
+            "landmark_node": [[k, v] for k, v in self._landmark_node.items()],
+            "fixes_used": sorted(self.fix_pairing.used) if self.fix_pairing else [],
+            "loss_pending": None if self._loss_pending is None else self._loss_pending.step,
+            "inflate_pending": self._inflate_pending}))
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
         return state
@@ -1221,6 +1379,16 @@ class SLAM:
         self._pending_cov = np.asarray(state["pipeline/pending_cov"], dtype=float).copy()
         self._label_to_feature = {int(a): int(b) for a, b in state["pipeline/labels"]}
         self.steps_done, self.last_index = (int(v) for v in state["pipeline/steps"])
+        if "pipeline/recovery_json" in state:
+            recovery = json.loads(str(state["pipeline/recovery_json"]))
+            self.segments = SegmentTracker.from_json(recovery["segments"])
+            self._landmark_node = {int(k): int(v) for k, v in recovery["landmark_node"]}
+            if self.fix_pairing is not None:
+                self.fix_pairing.used = {int(v) for v in recovery["fixes_used"]}
+            pending = recovery["loss_pending"]
+            self._loss_pending = (None if pending is None else next(
+                (x for x in self.tracking.losses if x.step == pending), None))
+            self._inflate_pending = bool(recovery["inflate_pending"])
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]

@@ -25,7 +25,8 @@ import numpy as np
 from vorslam._version import __version__
 from vorslam.backend.protocol import Estimator
 from vorslam.config import Config, config_from_toml, config_to_dict, dump_config
-from vorslam.errors import LogFormatError
+from vorslam.errors import ConfigError, LogFormatError
+from vorslam.fixes import Fixes
 from vorslam.io.logs import open_log, timestamp_warnings
 from vorslam.io.maps import write_cells_geojson, write_local_maps_npz, write_map_pgm_yaml
 from vorslam.io.options import LogOptions
@@ -36,6 +37,7 @@ from vorslam.io.results import (
     mark_retracted,
     write_features_csv,
     write_pose_covariance_csv,
+    write_segments_csv,
 )
 from vorslam.io.rundir import (
     OutputError,
@@ -104,17 +106,21 @@ def _peak_memory_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
-def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None
-              ) -> Estimator:
+def make_slam(config: Config, simulated: bool = False, oracle: Oracle | None = None,
+              fixes: Fixes | None = None) -> Estimator:
     """The estimator of the configured method: :class:`SLAM` (the EKF methods, with the
     factor graph unless ``backend.kind = "ekf"``) or a particle filter (``fastslam2``,
     ``ufastslam``); the run needs only their :class:`~vorslam.backend.protocol.Estimator`
     interface."""
     if config.pipeline.method in PARTICLE_METHODS:
+        if fixes is not None:
+            raise ConfigError("pipeline.method", "absolute fixes (--fixes) need an EKF "
+                                                 "method with the factor graph, not "
+                                                 f"{config.pipeline.method!r}")
         from vorslam.fastslam import FastSLAM
 
         return FastSLAM(config, simulated=simulated, oracle=oracle)
-    return SLAM(config, simulated=simulated, oracle=oracle)
+    return SLAM(config, simulated=simulated, oracle=oracle, fixes=fixes)
 
 
 @single_threaded_blas()
@@ -131,6 +137,7 @@ def run_log(
     save: str | Path | None = None,
     resume: str | Path | None = None,
     localize: str | Path | None = None,
+    fixes: Fixes | str | Path | None = None,
 ) -> RunResult:
     """Run SLAM over a log and write every result file into ``out_dir``.
 
@@ -147,8 +154,15 @@ def run_log(
     one). ``resume`` continues from a saved state: the scans it already processed are
     skipped, the saved configuration is used (``config`` is ignored), and the outputs cover
     the whole log. ``localize`` runs on the map of a saved state without adding features
-    or growing local maps.
+    or growing local maps. ``fixes`` (a :class:`~vorslam.fixes.Fixes` or a fix file,
+    :func:`vorslam.io.fixes.read_fixes`) are absolute positions in a frame of their own:
+    they become position factors of the graph (README, *Absolute fixes*); a resumed run
+    needs the same fixes again.
     """
+    if fixes is not None and not isinstance(fixes, Fixes):
+        from vorslam.io.fixes import read_fixes
+
+        fixes = read_fixes(fixes)
     out = prepare_output_dir(out_dir)
     if save is not None:
         # Checked now: a state path that cannot be written must not cost a whole run.
@@ -172,7 +186,7 @@ def run_log(
         return _run_log(log_path, out, config, options, reader, saved, identity, total,
                         stop_after=stop_after, oracle=oracle, progress=progress,
                         handle_sigterm=handle_sigterm, save=save, resume=resume,
-                        localize=localize)
+                        localize=localize, fixes=fixes)
 
 
 def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOptions,
@@ -180,13 +194,13 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
              stop_after: int | None, oracle: Oracle | None,
              progress: Callable[[Progress], None] | None, handle_sigterm: bool,
              save: str | Path | None, resume: str | Path | None,
-             localize: str | Path | None) -> RunResult:
+             localize: str | Path | None, fixes: Fixes | None = None) -> RunResult:
     """:func:`run_log` once the output directory is locked and cleared."""
     started = time.perf_counter()
     started_cpu = time.process_time()
     if saved is not None:
         config = config_from_toml(saved.config_toml, str(resume or localize))
-    slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle)
+    slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle, fixes=fixes)
     resume_after = -1
     if saved is not None:
         slam.load_state_dict(saved.slam)
@@ -375,6 +389,9 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
     if drawn_poses is not None and reopen is not None:
         # The grid, not the scans, is what a run keeps: the log is read once more.
         grid = _grid_from_poses(reopen(), grid_indices, grid_poses, config)
+    segment_rows = slam.segment_rows() if hasattr(slam, "segment_rows") else None
+    if segment_rows is not None:
+        write_segments_csv(out / "segments.csv", segment_rows)
     table = slam.feature_table()
     write_features_csv(out / "features.csv", table)
     write_local_maps_npz(out / "local_maps.npz", slam.local_maps, table["ids"])
@@ -416,6 +433,8 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
         "map_source": map_source if grid is not None else None,
         "backend": slam.backend_stats(),
         "tracking_losses": slam.tracking_losses(),
+        "segments": (slam.segments_summary() if hasattr(slam, "segments_summary")
+                     else {"enabled": False, "note": "map segments need the factor graph"}),
         **slam.registrations,
         "config": config_to_dict(config),
         "versions": _versions(),

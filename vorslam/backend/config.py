@@ -62,6 +62,26 @@ class BackendConfig:
         1e-4, unit="m and rad", min=1e-9,
         doc="standard deviation of the prior that holds the first pose (the world frame)")
 
+    segments: bool = param(
+        True, unit="",
+        doc="a tracking loss (tracking.*) starts a new map segment: no motion factor across "
+            "the loss, a weak prior on the new segment's first pose, the EKF's robot "
+            "covariance inflated; loops, re-observed features or fixes join the segments "
+            "(segments.csv)")
+    segment_prior_xy: float = param(
+        100.0, unit="m", min=1e-3,
+        doc="standard deviation of the weak prior that holds a new segment's first pose (it "
+            "keeps the graph determinate; a join overrides it)")
+    segment_prior_theta: float = param(
+        3.0, unit="rad", min=1e-3, doc="its heading's standard deviation")
+    loss_inflation_xy: float = param(
+        1.0, unit="m", min=0.0,
+        doc="at a tracking loss this standard deviation is added to the EKF's robot x and y, "
+            "so that the first scans of the new segment are not forced onto the map where "
+            "the robot no longer is")
+    loss_inflation_theta: float = param(
+        0.5, unit="rad", min=0.0, doc="... and this to its heading")
+
     # The paper's method is the EKF alone.
     PAPER: ClassVar[dict] = {"kind": "ekf"}
 

@@ -13,7 +13,12 @@ Factors, each with its own covariance:
   covariance the EKF's prediction used);
 - a corner factor ``X(n) → L(f)`` per accepted association and per new feature, measuring
   ``z = ⊖x_r ⊕ f`` with the corner's covariance (robust kernel ``landmark_kernel``);
-- a loop factor ``X(a) → X(b)`` per accepted loop closure, robust (the loop closer's kernel).
+- a loop factor ``X(a) → X(b)`` per accepted loop closure, robust (the loop closer's kernel);
+- a fix factor ``X(n) → F`` per absolute position fix paired with a scan: ``F`` is the map
+  frame's pose in the fixes' own frame (a GPS east-north plane), one Pose2 variable the fixes
+  determine together (:func:`vorslam.factors.fix_factor`);
+- a weak prior on the first pose of every map segment after the first (a tracking loss ends a
+  segment: the next one has no motion factor from the last, see :meth:`split_at`).
 
 GTSAM's residual of a between factor is ``Local(z, ⊖x_a ⊕ x_b)``, in the tangent space at
 the measurement, i.e. rotated by ``-z_theta`` with respect to the plain difference in which
@@ -43,7 +48,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from vorslam.backend.config import BackendConfig
-from vorslam.factors import robust_kernel, tangent_covariance
+from vorslam.factors import fix_factor, robust_kernel, tangent_covariance
 
 # Kinds of factor (``stats["factors"]`` keys).
 PRIOR = 0
@@ -51,8 +56,13 @@ MOTION = 1
 LANDMARK = 2
 LOOP_GAUSSIAN = 3
 LOOP = 4
+FIX = 5  # measured (x, y, 0), covariance [[fix (2, 2), 0], [0, 1]]
+SEGMENT_PRIOR = 6
 FACTOR_NAMES = {PRIOR: "prior", MOTION: "motion", LANDMARK: "landmark",
-                LOOP_GAUSSIAN: "loop", LOOP: "loop"}
+                LOOP_GAUSSIAN: "loop", LOOP: "loop", FIX: "fix", SEGMENT_PRIOR: "segment_prior"}
+
+FIX_FRAME = gtsam.symbol("F", 0)
+"""The key of the fixes' frame variable (the map frame's pose in the fixes' frame)."""
 
 # Logged operations.
 _OP_VALUE = 0
@@ -111,6 +121,7 @@ class GraphBackend:
         # (scan index, feature id) of every corner factor the final solve retracted.
         self.retracted: list[tuple[int, int]] = []
         self._final_graph_error: float | None = None
+        self.has_fix_frame = False
 
     def _new_isam(self) -> None:
         self.isam = _isam(self.config.relinearize_threshold)
@@ -202,8 +213,11 @@ class GraphBackend:
         elif factor.kind == LOOP and self.loop_kernel != "none":
             noise = gtsam.noiseModel.Robust.Create(
                 robust_kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
+        if factor.kind == FIX:
+            return fix_factor(factor.key1, factor.key2, factor.measured[:2],
+                              factor.covariance[:2, :2])
         pose = gtsam.Pose2(*map(float, factor.measured))
-        if factor.kind == PRIOR:
+        if factor.kind in (PRIOR, SEGMENT_PRIOR):
             return gtsam.PriorFactorPose2(factor.key1, pose, noise)
         return gtsam.BetweenFactorPose2(factor.key1, factor.key2, pose, noise)
 
@@ -237,6 +251,66 @@ class GraphBackend:
         self._remove = []
         self.counts["updates"] += 1
         self.update_ms.append((time.perf_counter() - start) * 1e3)
+
+    # ------------------------------------------------------------------ fixes, segments
+
+    def add_fix_frame(self, initial: np.ndarray) -> None:
+        """The fixes' frame variable ``F`` with initial estimate ``initial`` ``(3,)`` (the map
+        frame's pose in the fixes' frame, m and rad); no prior: the fixes determine it."""
+        if self.has_fix_frame:
+            raise RuntimeError("the fixes' frame is in the graph already")
+        self._apply_value(FIX_FRAME, np.asarray(initial, dtype=float))
+        self.has_fix_frame = True
+
+    def add_fix(self, node: int, measured: np.ndarray, covariance: np.ndarray) -> None:
+        """A fix factor: pose node ``node`` was at ``measured`` ``(2,)`` in the fixes' frame
+        (m) with ``covariance`` ``(2, 2)``; needs :meth:`add_fix_frame` first."""
+        if not self.has_fix_frame:
+            raise RuntimeError("add_fix before add_fix_frame")
+        packed = np.eye(3)
+        packed[:2, :2] = np.asarray(covariance, dtype=float).reshape(2, 2)
+        measured = np.asarray(measured, dtype=float).reshape(2)
+        self._add_factor(FIX, X(int(node)), FIX_FRAME, np.array([*measured, 0.0]), packed)
+
+    def fix_frame(self) -> np.ndarray:
+        """The current estimate ``(3,)`` of the fixes' frame variable (map frame in the
+        fixes' frame)."""
+        return _array(self._pose_of(FIX_FRAME))
+
+    def add_segment_start(self, scan_index: int, pose_world: np.ndarray) -> int:
+        """A new pose node with no motion factor from the previous one, held by the weak
+        segment prior at ``pose_world`` ``(3,)`` (the first pose of a new map segment)."""
+        node = self._add_node(scan_index, pose_world)
+        self._add_segment_prior(node, pose_world)
+        return node
+
+    def split_at(self, node: int) -> bool:
+        """Start a new segment at pose node ``node`` (already in iSAM2): its motion factor
+        from the previous node is removed and the weak segment prior holds it at its
+        current estimate instead. False (nothing done) when it has no motion factor."""
+        key = X(int(node))
+        for index, factor in self._factors.items():
+            if factor.kind == MOTION and factor.key2 == key:
+                self._remove_factor(index)
+                self._add_segment_prior(int(node), self.pose(int(node)))
+                return True
+        return False
+
+    def _add_segment_prior(self, node: int, pose: np.ndarray) -> None:
+        cfg = self.config
+        sigmas = np.array([cfg.segment_prior_xy, cfg.segment_prior_xy, cfg.segment_prior_theta])
+        self._add_factor(SEGMENT_PRIOR, X(node), X(node), np.asarray(pose, dtype=float),
+                         np.diag(sigmas**2))
+
+    def loop_scans(self) -> list[tuple[int, int]]:
+        """``(scan a, scan b)`` of every active loop factor."""
+        out = []
+        for factor in self._factors.values():
+            if factor.kind in (LOOP, LOOP_GAUSSIAN):
+                a = gtsam.Symbol(factor.key1).index()
+                b = gtsam.Symbol(factor.key2).index()
+                out.append((self.node_scan[a], self.node_scan[b]))
+        return out
 
     # ------------------------------------------------------------------ loops
 
@@ -289,11 +363,12 @@ class GraphBackend:
         values = estimate if estimate is not None else self._estimate_of(
             (factor.key1, factor.key2))
         residual = self._residual(factor, values)
-        return float(residual @ np.linalg.solve(factor.covariance, residual))
+        covariance = factor.covariance[:2, :2] if factor.kind == FIX else factor.covariance
+        return float(residual @ np.linalg.solve(covariance, residual))
 
     def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
         """A factor's residual ``(3,)`` in the tangent space (robust kernels play no part)."""
-        if factor.kind != PRIOR:  # the same measurement as a plain between factor
+        if factor.kind in (LANDMARK, LOOP, LOOP_GAUSSIAN):  # as a plain between factor
             factor = _Factor(MOTION, factor.key1, factor.key2, factor.measured,
                              factor.covariance)
         return np.asarray(self._gtsam_factor(factor).unwhitenedError(values), dtype=float)
@@ -481,7 +556,8 @@ class GraphBackend:
                 "final_solve_kept": bool(self.counts["final_solve_kept"]),
                 "final_solve_iterations": self.counts["final_solve_iterations"],
                 "final_error": self._final_graph_error,
-                "retracted": len(self.retracted)}
+                "retracted": len(self.retracted),
+                **({"fix_frame": self.fix_frame().tolist()} if self.has_fix_frame else {})}
 
     # ------------------------------------------------------------------ state
 
@@ -511,6 +587,7 @@ class GraphBackend:
             op, kind, key1, key2 = int(op), int(kind), int(key1), int(key2)
             if op == _OP_VALUE:
                 backend._values.insert(key1, gtsam.Pose2(*data[:3]))
+                backend.has_fix_frame |= key1 == FIX_FRAME
             elif op == _OP_FACTOR:
                 backend._push_factor(_Factor(kind, key1, key2, data[:3].copy(),
                                              data[3:].reshape(3, 3).copy()))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
@@ -41,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             help="localization only on the map of STATE: no new features, "
                                  "no local-map growth (the log must start where the mapping "
                                  "run started)")
+    parser.add_argument("--fixes", metavar="FILE",
+                        help="absolute position fixes (t x y [sigma] lines, or TUM) in a "
+                             "metric frame of their own: position factors of the graph")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     add_config_options(parser)
     add_log_options(parser)
@@ -142,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_log(args.log, args.output, config, log_options(args),
                          stop_after=args.stop_after, progress=progress, save=args.save,
-                         resume=args.resume, localize=args.localize)
+                         resume=args.resume, localize=args.localize, fixes=args.fixes)
     finally:
         progress.close()
     summary = result.summary
@@ -168,6 +172,14 @@ def run(args: argparse.Namespace) -> int:
         more = f" and {len(losses) - 5} more" if len(losses) > 5 else ""
         print(f"tracking lost {len(losses)} time(s): {where}{more} (summary.json, "
               "tracking_losses)")
+    segments = summary.get("segments") or {}
+    if segments.get("enabled") and segments.get("count", 0) > 1:
+        print(f"{segments['count']} map segments, {segments['joined']} joined, "
+              f"{segments['components']} apart at the end (segments.csv)")
+    fix_frame = backend.get("fix_frame")
+    if fix_frame:
+        print(f"fixes' frame: the map at ({fix_frame[0]:.2f} m, {fix_frame[1]:.2f} m, "
+              f"{math.degrees(fix_frame[2]):.1f} deg) in it")
     bad = (summary.get("log_stats") or {}).get("bad_lines", 0)
     if bad:
         print(f"--lenient: {bad} bad lines skipped (each with its line in summary.json, "

@@ -199,6 +199,23 @@ def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+SEGMENT_COLUMNS = ("segment", "first_scan", "last_scan", "ended", "joined_by", "joined_at",
+                   "joined_to", "fixes", "component")
+"""``segments.csv``'s columns (:meth:`vorslam.recovery.SegmentTracker.rows`)."""
+
+
+def write_segments_csv(path: str | Path, rows: list[dict]) -> None:
+    """``segments.csv``: per map segment its first and last scan (log indices), how it
+    ended (a tracking-loss reason or ``end_of_log``), how, at which scan and to which
+    earlier segment it was first joined (``loop``, ``map``, ``fixes``; ``not_joined``, -1,
+    -1), its fix factors and ``component``: the smallest segment it is tied to at the end."""
+    lines = [",".join(SEGMENT_COLUMNS)]
+    for row in rows:
+        lines.append(",".join(str(row[k]) for k in (
+            "id", "first_scan", "last_scan", "ended", "joined_by", "joined_at", "joined_to",
+            "fixes", "component")))
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
 # ---------------------------------------------------------------------- readers
 def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
     """A CSV file with a header as ``{column: (N,) array of str}``."""
