@@ -294,6 +294,8 @@ class SLAM:
         self.segments = SegmentTracker()
         self._loss_pending = None  # a tracking loss the graph has not split at yet
         self._inflate_pending = False
+        self._loss_start = -1  # the scan the pending loss's segment starts at
+        self._failed_since: int | None = None  # first scan of the current odometry failures
         self._landmark_node: dict[int, int] = {}  # feature id -> the node that made it
         self._step_timestamp = 0.0
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
@@ -355,6 +357,9 @@ class SLAM:
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, refined, rows)
+            if self._segmenting and self.segments.current > 0:
+                with self.timer("relocalise"):
+                    self._relocalise(scan, points_robot)
         if self.loops is not None and not self.localize:
             with self.timer("loops"):
                 self._close_loops(scan, points_robot)
@@ -499,7 +504,7 @@ class SLAM:
         loss = self._loss_pending
         back_end = self.back_end
         scans = back_end.node_scan
-        first = int(np.searchsorted(np.asarray(scans), loss.step, side="left"))
+        first = int(np.searchsorted(np.asarray(scans), self._loss_start, side="left"))
         if first < len(scans) and scans[first] < index and back_end.split_at(first):
             self.segments.start(scans[first], first, loss.reason, scans[first - 1])
             self.counters["segments_started"] += 1
@@ -523,6 +528,55 @@ class SLAM:
             b = self.segments.segment_of_node(back_end.node_of(scan_b))
             if a != b:
                 self._segment_joined(max(a, b), min(a, b), "loop", scan)
+
+    def _relocalise(self, scan: Scan, points_robot: np.ndarray) -> None:
+        """The first ``backend.relocalise_scans`` scans of a segment not yet joined are
+        registered against the dense map of the features the segments apart from it made
+        (:func:`vorslam.relocalise.relocalise`); a scan found there becomes a loop factor
+        from the nearest pose of those segments, through the back end's loop stages."""
+        from vorslam.relocalise import Relocalisation, relative_covariance_in, relocalise
+
+        cfg = self.config.backend
+        segments, back_end = self.segments, self.back_end
+        current = segments.current
+        record = segments.segments[current]
+        node = back_end.num_nodes - 1
+        if (not cfg.relocalise_scans or node - record.first_node >= cfg.relocalise_scans
+                or min(segments.members(current)) < current):
+            return
+        apart = set(segments.members(current))
+        ids = np.array(sorted(f for f, n in self._landmark_node.items()
+                              if segments.segment_of_node(n) not in apart and self.ekf.has(f)),
+                       dtype=int)
+        if len(ids) == 0:
+            return
+        map_points, _ = self.local_maps.all_world_points(back_end.landmark_estimates(ids), ids)
+        half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
+        found = relocalise(points_robot, map_points, back_end.pose(node), half,
+                           self.config.loops, scan.laser_pose[:2])
+        if not isinstance(found, Relocalisation):
+            self.counters[f"relocalise_{found}"] += 1
+            return
+        poses = back_end.poses()
+        others = np.array([n for n in range(node)
+                           if segments.segment_of_node(n) not in apart], dtype=int)
+        nearest = int(others[np.argmin(np.hypot(*(poses[others, :2] - found.pose[:2]).T))])
+        rel = relative(poses[nearest], found.pose)
+        try:
+            kept = back_end.close_loops([(back_end.node_scan[nearest], scan.index, rel,
+                                          relative_covariance_in(poses[nearest],
+                                                                 found.covariance))])
+        except RuntimeError as exc:
+            self._drop_back_end(exc)
+            return
+        if not kept[0]:
+            self.counters["relocalise_rejected_by_graph"] += 1
+            return
+        self.counters["relocalised"] += 1
+        self._segment_joined(current, segments.segment_of_node(nearest), "relocalised",
+                             scan.index)
+        if cfg.reanchor != "never":
+            self._reanchor()
 
     def _link_fixes(self, node: int, index: int) -> bool:
         """The fix of this scan, if any (:class:`vorslam.recovery.FixPairing`), and the
@@ -628,8 +682,21 @@ class SLAM:
         """Tell the tracking-loss monitor about every scan (its losses: summary.json)."""
         loss = self.tracking.update(scan.index, scan.timestamp,
                                     int(np.count_nonzero(scan.valid)), odometry, wheel)
+        failed = odometry is not None and odometry.failed
+        if not failed:
+            self._failed_since = None
+        elif self._failed_since is None:
+            self._failed_since = int(scan.index)
         if loss is not None and self._segmenting:
             self._loss_pending = loss
+            # The scan a kidnapped robot lands on may fail to register without contradicting
+            # the guess (in a corridor it slides along), and the monitor reports the kidnap
+            # from the first contradicting scan: the segment starts at the failures leading
+            # into it (a segment started early loses a motion; one started late keeps a
+            # wrong one).
+            self._loss_start = loss.step
+            if loss.reason == "kidnap" and self._failed_since is not None:
+                self._loss_start = min(loss.step, self._failed_since)
             self._inflate_pending = True
             if odometry is not None and self.laser_odometry is not None:
                 # The laser odometry's own map is of where the robot was: start it afresh
@@ -1313,6 +1380,7 @@ class SLAM:
             "landmark_node": [[k, v] for k, v in self._landmark_node.items()],
             "fixes_used": sorted(self.fix_pairing.used) if self.fix_pairing else [],
             "loss_pending": None if self._loss_pending is None else self._loss_pending.step,
+            "loss_start": self._loss_start, "failed_since": self._failed_since,
             "inflate_pending": self._inflate_pending}))
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
@@ -1389,6 +1457,8 @@ class SLAM:
             self._loss_pending = (None if pending is None else next(
                 (x for x in self.tracking.losses if x.step == pending), None))
             self._inflate_pending = bool(recovery["inflate_pending"])
+            self._loss_start = int(recovery["loss_start"])
+            self._failed_since = recovery["failed_since"]
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]

@@ -12,6 +12,10 @@ new one, with no motion factor across the loss and a weak prior of its own
 ``map``
     a corner of the new segment associated with a feature an earlier segment made (the
     EKF's inflated robot covariance lets the association find the old map again);
+``relocalised``
+    a scan of the new segment registered against the older segments' dense map
+    (:mod:`vorslam.relocalise`, within a window around the dead-reckoned pose), added as a
+    loop factor;
 ``fixes``
     absolute position fixes: every segment whose fixes fix its pose in the fixes' frame
     (at least ``alignment.min_pairs`` of them spread over ``alignment.min_baseline``) is
@@ -36,6 +40,7 @@ from vorslam.fixes import Fixes
 END_OF_LOG = "end_of_log"
 LOOP = "loop"
 MAP = "map"
+RELOCALISED = "relocalised"
 FIXES = "fixes"
 NOT_JOINED = "not_joined"
 

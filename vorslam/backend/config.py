@@ -75,12 +75,24 @@ class BackendConfig:
     segment_prior_theta: float = param(
         3.0, unit="rad", min=1e-3, doc="its heading's standard deviation")
     loss_inflation_xy: float = param(
-        1.0, unit="m", min=0.0,
-        doc="at a tracking loss this standard deviation is added to the EKF's robot x and y, "
-            "so that the first scans of the new segment are not forced onto the map where "
-            "the robot no longer is")
+        0.3, unit="m", min=0.0,
+        doc="at a tracking loss this standard deviation is added to the EKF's robot x and y "
+            "(the dead-reckoned pose is that much less sure); more admits aliases: 1 m made "
+            "a 4 s blackout in the arched corridor match arches one bay back (ATE 1.2 m "
+            "against 0.03 m)")
     loss_inflation_theta: float = param(
-        0.5, unit="rad", min=0.0, doc="... and this to its heading")
+        0.2, unit="rad", min=0.0, doc="... and this to its heading")
+    relocalise_scans: int = param(
+        10, unit="scans", min=0,
+        doc="the first this many scans of a new segment are each registered against the "
+            "older segments' dense map until one is found (a loop factor then joins them: "
+            "'relocalised'); 0 = off")
+    relocalise_xy: float = param(
+        3.0, unit="m", min=0.0,
+        doc="half width of that search around the dead-reckoned pose (the loop closer's "
+            "correlative search and acceptance tests; not a global search)")
+    relocalise_theta: float = param(
+        1.0, unit="rad", min=0.0, doc="... and of its headings")
 
     # The paper's method is the EKF alone.
     PAPER: ClassVar[dict] = {"kind": "ekf"}

@@ -1,0 +1,281 @@
+"""Map recovery: the fix factor against finite differences, fixes recovering a known frame,
+a kidnapped run rejoined by fixes, segments.csv on a blackout, bad fix files, and the
+segment bookkeeping on hand-made joins. Truth from the simulator."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from vorslam.alignment import AlignmentConfig
+from vorslam.config import Config, with_overrides
+from vorslam.factors import fix_factor, fix_residual
+from vorslam.fixes import Fixes
+from vorslam.geometry import compose
+from vorslam.io.fixes import read_fixes, write_fixes
+from vorslam.io.tum import read_tum
+from vorslam.recovery import FIXES, MAP, NOT_JOINED, FixPairing, SegmentTracker
+from vorslam.runner import run_log
+
+SCANMATCH = {"pipeline.predict_source": "scanmatch"}
+
+
+# --------------------------------------------------------------------------- the factor
+
+
+def _retract(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    moved = gtsam.Pose2(*pose).retract(delta)
+    return np.array([moved.x(), moved.y(), moved.theta()])
+
+
+def test_fix_jacobians_match_finite_differences():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        pose = rng.uniform([-20, -20, -math.pi], [20, 20, math.pi])
+        frame = rng.uniform([-50, -50, -math.pi], [50, 50, math.pi])
+        measured = rng.uniform(-30, 30, 2)
+        residual, j_pose, j_frame = fix_residual(pose, frame, measured)
+        h = 1e-6
+        for which, jac in ((0, j_pose), (1, j_frame)):
+            numeric = np.zeros((2, 3))
+            for k in range(3):
+                delta = np.zeros(3)
+                delta[k] = h
+                args = [pose, frame]
+                plus = list(args)
+                minus = list(args)
+                plus[which] = _retract(args[which], delta)
+                minus[which] = _retract(args[which], -delta)
+                numeric[:, k] = (fix_residual(plus[0], plus[1], measured)[0]
+                                 - fix_residual(minus[0], minus[1], measured)[0]) / (2 * h)
+            np.testing.assert_allclose(jac, numeric, atol=1e-6)
+        # the residual is the fix's position error in the fixes' frame
+        expected = compose(frame, np.array([*pose[:2], 0.0]))[:2] - measured
+        np.testing.assert_allclose(residual, expected, atol=1e-12)
+
+
+def test_the_gtsam_factor_is_the_residual_and_solves_a_frame():
+    """Three nodes held by priors; fixes of them in a frame turned 30 deg and moved: the
+    frame variable comes out as that transform, and the factor's error is the residual."""
+    truth = np.array([100.0, -50.0, math.radians(30.0)])  # the map frame in the fixes' frame
+    poses = np.array([[0.0, 0.0, 0.0], [5.0, 1.0, 0.3], [9.0, -2.0, 1.0]])
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    prior = gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
+    for n, pose in enumerate(poses):
+        graph.add(gtsam.PriorFactorPose2(n, gtsam.Pose2(*pose), prior))
+        values.insert(n, gtsam.Pose2(*pose))
+        fix = compose(truth, np.array([*pose[:2], 0.0]))[:2]
+        graph.add(fix_factor(n, 99, fix, np.eye(2) * 0.01))
+    values.insert(99, gtsam.Pose2(80.0, -40.0, 0.0))
+    factor = graph.at(graph.size() - 1)
+    residual, _, _ = fix_residual(poses[2], np.array([80.0, -40.0, 0.0]),
+                                  compose(truth, np.array([*poses[2, :2], 0.0]))[:2])
+    np.testing.assert_allclose(factor.unwhitenedError(values), residual, atol=1e-9)
+    solved = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize().atPose2(99)
+    np.testing.assert_allclose([solved.x(), solved.y(), solved.theta()], truth, atol=1e-6)
+
+
+def test_a_pose_prior_with_a_free_heading_is_not_a_position_factor():
+    """Why the custom factor: PriorFactorPose2's translation residual is Logmap's, which a
+    heading difference bends (0.5 m east off, 90 deg turned: not 0.5 m)."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0, 1.0, 1e6]))
+    prior = gtsam.PriorFactorPose2(0, gtsam.Pose2(0.0, 0.0, 0.0), noise)
+    values = gtsam.Values()
+    values.insert(0, gtsam.Pose2(0.5, 0.0, math.pi / 2))
+    translation = np.asarray(prior.unwhitenedError(values))[:2]
+    assert abs(np.linalg.norm(translation) - 0.5) > 0.05
+
+
+# --------------------------------------------------------------------------- bookkeeping
+
+
+def test_segment_joins_are_recorded_once_against_the_earliest_segment():
+    tracker = SegmentTracker()
+    config = AlignmentConfig(min_pairs=3, min_baseline=5.0)
+    tracker.start(0, 0)
+    for k in range(3):
+        tracker.add_fix(0, k, k, np.array([3.0 * k, 0.0]), 0.5)
+    assert tracker.fixes_determine(0, config)
+    tracker.take_fixes(0)
+    assert tracker.join(0, -1, FIXES, 2)
+    assert tracker.segments[0].joined_by == NOT_JOINED  # it defined the frame
+    tracker.start(10, 10, "kidnap", 9)
+    tracker.add_fix(1, 10, 10, np.array([0.0, 0.0]), 0.5)
+    tracker.add_fix(1, 11, 11, np.array([1.0, 0.0]), 0.5)
+    tracker.add_fix(1, 12, 12, np.array([2.0, 0.0]), 0.5)
+    assert not tracker.fixes_determine(1, config)  # 2 m of baseline: the heading is free
+    tracker.start(20, 20, "scan_gap", 19)
+    assert tracker.join(2, 1, MAP, 21)
+    assert not tracker.join(2, 1, MAP, 22)
+    assert (tracker.segments[2].joined_by, tracker.segments[2].joined_to) == (MAP, 1)
+    assert tracker.join(2, -1, FIXES, 25)  # ties segment 1 to the fixes' frame through it
+    assert tracker.tied_to_fixes(1) and tracker.component(1) == 0
+    rows = tracker.rows()
+    assert [(r["first_scan"], r["last_scan"], r["ended"]) for r in rows[:2]] == [
+        (0, 9, "kidnap"), (10, 19, "scan_gap")]
+    assert [r["joined_by"] for r in rows] == [NOT_JOINED, NOT_JOINED, MAP]
+    again = SegmentTracker.from_json(tracker.state_json())
+    assert again.rows() == rows
+
+
+def test_each_fix_is_paired_with_one_scan():
+    fixes = Fixes(np.array([0.0, 1.0, 2.0, 5.0]), np.array([[0, 0], [1, 0], [2, 0], [5, 0.0]]),
+                  np.full(4, 0.5))
+    pairing = FixPairing(fixes, max_gap=2.0)
+    got = [pairing.at(t) for t in (0.0, 0.4, 1.0, 1.5, 1.7, 3.0)]
+    assert got[0][0].tolist() == [0.0, 0.0]
+    assert got[1] is None  # fix 0 is taken: no second pair through it
+    assert got[2][0].tolist() == [1.0, 0.0]
+    assert got[3] is None  # fix 1 taken
+    assert got[4] is None
+    assert got[5] is None  # fixes 2 and 5 are 3 s apart: no interpolation
+
+
+# --------------------------------------------------------------------------- runs
+
+
+def _simulate(world_dir, out, steps, seed, **kwargs):
+    from vorslam.sim.simulate import simulate, write_simulation
+    from vorslam.sim.world import load_world
+
+    world = load_world(world_dir / "arched_corridor.geojson")
+    write_simulation(simulate(world, seed, steps=steps, **kwargs), out)
+    return out
+
+
+def _ate(run_dir, sim_dir) -> float:
+    run = read_tum(run_dir / "trajectory.tum")
+    truth = read_tum(sim_dir / "groundtruth.tum")
+    true_by_stamp = dict(zip(truth.stamps, truth.poses, strict=True))
+    errors = [np.hypot(*(p[:2] - true_by_stamp[s][:2])) for s, p in
+              zip(run.stamps, run.poses, strict=True)]
+    return float(np.sqrt(np.mean(np.square(errors))))
+
+
+def _config(**overrides):
+    return with_overrides(Config(), {**SCANMATCH, "loops.enabled": False, **overrides})
+
+
+@pytest.mark.slow
+def test_fixes_recover_a_known_frame_and_leave_the_map_alone(worlds_dir, tmp_path):
+    from vorslam.sim.simulate import FixModel
+
+    sim = _simulate(worlds_dir, tmp_path / "sim", 100, 2, fixes=FixModel(1.0, 0.05))
+    fixes = read_fixes(sim / "fixes.txt")
+    truth = np.array([100.0, -50.0, math.radians(30.0)])  # the map frame in the fixes'
+    c, s = math.cos(truth[2]), math.sin(truth[2])
+    moved = Fixes(fixes.timestamps, fixes.xy @ np.array([[c, s], [-s, c]]) + truth[:2],
+                  fixes.sigma)
+    write_fixes(tmp_path / "moved.txt", moved)
+    config = _config()
+    world = run_log(sim / "log.clf", tmp_path / "world", config, fixes=sim / "fixes.txt",
+                    handle_sigterm=False)
+    other = run_log(sim / "log.clf", tmp_path / "moved", config, fixes=tmp_path / "moved.txt",
+                    handle_sigterm=False)
+    # simulated fixes are in the world frame, which is the map's (first pose = truth)
+    frame_world = np.array(world.summary["backend"]["fix_frame"])
+    frame_moved = np.array(other.summary["backend"]["fix_frame"])
+    # 20 fixes of sigma 5 cm over ~18 m: the heading to ~0.3 deg, the position to ~2 cm
+    assert np.hypot(*frame_world[:2]) < 0.05 and abs(frame_world[2]) < math.radians(0.5)
+    assert np.hypot(*(frame_moved[:2] - truth[:2])) < 0.05
+    assert abs(frame_moved[2] - truth[2]) < math.radians(0.5)
+    # the fixes' frame is a free variable: moving it moves no pose of the map
+    a = read_tum(tmp_path / "world" / "trajectory.tum").poses
+    b = read_tum(tmp_path / "moved" / "trajectory.tum").poses
+    assert np.abs(a - b).max() < 1e-3
+    assert world.summary["backend"]["factors"]["fix"] == 20
+
+
+@pytest.mark.slow
+def test_a_kidnapped_run_is_rejoined_by_fixes(worlds_dir, tmp_path):
+    from vorslam.sim.simulate import FixModel, Kidnap
+
+    kidnap = [Kidnap(45, (2.0, 0.0, math.radians(45.0)))]
+    plain = _simulate(worlds_dir, tmp_path / "plain", 100, 1, fixes=FixModel(1.0, 0.5))
+    moved = _simulate(worlds_dir, tmp_path / "kidnap", 100, 1, fixes=FixModel(1.0, 0.5),
+                      kidnaps=kidnap)
+    config = _config()
+    ate = {}
+    for name, sim, fixes in (("plain", plain, plain / "fixes.txt"),
+                             ("kidnap", moved, moved / "fixes.txt"), ("alone", moved, None)):
+        result = run_log(sim / "log.clf", tmp_path / f"run_{name}", config, fixes=fixes,
+                         handle_sigterm=False)
+        ate[name] = _ate(tmp_path / f"run_{name}", sim)
+        if name != "plain":
+            assert [x["reason"] for x in result.summary["tracking_losses"]] == ["kidnap"]
+            assert result.summary["segments"]["count"] == 2
+    rows = (tmp_path / "run_kidnap" / "segments.csv").read_text().splitlines()
+    assert rows[2].split(",")[4] == FIXES
+    assert (tmp_path / "run_alone" / "segments.csv").read_text().splitlines()[2].split(",")[
+        4] == NOT_JOINED
+    # without fixes the second segment stays where dead reckoning put it (2 m, 45 deg off);
+    # with them it is within the fixes' sigma (0.5 m) of the undisturbed run's error
+    assert ate["alone"] > 1.0
+    assert ate["kidnap"] < ate["plain"] + 0.5
+
+
+@pytest.mark.slow
+def test_segments_csv_on_a_blackout(worlds_dir, tmp_path):
+    from vorslam.sim.simulate import TimeWindow
+
+    sim = _simulate(worlds_dir, tmp_path / "sim", 60, 3, blackouts=[TimeWindow(4.0, 4.0)])
+    result = run_log(sim / "log.clf", tmp_path / "run", _config(), handle_sigterm=False)
+    lines = (tmp_path / "run" / "segments.csv").read_text().splitlines()
+    assert lines == ["segment,first_scan,last_scan,ended,joined_by,joined_at,joined_to,fixes,"
+                     "component",
+                     "0,0,19,scan_gap,not_joined,-1,-1,0,0",
+                     "1,20,39,end_of_log,not_joined,-1,-1,0,1"]
+    summary = result.summary
+    assert summary["segments"] == {"enabled": True, "count": 2, "joined": 0,
+                                   "by": {NOT_JOINED: 1}, "components": 2}
+    assert summary["backend"]["factors"]["segment_prior"] == 1
+    # the EKF alone has no segments: it says so, and writes no segments.csv
+    ekf = run_log(sim / "log.clf", tmp_path / "ekf", _config(**{"backend.kind": "ekf"}),
+                  handle_sigterm=False)
+    assert ekf.summary["segments"]["enabled"] is False
+    assert "graph" in ekf.summary["segments"]["note"]
+    assert not (tmp_path / "ekf" / "segments.csv").exists()
+
+
+def test_a_bad_fix_file_is_one_line_naming_file_and_line(worlds_dir, tmp_path, capsys):
+    from vorslam.cli.main import main
+
+    sim = _simulate(worlds_dir, tmp_path / "sim", 5, 1)
+    bad = tmp_path / "fixes.txt"
+    bad.write_text("# t x y sigma\n0.0 1.0 2.0 0.5\n1.0 1.5 nope 0.5\n")
+    code = main(["run", str(sim / "log.clf"), "-o", str(tmp_path / "run"), "--quiet",
+                 "--fixes", str(bad)])
+    err = capsys.readouterr().err.strip()
+    assert code != 0
+    assert len(err.splitlines()) == 1 and f"{bad}:3:" in err and "Traceback" not in err
+    # and with the EKF back end, fixes are refused in one line too
+    code = main(["run", str(sim / "log.clf"), "-o", str(tmp_path / "run2"), "--quiet",
+                 "--fixes", str(sim / "groundtruth.tum"), "--set", "backend.kind=ekf"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and len(err.splitlines()) == 1 and "graph" in err
+
+
+@pytest.mark.slow
+def test_a_resumed_run_with_fixes_and_a_segment_continues_exactly(worlds_dir, tmp_path):
+    from vorslam.sim.simulate import FixModel, TimeWindow
+
+    sim = _simulate(worlds_dir, tmp_path / "sim", 90, 3, blackouts=[TimeWindow(4.0, 4.0)],
+                    fixes=FixModel(1.0, 0.3))
+    config = _config()
+    fixes = sim / "fixes.txt"
+    whole = run_log(sim / "log.clf", tmp_path / "whole", config, fixes=fixes,
+                    handle_sigterm=False)
+    state = tmp_path / "state.npz"
+    run_log(sim / "log.clf", tmp_path / "first", config, fixes=fixes, stop_after=35,
+            save=state, handle_sigterm=False)
+    resumed = run_log(sim / "log.clf", tmp_path / "resumed", config, fixes=fixes,
+                      resume=state, handle_sigterm=False)
+    for name in ("trajectory.tum", "segments.csv"):
+        assert (tmp_path / "whole" / name).read_text() == (tmp_path / "resumed" / name
+                                                           ).read_text(), name
+    assert json.dumps(whole.summary["segments"]) == json.dumps(resumed.summary["segments"])
