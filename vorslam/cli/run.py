@@ -16,7 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run SLAM over LOG (CARMEN .clf/.log/.gfs.log[.gz], URG-04LX .dat, "
                     "ROS bag) and write trajectory.tum, pose_covariance.csv, features.csv, "
                     "associations.csv, local_maps.npz, cells.geojson, map.pgm/map.yaml, "
-                    "config.toml and summary.json into DIR. Ctrl-C or SIGTERM stops the run "
+                    "segments.csv (map segments after tracking losses), config.toml and "
+                    "summary.json into DIR. Ctrl-C or SIGTERM stops the run "
                     "and still writes what was finished.")
     parser.add_argument("log", metavar="LOG", help="the laser log")
     parser.add_argument("-o", "--output", required=True, metavar="DIR",

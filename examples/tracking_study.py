@@ -1,0 +1,132 @@
+"""Map recovery after tracking loss: final ATE of disturbed runs against undisturbed ones,
+with map segments, and with absolute fixes only at the start and the end of the run.
+
+For each world and seed, the same path simulated undisturbed, with a blackout (no scans
+for ``--blackout`` s from t = 15 s) and with a kidnap (at drive step 75 the robot is
+carried 2 m forward and turned 45°). Every run uses laser odometry guessed by the wheel
+odometry (``pipeline.predict_source = "scanmatch"``: the kidnap test needs it). Three
+set-ups:
+
+``segments``
+    the default configuration: a loss starts a new map segment, which relocalisation,
+    loops or re-observed features may join to the old one;
+``no segments``
+    ``backend.segments = false``: the scans after the loss are forced into the old map
+    (what the system did before segments);
+``fixes 20 %``
+    fixes at 1 Hz, σ = 0.5 m, only during the first and last 20 % of the run
+    (``--fix-outage``), loop closure and relocalisation off: the segments can be joined by
+    the fixes alone;
+``RTK 20 %``
+    the same with σ = 0.05 m (RTK-grade fixes, as in Zhang et al. 2020).
+
+Prints a Markdown table: per world, set-up and condition, the mean final ATE (RMSE of
+``trajectory.tum`` against the truth, no alignment: the map frame is the true start), the
+mean ratio to the undisturbed run of the same seed and set-up, the losses found, and how
+the segments were joined.
+
+    python examples/tracking_study.py --seeds 2 --steps 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from vorslam.config import Config, with_overrides
+from vorslam.io.fixes import write_fixes
+from vorslam.io.results import read_csv_columns
+from vorslam.io.tum import read_tum
+from vorslam.runner import run_log
+from vorslam.sim.simulate import FixModel, Kidnap, TimeWindow, simulate, write_simulation
+from vorslam.sim.world import load_world
+
+WORLDS = Path(__file__).resolve().parents[1] / "data" / "worlds"
+PERIOD = 0.2  # s between simulated scans
+
+
+def final_ate(run_dir: Path, sim_dir: Path) -> float:
+    """RMSE (m) of the final trajectory's positions against the truth, by timestamp."""
+    run = read_tum(run_dir / "trajectory.tum")
+    truth = read_tum(sim_dir / "groundtruth.tum")
+    true_by_stamp = dict(zip(truth.stamps, truth.poses, strict=True))
+    errors = [np.hypot(*(p[:2] - true_by_stamp[s][:2]))
+              for s, p in zip(run.stamps, run.poses, strict=True)]
+    return float(np.sqrt(np.mean(np.square(errors))))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--blackout", type=float, default=10.0, help="seconds")
+    parser.add_argument("--worlds", nargs="+", default=["arched_corridor", "loop"])
+    args = parser.parse_args()
+    duration = args.steps * PERIOD
+    outage = TimeWindow(0.2 * duration, 0.6 * duration)
+    kidnap = Kidnap(75, (2.0, 0.0, math.radians(45.0)))
+    conditions = {"undisturbed": {}, f"blackout {args.blackout:g} s":
+                  {"blackouts": [TimeWindow(15.0, args.blackout)]},
+                  "kidnap 2 m / 45°": {"kidnaps": [kidnap]}}
+    base = {"pipeline.predict_source": "scanmatch"}
+    setups = {
+        "segments": with_overrides(Config(), base),
+        "no segments": with_overrides(Config(), {**base, "backend.segments": False}),
+    }
+    fixes_only = with_overrides(Config(), {**base, "loops.enabled": False,
+                                           "backend.relocalise_scans": 0})
+    setups["fixes 20 %"] = setups["RTK 20 %"] = fixes_only
+    fix_sigma = {"fixes 20 %": 0.5, "RTK 20 %": 0.05}
+    print("| world | set-up | condition | final ATE (m) | ratio to undisturbed | losses found "
+          "| segments joined |")
+    print("|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        for name in args.worlds:
+            world = load_world(WORLDS / f"{name}.geojson")
+            results: dict[tuple[str, str], list[tuple[float, int, Counter]]] = {}
+            for seed in range(args.seeds):
+                for number, (condition, disturbance) in enumerate(conditions.items()):
+                    sim_dir = root / f"{name}_{seed}_{number}"
+                    fix_files = {}
+                    for setup, sigma in fix_sigma.items():
+                        # fixes have their own random stream: the log is the same each time
+                        fixes = FixModel(1.0, sigma, outages=(outage,))
+                        simulation = simulate(world, seed, steps=args.steps, fixes=fixes,
+                                              **disturbance)
+                        write_simulation(simulation, sim_dir)
+                        fix_files[setup] = sim_dir / f"fixes_{sigma:g}.txt"
+                        write_fixes(fix_files[setup], simulation.fixes)
+                    for setup, config in setups.items():
+                        out = sim_dir / setup.replace(" ", "_").replace("%", "pc")
+                        result = run_log(sim_dir / "log.clf", out, config,
+                                         fixes=fix_files.get(setup), handle_sigterm=False)
+                        joins: Counter = Counter()
+                        if (out / "segments.csv").exists():
+                            joined = read_csv_columns(out / "segments.csv")["joined_by"]
+                            joins.update(str(v) for v in joined[1:])
+                        results.setdefault((setup, condition), []).append(
+                            (final_ate(out, sim_dir), len(result.summary["tracking_losses"]),
+                             joins))
+            for setup in setups:
+                plain = [r[0] for r in results[(setup, "undisturbed")]]
+                for condition in conditions:
+                    rows = results[(setup, condition)]
+                    ate = [r[0] for r in rows]
+                    ratio = ("-" if condition == "undisturbed" else
+                             f"{np.mean(np.divide(ate, plain)):.2f}")
+                    joins = sum((r[2] for r in rows), Counter())
+                    joined = ", ".join(f"{k} {v}" for k, v in sorted(joins.items())) or "-"
+                    losses = "/".join(str(r[1]) for r in rows)
+                    print(f"| {name} | {setup} | {condition} | {np.mean(ate):.3f} "
+                          f"({', '.join(f'{a:.3f}' for a in ate)}) | {ratio} | {losses} | "
+                          f"{joined} |")
+
+
+if __name__ == "__main__":
+    main()
