@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -17,6 +18,7 @@ from vorslam.factors import fix_factor, fix_residual
 from vorslam.fixes import Fixes
 from vorslam.geometry import compose
 from vorslam.io.fixes import read_fixes, write_fixes
+from vorslam.io.results import read_csv_columns
 from vorslam.io.tum import read_tum
 from vorslam.recovery import FIXES, MAP, NOT_JOINED, FixPairing, SegmentTracker
 from vorslam.runner import run_log
@@ -279,3 +281,71 @@ def test_a_resumed_run_with_fixes_and_a_segment_continues_exactly(worlds_dir, tm
         assert (tmp_path / "whole" / name).read_text() == (tmp_path / "resumed" / name
                                                            ).read_text(), name
     assert json.dumps(whole.summary["segments"]) == json.dumps(resumed.summary["segments"])
+
+
+def _second_half(log: Path, first: int, out: Path) -> Path:
+    """The CARMEN log from its ``first``-th scan on (header and PARAM lines kept): what a
+    second session driving on from there records; odometry stays in the log's frame."""
+    head, body, scans = [], [], 0
+    for line in log.read_text().splitlines(True):
+        if line.startswith(("#", "PARAM")):
+            head.append(line)
+            continue
+        scans += line.startswith("ROBOTLASER1")
+        if scans > first:
+            body.append(line)
+    out.write_text("".join(head + body))
+    return out
+
+
+@pytest.mark.slow
+def test_a_second_session_continues_the_saved_map(worlds_dir, tmp_path):
+    from vorslam.sim.simulate import simulate, write_simulation
+    from vorslam.sim.world import load_world
+
+    sim = tmp_path / "sim"
+    write_simulation(simulate(load_world(worlds_dir / "loop.geojson"), 1, steps=200), sim)
+    config = _config()
+    state = tmp_path / "first.npz"
+    first = run_log(sim / "log.clf", tmp_path / "first", config, stop_after=100, save=state,
+                    handle_sigterm=False)
+    second_log = _second_half(sim / "log.clf", 100, tmp_path / "second.clf")
+    second = run_log(second_log, tmp_path / "second", config, map_state=state,
+                     save=tmp_path / "merged.npz", handle_sigterm=False)
+    summary = second.summary
+    assert summary["scans"] == 100 and summary["continued_map"] == str(state)
+    rows = (tmp_path / "second" / "segments.csv").read_text().splitlines()[1:]
+    assert rows[0].startswith("0,0,99,end_of_session,")
+    fields = rows[1].split(",")
+    # the new session starts a segment at its first scan, numbered on from the saved ones
+    assert fields[1:4] == ["100", "199", "end_of_log"]
+    joined = fields[4] != NOT_JOINED
+    # the trajectory is the new log's, in the saved map's frame: against the truth it is
+    # within the error of one uninterrupted run plus the error it started with (the new
+    # log's odometry pose at its first scan)
+    truth = read_tum(sim / "groundtruth.tum")
+    true_at = dict(zip(truth.stamps, truth.poses, strict=True))
+    run = read_tum(tmp_path / "second" / "trajectory.tum")
+    assert run.stamps == truth.stamps[100:]
+    start_error = np.hypot(*(run.poses[0, :2] - true_at[run.stamps[0]][:2]))
+    run_log(sim / "log.clf", tmp_path / "whole", config, handle_sigterm=False)
+    one = read_tum(tmp_path / "whole" / "trajectory.tum")
+    one_at = dict(zip(one.stamps, one.poses, strict=True))
+    err_two = [np.hypot(*(p[:2] - true_at[s][:2])) for s, p in zip(run.stamps, run.poses,
+                                                                  strict=True)]
+    err_one = [np.hypot(*(one_at[s][:2] - true_at[s][:2])) for s in run.stamps]
+    assert max(err_two) < max(err_one) + start_error + 0.1
+    # the saved map's features are all still there; not joined, nothing moved them
+    before = read_csv_columns(tmp_path / "first" / "features.csv")
+    after = read_csv_columns(tmp_path / "second" / "features.csv")
+    where = {i: k for k, i in enumerate(after["id"])}
+    assert set(before["id"]) <= set(where) and len(where) > len(before["id"])
+    moved = [np.hypot(float(before["x"][k]) - float(after["x"][where[i]]),
+                      float(before["y"][k]) - float(after["y"][where[i]]))
+             for k, i in enumerate(before["id"])]
+    assert max(moved) < (0.05 if joined else 1e-3)
+    assert first.summary["segments"]["count"] == 1
+    # the merged state continues again
+    third = run_log(second_log, tmp_path / "third", config, map_state=tmp_path / "merged.npz",
+                    handle_sigterm=False, stop_after=5)
+    assert third.summary["segments"]["count"] == 3

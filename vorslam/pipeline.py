@@ -298,6 +298,9 @@ class SLAM:
         self._failed_since: int | None = None  # first scan of the current odometry failures
         self._landmark_node: dict[int, int] = {}  # feature id -> the node that made it
         self._step_timestamp = 0.0
+        self.index_offset = 0  # added to a continued map's new scans (start_session)
+        self.steps_before_session = 0
+        self._session_pending = False
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -421,6 +424,10 @@ class SLAM:
         if first:
             node = back_end.add_first_pose(index, ekf.robot)
             self.segments.start(index, node)
+        elif self._session_pending:
+            node = back_end.add_segment_start(index, ekf.robot)
+            self.segments.start(index, node, "end_of_session")
+            self._session_pending = False
         elif self._loss_pending is not None and self._starts_segment(index):
             node = back_end.add_segment_start(index, ekf.robot)
         else:
@@ -1462,6 +1469,37 @@ class SLAM:
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]
+
+    def start_session(self) -> None:
+        """Continue this (loaded) map with a new log (``vorslam run NEW_LOG --map STATE``):
+        the robot restarts at the next scan's odometry pose in the map frame (as with
+        :meth:`start_localization`, so the new log should start near where its odometry
+        says), as the first pose of a new map segment (weak prior, inflated covariance),
+        which relocalisation against the old map (:meth:`_relocalise`) or loops join; then
+        mapping goes on. The new log's scans are numbered on from the saved ones
+        (:attr:`index_offset` is added to their indices) so that no node, keyframe or step
+        is confused with an old one; the trajectories cover the new log only."""
+        if not self._segmenting:
+            raise ConfigError("backend.kind", "continuing a map (--map) needs the factor "
+                                              "graph with segments (backend.kind = 'graph', "
+                                              "backend.segments = true)")
+        self._restart_robot = True
+        if self.laser_odometry is not None:
+            self.laser_odometry.reset()
+        self._last_odometry = None
+        self._pending = np.zeros(3)
+        self._pending_cov = np.zeros((3, 3))
+        self.index_offset = self.last_index + 1
+        self.steps_before_session = self.steps_done
+        self.scan_indices, self.scan_stamps = [], []
+        self._session_pending = True
+        self._inflate_pending = True
+        # The new log's clock and odometry are its own: the monitor starts afresh (the old
+        # session's losses stay listed).
+        losses = self.tracking.losses
+        self.tracking = TrackingMonitor(self.config.tracking, self.config.odometry)
+        self.tracking.losses = list(losses)
+        self._failed_since = None
 
     def start_localization(self) -> None:
         """Localization only on the current map: from now on no feature is added and the

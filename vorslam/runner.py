@@ -10,6 +10,7 @@ locked for the run and starts without any earlier run's files (:mod:`vorslam.io.
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import resource
 import signal
@@ -138,6 +139,7 @@ def run_log(
     resume: str | Path | None = None,
     localize: str | Path | None = None,
     fixes: Fixes | str | Path | None = None,
+    map_state: str | Path | None = None,
 ) -> RunResult:
     """Run SLAM over a log and write every result file into ``out_dir``.
 
@@ -157,8 +159,12 @@ def run_log(
     or growing local maps. ``fixes`` (a :class:`~vorslam.fixes.Fixes` or a fix file,
     :func:`vorslam.io.fixes.read_fixes`) are absolute positions in a frame of their own:
     they become position factors of the graph (README, *Absolute fixes*); a resumed run
-    needs the same fixes again.
+    needs the same fixes again. ``map_state`` continues the map of a saved state with this
+    log (a new session: :meth:`vorslam.pipeline.SLAM.start_session`); the saved
+    configuration is used.
     """
+    if sum(x is not None for x in (resume, localize, map_state)) > 1:
+        raise ValueError("resume, localize and map_state exclude each other")
     if fixes is not None and not isinstance(fixes, Fixes):
         from vorslam.io.fixes import read_fixes
 
@@ -169,7 +175,7 @@ def run_log(
         check_file_target(save, "--save")
     options = options or LogOptions()
     reader = open_log(log_path, options)
-    state_path = resume or localize
+    state_path = resume or localize or map_state
     saved = load_state(state_path) if state_path else None
     identity = log_identity(open_log(log_path, options)) if (save or resume) else None
     if resume and saved is not None and identity is not None:
@@ -186,7 +192,7 @@ def run_log(
         return _run_log(log_path, out, config, options, reader, saved, identity, total,
                         stop_after=stop_after, oracle=oracle, progress=progress,
                         handle_sigterm=handle_sigterm, save=save, resume=resume,
-                        localize=localize, fixes=fixes)
+                        localize=localize, fixes=fixes, map_state=map_state)
 
 
 def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOptions,
@@ -194,18 +200,21 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
              stop_after: int | None, oracle: Oracle | None,
              progress: Callable[[Progress], None] | None, handle_sigterm: bool,
              save: str | Path | None, resume: str | Path | None,
-             localize: str | Path | None, fixes: Fixes | None = None) -> RunResult:
+             localize: str | Path | None, fixes: Fixes | None = None,
+             map_state: str | Path | None = None) -> RunResult:
     """:func:`run_log` once the output directory is locked and cleared."""
     started = time.perf_counter()
     started_cpu = time.process_time()
     if saved is not None:
-        config = config_from_toml(saved.config_toml, str(resume or localize))
+        config = config_from_toml(saved.config_toml, str(resume or localize or map_state))
     slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle, fixes=fixes)
     resume_after = -1
     if saved is not None:
         slam.load_state_dict(saved.slam)
         if localize:
             slam.start_localization()
+        elif map_state:
+            slam.start_session()
         else:
             resume_after = slam.last_index
     atomic_write_text(out / "config.toml", dump_config(config))
@@ -249,6 +258,9 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
                 raise Interrupted()
             if stop_after is not None and scan.index >= stop_after:
                 break
+            offset = getattr(slam, "index_offset", 0)
+            if offset:  # a continued map: the new log's scans are numbered on
+                scan = dataclasses.replace(scan, index=scan.index + offset)
             if scan.index <= resume_after:
                 # Processed before the state was saved: only the occupancy grid, which is
                 # not part of the state, still needs the scan (at its published pose).
@@ -318,6 +330,7 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
                        warnings=warnings, log_notes=list(reader.meta.notes),
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
+                       continued_map=str(map_state) if map_state else None,
                        saved_state=str(save) if save and not any(
                            "--save" in p for p in problems) else None)
         try:
@@ -370,8 +383,9 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
     grid_indices: list[int] = []
     grid_poses = np.zeros((0, 3))
     if drawn_poses:
-        grid_indices = list(drawn_poses)
-        grid_poses = np.array([drawn_poses[i] for i in grid_indices]).reshape(-1, 3)
+        offset = getattr(slam, "index_offset", 0)
+        grid_indices = [i - offset for i in drawn_poses]
+        grid_poses = np.array([drawn_poses[i + offset] for i in grid_indices]).reshape(-1, 3)
     if final is not None:
         # The graph's answer for every scan, loops included, is known only at the end;
         # trajectory_online.tum keeps what the run estimated at each scan.
@@ -380,7 +394,8 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
         if covariances is not None:
             write_pose_covariance_csv(out / "pose_covariance.csv", final[0], covariances)
         if drawn_poses is not None:
-            grid_indices, grid_poses = list(slam.scan_indices), final[1]
+            offset = getattr(slam, "index_offset", 0)
+            grid_indices, grid_poses = [i - offset for i in slam.scan_indices], final[1]
             map_source = "final"
     else:
         online = (out / "trajectory_online.tum").read_text(encoding="utf-8")
@@ -413,7 +428,7 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
         "log": str(reader.path) if hasattr(reader, "path") else "",
         "method": config.pipeline.method,
         "interrupted": interrupted,
-        "scans": slam.steps_done,
+        "scans": slam.steps_done - getattr(slam, "steps_before_session", 0),
         "last_step": slam.last_index,
         "features": slam.num_features,
         "counts": dict(slam.counters),

@@ -46,6 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--fixes", metavar="FILE",
                         help="absolute position fixes (t x y [sigma] lines, or TUM) in a "
                              "metric frame of their own: position factors of the graph")
+    continuing.add_argument("--map", metavar="STATE", dest="map_state",
+                            help="continue the map of STATE with this log (a new session: "
+                                 "relocalised against the map near the log's odometry start, "
+                                 "then mapping goes on); --save writes the merged map")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     add_config_options(parser)
     add_log_options(parser)
@@ -128,9 +132,10 @@ def run(args: argparse.Namespace) -> int:
     from vorslam.errors import VorSLAMError
     from vorslam.runner import run_log
 
-    if (args.resume or args.localize) and (args.config or args.set or args.method
+    if (args.resume or args.localize or args.map_state) and (args.config or args.set or args.method
                                            or args.refine is not None):
-        raise VorSLAMError("--resume/--localize use the configuration saved in the state: "
+        raise VorSLAMError("--resume/--localize/--map use the configuration saved in the "
+                           "state: "
                            "drop --config, --set, --method and --refine")
     config = config_from_args(args)
     overrides = {}
@@ -147,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_log(args.log, args.output, config, log_options(args),
                          stop_after=args.stop_after, progress=progress, save=args.save,
-                         resume=args.resume, localize=args.localize, fixes=args.fixes)
+                         resume=args.resume, localize=args.localize, fixes=args.fixes,
+                         map_state=args.map_state)
     finally:
         progress.close()
     summary = result.summary
@@ -175,8 +181,8 @@ def run(args: argparse.Namespace) -> int:
               "tracking_losses)")
     segments = summary.get("segments") or {}
     if segments.get("enabled") and segments.get("count", 0) > 1:
-        print(f"{segments['count']} map segments, {segments['joined']} joined, "
-              f"{segments['components']} apart at the end (segments.csv)")
+        print(f"{segments['count']} map segments, {segments['joined']} joined; "
+              f"{segments['components']} separate part(s) at the end (segments.csv)")
     fix_frame = backend.get("fix_frame")
     if fix_frame:
         print(f"fixes' frame: the map at ({fix_frame[0]:.2f} m, {fix_frame[1]:.2f} m, "
