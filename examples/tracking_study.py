@@ -18,7 +18,10 @@ set-ups:
     (``--fix-outage``), loop closure and relocalisation off: the segments can be joined by
     the fixes alone;
 ``RTK 20 %``
-    the same with σ = 0.05 m (RTK-grade fixes, as in Zhang et al. 2020).
+    the same with σ = 0.05 m (RTK-grade fixes, as in Zhang et al. 2020);
+``… bridged``
+    ``backend.bridge_gaps = true``: the blackout keeps its dead-reckoned motion as a factor
+    with an inflated covariance (run on the blackout only: nothing else changes).
 
 Prints a Markdown table: per world, set-up and condition, the mean final ATE (RMSE of
 ``trajectory.tum`` against the truth, no alignment: the map frame is the true start), the
@@ -81,7 +84,11 @@ def main() -> None:
     fixes_only = with_overrides(Config(), {**base, "loops.enabled": False,
                                            "backend.relocalise_scans": 0})
     setups["fixes 20 %"] = setups["RTK 20 %"] = fixes_only
+    bridged = {"backend.bridge_gaps": True}
+    setups["segments, bridged"] = with_overrides(setups["segments"], bridged)
+    setups["fixes 20 %, bridged"] = with_overrides(fixes_only, bridged)
     fix_sigma = {"fixes 20 %": 0.5, "RTK 20 %": 0.05}
+    only_blackout = {"segments, bridged", "fixes 20 %, bridged"}
     print("| world | set-up | condition | final ATE (m) | ratio to undisturbed | losses found "
           "| segments joined |")
     print("|---|---|---|---|---|---|---|")
@@ -102,8 +109,12 @@ def main() -> None:
                         write_simulation(simulation, sim_dir)
                         fix_files[setup] = sim_dir / f"fixes_{sigma:g}.txt"
                         write_fixes(fix_files[setup], simulation.fixes)
+                    fix_files["fixes 20 %, bridged"] = fix_files["fixes 20 %"]
                     for setup, config in setups.items():
-                        out = sim_dir / setup.replace(" ", "_").replace("%", "pc")
+                        if setup in only_blackout and "blackout" not in condition:
+                            continue
+                        out = sim_dir / setup.replace(" ", "_").replace("%", "pc").replace(
+                            ",", "")
                         result = run_log(sim_dir / "log.clf", out, config,
                                          fixes=fix_files.get(setup), handle_sigterm=False)
                         joins: Counter = Counter()
@@ -114,9 +125,12 @@ def main() -> None:
                             (final_ate(out, sim_dir), len(result.summary["tracking_losses"]),
                              joins))
             for setup in setups:
-                plain = [r[0] for r in results[(setup, "undisturbed")]]
+                reference = setup.replace(", bridged", "")  # the undisturbed runs are alike
+                plain = [r[0] for r in results[(reference, "undisturbed")]]
                 for condition in conditions:
-                    rows = results[(setup, condition)]
+                    rows = results.get((setup, condition))
+                    if rows is None:
+                        continue
                     ate = [r[0] for r in rows]
                     ratio = ("-" if condition == "undisturbed" else
                              f"{np.mean(np.divide(ate, plain)):.2f}")

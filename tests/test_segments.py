@@ -236,6 +236,12 @@ def test_segments_csv_on_a_blackout(worlds_dir, tmp_path):
     assert summary["segments"] == {"enabled": True, "count": 2, "joined": 0,
                                    "by": {NOT_JOINED: 1}, "components": 2}
     assert summary["backend"]["factors"]["segment_prior"] == 1
+    # bridged: the gap keeps its dead-reckoned motion, so the segment starts tied
+    bridged = run_log(sim / "log.clf", tmp_path / "bridged",
+                      _config(**{"backend.bridge_gaps": True}), handle_sigterm=False)
+    assert (tmp_path / "bridged" / "segments.csv").read_text().splitlines()[2] == (
+        "1,20,39,end_of_log,odometry,20,0,0,0")
+    assert "segment_prior" not in bridged.summary["backend"]["factors"]
     # the EKF alone has no segments: it says so, and writes no segments.csv
     ekf = run_log(sim / "log.clf", tmp_path / "ekf", _config(**{"backend.kind": "ekf"}),
                   handle_sigterm=False)

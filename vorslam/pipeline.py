@@ -295,6 +295,7 @@ class SLAM:
         self._loss_pending = None  # a tracking loss the graph has not split at yet
         self._inflate_pending = False
         self._loss_start = -1  # the scan the pending loss's segment starts at
+        self._loss_wheel = False
         self._failed_since: int | None = None  # first scan of the current odometry failures
         self._landmark_node: dict[int, int] = {}  # feature id -> the node that made it
         self._step_timestamp = 0.0
@@ -429,7 +430,17 @@ class SLAM:
             self.segments.start(index, node, "end_of_session")
             self._session_pending = False
         elif self._loss_pending is not None and self._starts_segment(index):
-            node = back_end.add_segment_start(index, ekf.robot)
+            cfg = self.config.backend
+            if (self._loss_pending.reason == "scan_gap" and cfg.bridge_gaps
+                    and self._loss_wheel):
+                inflation = np.diag([cfg.loss_inflation_xy**2, cfg.loss_inflation_xy**2,
+                                     cfg.loss_inflation_theta**2])
+                node = back_end.add_motion(index, self._last_increment,
+                                           self._last_increment_cov + inflation, ekf.robot)
+                current = self.segments.current
+                self._segment_joined(current, current - 1, "odometry", index)
+            else:
+                node = back_end.add_segment_start(index, ekf.robot)
         else:
             node = back_end.add_motion(index, self._last_increment, self._last_increment_cov,
                                        ekf.robot)
@@ -696,6 +707,7 @@ class SLAM:
             self._failed_since = int(scan.index)
         if loss is not None and self._segmenting:
             self._loss_pending = loss
+            self._loss_wheel = wheel is not None  # the wheel odometry saw the gap through
             # The scan a kidnapped robot lands on may fail to register without contradicting
             # the guess (in a corridor it slides along), and the monitor reports the kidnap
             # from the first contradicting scan: the segment starts at the failures leading
@@ -1388,6 +1400,7 @@ class SLAM:
             "fixes_used": sorted(self.fix_pairing.used) if self.fix_pairing else [],
             "loss_pending": None if self._loss_pending is None else self._loss_pending.step,
             "loss_start": self._loss_start, "failed_since": self._failed_since,
+            "loss_wheel": self._loss_wheel,
             "inflate_pending": self._inflate_pending}))
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
@@ -1466,6 +1479,7 @@ class SLAM:
             self._inflate_pending = bool(recovery["inflate_pending"])
             self._loss_start = int(recovery["loss_start"])
             self._failed_since = recovery["failed_since"]
+            self._loss_wheel = bool(recovery.get("loss_wheel", False))
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]

@@ -214,6 +214,9 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
         if localize:
             slam.start_localization()
         elif map_state:
+            if not hasattr(slam, "start_session"):
+                raise ConfigError("pipeline.method", "continuing a map (--map) needs an EKF "
+                                                     "method with the factor graph")
             slam.start_session()
         else:
             resume_after = slam.last_index

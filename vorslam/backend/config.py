@@ -82,6 +82,13 @@ class BackendConfig:
             "against 0.03 m)")
     loss_inflation_theta: float = param(
         0.2, unit="rad", min=0.0, doc="... and this to its heading")
+    bridge_gaps: bool = param(
+        False, unit="",
+        doc="a scan gap the wheel odometry went on through keeps its dead-reckoned motion as "
+            "a factor, its covariance grown by loss_inflation_*: the new segment starts tied "
+            "to the old one ('odometry'; arched corridor, 10 s blackout, fixes only in the "
+            "first and last 20 %: final ATE 0.12 m bridged, 1.25 m not); off: no motion "
+            "factor across any loss")
     relocalise_scans: int = param(
         10, unit="scans", min=0,
         doc="the first this many scans of a new segment are each registered against the "
