@@ -571,7 +571,7 @@ class SLAM:
         map_points, _ = self.local_maps.all_world_points(back_end.landmark_estimates(ids), ids)
         half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
         found = relocalise(points_robot, map_points, back_end.pose(node), half,
-                           self.config.loops, scan.laser_pose[:2])
+                           self.config.loops, scan.laser_pose[:2], cfg.relocalise_max_range)
         if not isinstance(found, Relocalisation):
             self.counters[f"relocalise_{found}"] += 1
             return

@@ -46,13 +46,19 @@ def _subsample(points: np.ndarray, count: int) -> np.ndarray:
 
 def relocalise(scan_points: np.ndarray, map_points: np.ndarray, predicted: np.ndarray,
                half_width: np.ndarray, config: LoopConfig,
-               sensor_origin: np.ndarray | None = None) -> Relocalisation | str:
+               sensor_origin: np.ndarray | None = None,
+               max_range: float = 0.0) -> Relocalisation | str:
     """Where the scan ``scan_points`` ``(N, 2)`` (robot frame, m) lies in the map
     ``map_points`` ``(M, 2)`` (map frame, m), searched within ``predicted ± half_width``
     (``(3,)`` each, m and rad): a :class:`Relocalisation`, or why not (``too_few_points``,
-    ``low_score``, ``ambiguous``, ``registration_failed``, ``low_overlap``, ``high_rms``)."""
+    ``low_score``, ``ambiguous``, ``registration_failed``, ``low_overlap``, ``high_rms``).
+    With ``max_range`` > 0 only the scan's points within that distance (m) of the robot
+    are used: the likelihood field covers what they can reach, and outdoors a 30 m reach
+    made one attempt cost a second."""
     cfg = config
     scan_points = np.asarray(scan_points, dtype=float).reshape(-1, 2)
+    if max_range > 0.0:
+        scan_points = scan_points[np.hypot(scan_points[:, 0], scan_points[:, 1]) <= max_range]
     map_points = np.asarray(map_points, dtype=float).reshape(-1, 2)
     predicted = np.asarray(predicted, dtype=float).reshape(3)
     half = np.maximum(np.asarray(half_width, dtype=float).reshape(3),

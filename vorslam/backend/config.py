@@ -100,6 +100,11 @@ class BackendConfig:
             "correlative search and acceptance tests; not a global search)")
     relocalise_theta: float = param(
         1.0, unit="rad", min=0.0, doc="... and of its headings")
+    relocalise_max_range: float = param(
+        10.0, unit="m", min=0.0,
+        doc="only the scan's points within this range are registered (the search's field "
+            "covers what they reach: on the Freiburg campus an attempt with every point "
+            "took 1.2 s of CPU; 0 = all)")
 
     # The paper's method is the EKF alone.
     PAPER: ClassVar[dict] = {"kind": "ekf"}
