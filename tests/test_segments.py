@@ -355,3 +355,29 @@ def test_a_second_session_continues_the_saved_map(worlds_dir, tmp_path):
     third = run_log(second_log, tmp_path / "third", config, map_state=tmp_path / "merged.npz",
                     handle_sigterm=False, stop_after=5)
     assert third.summary["segments"]["count"] == 3
+
+
+def test_relocalisation_finds_a_scan_in_a_map_and_refuses_an_empty_one(worlds_dir):
+    """A scan of the column hall against a map made of the other scans of the run (not its
+    neighbours), from a dead-reckoned pose 1.5 m and 0.5 rad off: found at the true pose;
+    against a map with nothing near, refused."""
+    from vorslam.geometry import transform_points
+    from vorslam.loops.config import LoopConfig
+    from vorslam.relocalise import Relocalisation, relocalise
+    from vorslam.sim.simulate import simulate
+    from vorslam.sim.world import load_world
+
+    run = simulate(load_world(worlds_dir / "column_hall.geojson"), 5, steps=30)
+    map_points = np.concatenate([transform_points(run.poses_true[k], run.scans[k].points_robot())
+                                 for k in range(30) if abs(k - 10) > 2])
+    truth = run.poses_true[10]
+    guess = compose(truth, np.array([1.2, -0.9, 0.5]))
+    found = relocalise(run.scans[10].points_robot(), map_points, guess,
+                       np.array([3.0, 3.0, 1.0]), LoopConfig())
+    assert isinstance(found, Relocalisation), found
+    assert np.hypot(*(found.pose[:2] - truth[:2])) < 0.05
+    assert abs(found.pose[2] - truth[2]) < math.radians(1.0)
+    assert np.all(np.linalg.eigvalsh(found.covariance) > 0)
+    far = relocalise(run.scans[10].points_robot(), map_points + 100.0, guess,
+                     np.array([3.0, 3.0, 1.0]), LoopConfig())
+    assert far == "too_few_points"

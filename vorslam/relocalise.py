@@ -21,6 +21,7 @@ import numpy as np
 
 from scanmatch import Target, match_target
 from vorslam.geometry import rotation, transform_points
+from vorslam.loops.closer import voxel_subsample
 from vorslam.loops.config import LoopConfig
 from vorslam.loops.search import LikelihoodField, SearchWindow, correlative_search
 
@@ -63,6 +64,9 @@ def relocalise(scan_points: np.ndarray, map_points: np.ndarray, predicted: np.nd
     predicted = np.asarray(predicted, dtype=float).reshape(3)
     half = np.maximum(np.asarray(half_width, dtype=float).reshape(3),
                       [cfg.search_resolution, cfg.search_resolution, 0.0])
+    # One point per voxel, as the loop closer's submaps (ICP's target pairs badly with
+    # many overlapping scans' raw points: 11 % of a scan paired on the column hall).
+    map_points = voxel_subsample(map_points, cfg.submap_voxel)
     if len(scan_points) < cfg.min_points or len(map_points) < cfg.min_points:
         return "too_few_points"
     source = _subsample(scan_points, cfg.search_max_points)
