@@ -8,8 +8,8 @@ odometry (``pipeline.predict_source = "scanmatch"``: the kidnap test needs it). 
 set-ups:
 
 ``segments``
-    the default configuration: a loss starts a new map segment, which relocalisation,
-    loops or re-observed features may join to the old one;
+    the default configuration: a loss starts a new map segment, which loops or
+    re-observed features may join to the old one (relocalisation is off by default);
 ``no segments``
     ``backend.segments = false``: the scans after the loss are forced into the old map
     (what the system did before segments);

@@ -302,6 +302,7 @@ class SLAM:
         self.index_offset = 0  # added to a continued map's new scans (start_session)
         self.steps_before_session = 0
         self._session_pending = False
+        self._relocalised: tuple[int, np.ndarray] | None = None  # the last find, unconfirmed
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -574,6 +575,19 @@ class SLAM:
                            self.config.loops, scan.laser_pose[:2], cfg.relocalise_max_range)
         if not isinstance(found, Relocalisation):
             self.counters[f"relocalise_{found}"] += 1
+            return
+        # Two finds must agree with the segment's own motion between them: in a repetitive
+        # place (a corridor's arches) a scan at the old map's frontier fits one bay back,
+        # and that alias jumps from bay to bay as the robot drives into unmapped corridor.
+        previous, self._relocalised = self._relocalised, (node, found.pose.copy())
+        if previous is None or previous[0] < record.first_node:
+            self.counters["relocalise_unconfirmed"] += 1
+            return
+        moved = relative(back_end.pose(previous[0]), back_end.pose(node))
+        found_moved = relative(previous[1], found.pose)
+        if (np.hypot(*(moved[:2] - found_moved[:2])) > cfg.relocalise_agreement_xy
+                or abs(wrap_angle(moved[2] - found_moved[2])) > cfg.relocalise_agreement_theta):
+            self.counters["relocalise_inconsistent"] += 1
             return
         poses = back_end.poses()
         others = np.array([n for n in range(node)
@@ -1401,6 +1415,8 @@ class SLAM:
             "loss_pending": None if self._loss_pending is None else self._loss_pending.step,
             "loss_start": self._loss_start, "failed_since": self._failed_since,
             "loss_wheel": self._loss_wheel,
+            "relocalised": (None if self._relocalised is None else
+                            [self._relocalised[0], *self._relocalised[1].tolist()]),
             "inflate_pending": self._inflate_pending}))
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
@@ -1480,6 +1496,9 @@ class SLAM:
             self._loss_start = int(recovery["loss_start"])
             self._failed_since = recovery["failed_since"]
             self._loss_wheel = bool(recovery.get("loss_wheel", False))
+            found = recovery.get("relocalised")
+            self._relocalised = (None if found is None
+                                 else (int(found[0]), np.array(found[1:], dtype=float)))
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]

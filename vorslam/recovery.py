@@ -16,6 +16,9 @@ new one, with no motion factor across the loss and a weak prior of its own
     a scan of the new segment registered against the older segments' dense map
     (:mod:`vorslam.relocalise`, within a window around the dead-reckoned pose), added as a
     loop factor;
+``odometry``
+    with ``backend.bridge_gaps``, a scan gap the wheel odometry went on through keeps its
+    motion as a factor with an inflated covariance;
 ``fixes``
     absolute position fixes: every segment whose fixes fix its pose in the fixes' frame
     (at least ``alignment.min_pairs`` of them spread over ``alignment.min_baseline``) is
@@ -57,9 +60,10 @@ class Segment:
         first_node: the back end's index of that node.
         last_scan: log index of its last processed scan (-1 while it has none).
         ended: the loss reason that ended it (``odometry_failed``, ``scan_gap``,
-            ``kidnap``) or ``end_of_log``.
-        joined_by: how it was first tied to an earlier segment (``loop``, ``map``,
-            ``fixes``) or ``not_joined``.
+            ``kidnap``), ``end_of_session`` (a saved map continued by a new log) or
+            ``end_of_log``.
+        joined_by: how it was first tied to an earlier segment (``relocalised``, ``loop``,
+            ``map``, ``fixes``, ``odometry`` for a bridged scan gap) or ``not_joined``.
         joined_at: the scan at which that happened (-1: never).
         joined_to: the earliest segment it was then tied to (-1: none).
     """

@@ -90,16 +90,26 @@ class BackendConfig:
             "first and last 20 %: final ATE 0.12 m bridged, 1.25 m not); off: no motion "
             "factor across any loss")
     relocalise_scans: int = param(
-        10, unit="scans", min=0,
+        0, unit="scans", min=0,
         doc="the first this many scans of a new segment are each registered against the "
-            "older segments' dense map until one is found (a loop factor then joins them: "
-            "'relocalised'); 0 = off")
+            "older segments' dense map until two finds agree (a loop factor then joins "
+            "them: 'relocalised'); 0 = off, the default: in the arched corridor's kidnaps "
+            "every find was refused as ambiguous or, once accepted, wrong (two bays of "
+            "arches back, the same over two scans); 10 is a reasonable value where places "
+            "are distinct")
     relocalise_xy: float = param(
         3.0, unit="m", min=0.0,
         doc="half width of that search around the dead-reckoned pose (the loop closer's "
             "correlative search and acceptance tests; not a global search)")
     relocalise_theta: float = param(
         1.0, unit="rad", min=0.0, doc="... and of its headings")
+    relocalise_agreement_xy: float = param(
+        0.1, unit="m", min=0.0,
+        doc="a relocalisation is taken only when two finds agree with the segment's own "
+            "motion between them to this ...")
+    relocalise_agreement_theta: float = param(
+        0.035, unit="rad", min=0.0, doc="... and this (a single find in the arched "
+                                         "corridor's arches fitted one bay back)")
     relocalise_max_range: float = param(
         10.0, unit="m", min=0.0,
         doc="only the scan's points within this range are registered (the search's field "

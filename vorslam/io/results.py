@@ -206,9 +206,10 @@ SEGMENT_COLUMNS = ("segment", "first_scan", "last_scan", "ended", "joined_by", "
 
 def write_segments_csv(path: str | Path, rows: list[dict]) -> None:
     """``segments.csv``: per map segment its first and last scan (log indices), how it
-    ended (a tracking-loss reason or ``end_of_log``), how, at which scan and to which
-    earlier segment it was first joined (``loop``, ``map``, ``fixes``; ``not_joined``, -1,
-    -1), its fix factors and ``component``: the smallest segment it is tied to at the end."""
+    ended (a tracking-loss reason, ``end_of_session`` or ``end_of_log``), how, at which scan
+    and to which earlier segment it was first joined (``relocalised``, ``loop``, ``map``,
+    ``fixes``, ``odometry``; ``not_joined``, -1, -1), its fix factors and ``component``: the
+    smallest segment it is tied to at the end."""
     lines = [",".join(SEGMENT_COLUMNS)]
     for row in rows:
         lines.append(",".join(str(row[k]) for k in (
