@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from vorslam.cli.common import add_config_options, add_log_options, config_from_args, log_options
@@ -15,7 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run SLAM over LOG (CARMEN .clf/.log/.gfs.log[.gz], URG-04LX .dat, "
                     "ROS bag) and write trajectory.tum, pose_covariance.csv, features.csv, "
                     "associations.csv, local_maps.npz, cells.geojson, map.pgm/map.yaml, "
-                    "config.toml and summary.json into DIR. Ctrl-C or SIGTERM stops the run "
+                    "segments.csv (map segments after tracking losses), config.toml and "
+                    "summary.json into DIR. Ctrl-C or SIGTERM stops the run "
                     "and still writes what was finished.")
     parser.add_argument("log", metavar="LOG", help="the laser log")
     parser.add_argument("-o", "--output", required=True, metavar="DIR",
@@ -41,6 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             help="localization only on the map of STATE: no new features, "
                                  "no local-map growth (the log must start where the mapping "
                                  "run started)")
+    parser.add_argument("--fixes", metavar="FILE",
+                        help="absolute position fixes (t x y [sigma] lines, or TUM) in a "
+                             "metric frame of their own: position factors of the graph")
+    continuing.add_argument("--map", metavar="STATE", dest="map_state",
+                            help="continue the map of STATE with this log (a new session: "
+                                 "relocalised against the map near the log's odometry start, "
+                                 "then mapping goes on); --save writes the merged map")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     add_config_options(parser)
     add_log_options(parser)
@@ -123,9 +132,10 @@ def run(args: argparse.Namespace) -> int:
     from vorslam.errors import VorSLAMError
     from vorslam.runner import run_log
 
-    if (args.resume or args.localize) and (args.config or args.set or args.method
+    if (args.resume or args.localize or args.map_state) and (args.config or args.set or args.method
                                            or args.refine is not None):
-        raise VorSLAMError("--resume/--localize use the configuration saved in the state: "
+        raise VorSLAMError("--resume/--localize/--map use the configuration saved in the "
+                           "state: "
                            "drop --config, --set, --method and --refine")
     config = config_from_args(args)
     overrides = {}
@@ -142,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_log(args.log, args.output, config, log_options(args),
                          stop_after=args.stop_after, progress=progress, save=args.save,
-                         resume=args.resume, localize=args.localize)
+                         resume=args.resume, localize=args.localize, fixes=args.fixes,
+                         map_state=args.map_state)
     finally:
         progress.close()
     summary = result.summary
@@ -168,6 +179,14 @@ def run(args: argparse.Namespace) -> int:
         more = f" and {len(losses) - 5} more" if len(losses) > 5 else ""
         print(f"tracking lost {len(losses)} time(s): {where}{more} (summary.json, "
               "tracking_losses)")
+    segments = summary.get("segments") or {}
+    if segments.get("enabled") and segments.get("count", 0) > 1:
+        print(f"{segments['count']} map segments, {segments['joined']} joined; "
+              f"{segments['components']} separate part(s) at the end (segments.csv)")
+    fix_frame = backend.get("fix_frame")
+    if fix_frame:
+        print(f"fixes' frame: the map at ({fix_frame[0]:.2f} m, {fix_frame[1]:.2f} m, "
+              f"{math.degrees(fix_frame[2]):.1f} deg) in it")
     bad = (summary.get("log_stats") or {}).get("bad_lines", 0)
     if bad:
         print(f"--lenient: {bad} bad lines skipped (each with its line in summary.json, "
