@@ -948,7 +948,11 @@ class SLAM:
                 self._reanchor()
             except RuntimeError as exc:
                 self._drop_back_end(exc)
-        if self.ekf is not None and self.ekf.num_features:
+        if self.joiner is not None:  # a chain of bounded joined maps stays after the end
+            table = self.feature_table()
+            if len(table["ids"]):
+                self.local_maps.repartition(table["features"], table["ids"])
+        elif self.ekf is not None and self.ekf.num_features:
             self.local_maps.repartition(self.ekf.features(), self.ekf.ids)
         if self.loops is not None:
             stats = self.loops.stats
@@ -1369,12 +1373,15 @@ class SLAM:
         for row in rows or []:
             if row.decision == REJECTED:
                 self.counters["rejected"] += 1
-        pose, pose_cov = ((self.ekf.robot, self.ekf.robot_covariance) if self.joiner is None
-                          else self.joiner.robot_in_world(self.ekf))
+        if self.joiner is None:
+            pose, pose_cov = self.ekf.robot, self.ekf.robot_covariance
+        else:  # the open local map joined: the answer the full EKF would give
+            with self.timer("map_joining"):
+                pose, pose_cov = self.joiner.robot_joined(self.ekf)
         return StepRecord(
             index=scan.index, timestamp=scan.timestamp, stamp=scan.stamp,
             pose=pose, pose_covariance=pose_cov,
-            skipped=skipped, associations=rows or [], features=self.ekf.num_features,
+            skipped=skipped, associations=rows or [], features=self.num_features,
         )
 
     # ------------------------------------------------------------------ saving
@@ -1402,6 +1409,11 @@ class SLAM:
         if self.back_end is not None:
             state.update({f"backend/{k}": v for k, v in self.back_end.state_dict().items()})
         state.update({f"tracking/{k}": v for k, v in self.tracking.state_dict().items()})
+        if self.joiner is not None:  # map joining: the closed local maps and their dense maps
+            state.update({f"joiner/{k}": v for k, v in self.joiner.state_dict().items()})
+            state.update({f"joined_dense/{k}": v
+                          for k, v in self._joined_dense.state_dict().items()})
+            state["pipeline/local_travel"] = np.array(self._local_travel)
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
@@ -1475,6 +1487,15 @@ class SLAM:
             self.back_end = None
         if self.loops is not None:
             self.loops.back_end = self.back_end
+        joiner = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("joiner/")}
+        self.joiner, self._joined_dense, self._local_travel = None, None, 0.0
+        if joiner:
+            self.joiner = MapJoiner.from_state_dict(joiner, self._descriptors_compatible,
+                                                    self._join_config())
+            dense = {k.split("/", 1)[1]: v for k, v in state.items()
+                     if k.startswith("joined_dense/")}
+            self._joined_dense = LocalMaps.from_state_dict(dense, self.config.local_maps)
+            self._local_travel = float(state["pipeline/local_travel"])
         if "pipeline/scan_indices" in state:
             self.scan_indices = [int(v) for v in state["pipeline/scan_indices"]]
             self.scan_stamps = [str(v) for v in state["pipeline/scan_stamps"]]
@@ -1563,8 +1584,12 @@ class SLAM:
     # ------------------------------------------------------------------ results
     @property
     def num_features(self) -> int:
-        """Features in the map."""
-        return 0 if self.ekf is None else self.ekf.num_features
+        """Features in the map (with map joining: the joined maps' and the open local
+        map's, whose duplicates of joined features count until its join removes them)."""
+        open_map = 0 if self.ekf is None else self.ekf.num_features
+        if self.joiner is None:
+            return open_map
+        return open_map + sum(ekf.num_features for ekf in self.joiner.maps)
 
     def feature_table(self) -> dict[str, np.ndarray]:
         """The map: ids ``(n,)``, features ``(n, 3)`` world frame, marginal stds ``(n, 3)``,
@@ -1575,6 +1600,13 @@ class SLAM:
                     "angle": np.zeros(0)}
         # With map joining the map is the closed local maps and the open one joined (the
         # filter itself is left alone: that join is done again when the local map closes).
+        if self.joiner is not None and self.joiner.max_features:
+            # A chain of bounded joined maps: each feature's world marginal, no dense joint.
+            ids, features, covs = self.joiner.world_table(self.ekf)
+            std = np.sqrt(np.maximum(np.diagonal(covs, axis1=1, axis2=2), 0.0))
+            kinds, angles, _ = self._descriptor_arrays(ids)
+            return {"ids": ids, "features": features, "std": std, "kind": kinds,
+                    "angle": angles}
         ekf = self.ekf if self.joiner is None else self.joiner.joined(self.ekf)[0]
         covs = ekf.feature_covariances()
         if self._smoothing and self.back_end.final is not None and ekf.num_features:
@@ -1622,10 +1654,8 @@ class SLAM:
             return  # the run never closed a local map: it is the global map already
         with self.timer("map_joining"):
             if self.joiner is None:
-                assoc = self.config.association
                 self.joiner = MapJoiner(cfg.map_joining, self._descriptors_compatible,
-                                        JoinConfig(gate_probability=cfg.join_gate_probability,
-                                                   max_nodes=assoc.jcbb_max_nodes))
+                                        self._join_config(), cfg.join_max_features)
                 self._joined_dense = LocalMaps(self.config.local_maps)
             merged = self.joiner.add(self.ekf)
             if final:
@@ -1641,6 +1671,12 @@ class SLAM:
             self._joined_dense.absorb(self.local_maps, merged)
             self.counters["local_maps_closed"] += 1
             self.counters["map_joining_pairs"] += len(merged)
+            if final and len(self.joiner.maps) > 1:
+                # Joined maps bounded (ekf.join_max_features): the chain stays, read by
+                # feature_table(); the filter is an empty local map at the last robot.
+                self.ekf = start_local_map(cfg.initial_capacity, first_id=self.joiner.next_id)
+                self.local_maps = self._joined_dense
+                return
             if final:
                 self.ekf = self.joiner.maps[0]
                 self.local_maps = self._joined_dense
@@ -1650,6 +1686,11 @@ class SLAM:
             self.local_maps = LocalMaps(self.config.local_maps)
             self._label_to_feature = {}  # the oracle's corners are new in each local map
             self._local_travel = 0.0
+
+    def _join_config(self) -> JoinConfig:
+        """The joins' joint-compatibility test from the configuration."""
+        return JoinConfig(gate_probability=self.config.ekf.join_gate_probability,
+                          max_nodes=self.config.association.jcbb_max_nodes)
 
     def _descriptors_compatible(self, a: int, b: int) -> bool:
         """Whether features ``a`` and ``b`` may be one corner: same kind, opening angles
