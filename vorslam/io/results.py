@@ -9,11 +9,13 @@ import math
 import os
 import tempfile
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vorslam.errors import LogFormatError
 from vorslam.geometry import yaw_to_quaternion
 
 ASSOCIATION_COLUMNS = ("step", "timestamp", "obs", "x", "y", "phi", "nn", "chosen", "vs", "vb",
@@ -218,6 +220,37 @@ def write_segments_csv(path: str | Path, rows: list[dict]) -> None:
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 # ---------------------------------------------------------------------- readers
+@dataclass(frozen=True)
+class SegmentRow:
+    """One row of ``segments.csv`` (scan indices are log indices; -1: none)."""
+
+    segment: int
+    first_scan: int
+    last_scan: int
+    ended: str
+    joined_by: str
+    joined_at: int
+
+
+def read_segments_csv(path: str | Path) -> list[SegmentRow]:
+    """``segments.csv`` as rows; a malformed row is a :class:`LogFormatError` naming the
+    file and line."""
+    cols = read_csv_columns(path)
+    missing = [c for c in ("segment", "first_scan", "last_scan", "ended", "joined_by",
+                           "joined_at") if c not in cols]
+    if missing:
+        raise LogFormatError(str(path), 1, f"missing column(s) {', '.join(missing)}")
+    rows = []
+    for k in range(len(cols["segment"])):
+        try:
+            rows.append(SegmentRow(int(cols["segment"][k]), int(cols["first_scan"][k]),
+                                   int(cols["last_scan"][k]), str(cols["ended"][k]),
+                                   str(cols["joined_by"][k]), int(cols["joined_at"][k])))
+        except ValueError as exc:
+            raise LogFormatError(str(path), k + 2, f"not a segment row ({exc})") from None
+    return rows
+
+
 def read_csv_columns(path: str | Path) -> dict[str, np.ndarray]:
     """A CSV file with a header as ``{column: (N,) array of str}``."""
     with open(path, encoding="utf-8", newline="") as handle:

@@ -24,7 +24,12 @@ from vorslam.errors import LogFormatError
 from vorslam.geometry import transform_points
 from vorslam.io.logs import iter_lines
 from vorslam.io.maps import read_cells_geojson, read_local_maps_npz
-from vorslam.io.results import read_csv_columns, read_pose_covariance
+from vorslam.io.results import (
+    SegmentRow,
+    read_csv_columns,
+    read_pose_covariance,
+    read_segments_csv,
+)
 from vorslam.io.tum import Trajectory, read_pose_file, read_tum
 
 TRAJECTORY = "trajectory.tum"
@@ -137,6 +142,7 @@ class RunMaps:
         cells: feature id -> ``(K, 2)`` cell outline (world frame), or None without
             ``cells.geojson``.
         missing: names of the optional files that were absent.
+        segments: the map segments (``segments.csv``), or None without it.
     """
 
     features: FeatureTable
@@ -144,6 +150,7 @@ class RunMaps:
     local_maps: dict[int, np.ndarray]
     cells: dict[int, np.ndarray] | None
     missing: tuple[str, ...]
+    segments: list[SegmentRow] | None = None
 
     def local_points_world(self) -> dict[int, np.ndarray]:
         """Feature id -> ``(N, 2)`` its local-map points in the world frame."""
@@ -154,7 +161,7 @@ class RunMaps:
 
 def read_run_maps(run_dir: str | Path) -> RunMaps:
     """Read ``features.csv`` and ``trajectory.tum`` (required) and ``local_maps.npz``,
-    ``cells.geojson`` (optional) from a run directory."""
+    ``cells.geojson``, ``segments.csv`` (optional) from a run directory."""
     run = Path(run_dir)
     if not run.is_dir():
         raise LogFormatError(str(run), 0, "run directory not found")
@@ -173,7 +180,10 @@ def read_run_maps(run_dir: str | Path) -> RunMaps:
         cells = read_cells_geojson(run / "cells.geojson")
     else:
         missing.append("cells.geojson")
-    return RunMaps(features, trajectory, local_maps, cells, tuple(missing))
+    segments = None
+    if (run / "segments.csv").is_file():
+        segments = read_segments_csv(run / "segments.csv")
+    return RunMaps(features, trajectory, local_maps, cells, tuple(missing), segments)
 
 
 @dataclass(frozen=True)

@@ -90,6 +90,7 @@ def draw_partition(
     show_ids: bool = True,
     arrow_length: float | None = None,
     view: Extent | None = None,
+    segments: Sequence | None = None,
 ) -> None:
     """Draw the partition on ``ax`` (world frame, m, equal aspect).
 
@@ -112,6 +113,10 @@ def draw_partition(
         arrow_length: length of the ``phi`` arrows, m (default:
             :func:`bisector_arrow_length` of the view).
         view: ``(xmin, ymin, xmax, ymax)`` shown (default: everything drawn).
+        segments: the map segments (:class:`vorslam.io.results.SegmentRow`, scan indices
+            = rows of ``trajectory``, counted back from its end when the run covered only
+            the last scans); with two or more, each segment's trajectory is drawn in its
+            own colour, its end marked ✕ and the scan where it was joined ○.
     """
     import matplotlib
 
@@ -144,8 +149,11 @@ def draw_partition(
         ax.plot(truth_trajectory[:, 0], truth_trajectory[:, 1], "--", color="0.2", lw=1.0,
                 zorder=3, label="true trajectory")
     if trajectory is not None and len(trajectory):
-        ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:green", lw=1.2, zorder=4,
-                label="estimated trajectory (final)")
+        if segments is not None and len(segments) > 1:
+            draw_segments(ax, trajectory, segments)
+        else:
+            ax.plot(trajectory[:, 0], trajectory[:, 1], "-", color="tab:green", lw=1.2,
+                    zorder=4, label="estimated trajectory (final)")
     if truth_corners is not None and len(truth_corners):
         ax.plot(truth_corners[:, 0], truth_corners[:, 1], "x", color="0.15", ms=4, mew=0.8,
                 zorder=5, label="true corners")
@@ -173,6 +181,39 @@ def draw_partition(
     ax.set_ylim(view[1], view[3])
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
+
+
+def draw_segments(ax: Axes, trajectory: np.ndarray, segments: Sequence) -> None:
+    """The trajectory ``(T, >=2)`` (world frame, m) one colour per map segment, each
+    segment's last pose marked ✕ (labelled with how it ended) and the pose where it was
+    joined ○ (labelled with what joined it)."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab10"]
+    count = len(trajectory)
+    # A run continued on a saved map (--map) writes only its own scans: count from the end.
+    offset = max(0, max(int(s.last_scan) for s in segments) + 1 - count)
+    for k, segment in enumerate(segments):
+        first = max(int(segment.first_scan) - offset, 0)
+        last = min(int(segment.last_scan) - offset, count - 1)
+        if last < first:
+            continue
+        colour = cmap(k % 10)
+        part = trajectory[first:last + 1]
+        ax.plot(part[:, 0], part[:, 1], "-", color=colour, lw=1.2, zorder=4,
+                gid=f"segment_{segment.segment}",
+                label=f"segment {segment.segment}: scans {segment.first_scan}–"
+                      f"{segment.last_scan}")
+        ax.plot(part[-1, 0], part[-1, 1], "x", color=colour, ms=7, mew=1.6, zorder=8,
+                gid=f"segment_{segment.segment}_end",
+                label=f"segment {segment.segment} ended ({segment.ended})")
+        joined = int(segment.joined_at) - offset
+        if segment.joined_by != "not_joined" and 0 <= joined < count:
+            ax.plot(trajectory[joined, 0], trajectory[joined, 1], "o", mfc="none",
+                    color=colour, ms=8, mew=1.4, zorder=8,
+                    gid=f"segment_{segment.segment}_joined",
+                    label=f"segment {segment.segment} joined by {segment.joined_by} at "
+                          f"scan {segment.joined_at}")
 
 
 def draw_feature_ids(ax: Axes, features_world: np.ndarray, ids: Sequence[int],
@@ -319,7 +360,7 @@ def partition_figure(run: RunMaps, truth: SimTruth | None = None, *, ids: str = 
                            if truth is not None and truth.corners is not None else None),
             kinds=run.features.kinds, show_ids=False,
             arrow_length=bisector_arrow_length(views[0]),
-            view=view)
+            view=view, segments=run.segments)
     points = sum(len(p) for p in local_world.values())
     fig.suptitle(title or f"Voronoi partition: {len(run.features.ids)} features, "
                           f"{points} local-map points"
