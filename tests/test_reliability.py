@@ -65,9 +65,11 @@ def test_a_reused_directory_keeps_only_the_new_runs_files(rooms, tmp_path) -> No
     assert run(log, "-o", str(out), "--stop-after", "10", "--method", "nn") == 0
     left = sorted(p.name for p in out.iterdir())
     for name in ("eval.json", "partition.png", "partition.svg", "partition_vsvb.png",
-                 "trajectory_smoothed.tum", "segments.csv", ".summary.json.x1y2.tmp"):
+                 "trajectory_smoothed.tum", ".summary.json.x1y2.tmp"):
         assert name not in left, name
     assert rows(out / "trajectory_online.tum") == 10  # this run's, not the old text
+    # Every graph run writes its segments: this run's table, not the old text.
+    assert (out / "segments.csv").read_text().startswith("segment,first_scan")
     assert (out / "notes.txt").read_text() == "the user's own file\n"
     assert len(read_tum(out / "trajectory.tum")) == 10
     assert json.loads((out / "summary.json").read_text())["scans"] == 10
