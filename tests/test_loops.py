@@ -148,10 +148,7 @@ def test_back_end_beats_the_odometry(loop_world, loop_run):
 
 
 def test_no_loop_against_the_wrong_pilaster(corridor):
-    # The closer alone places its submap's neighbours by the odometry chain: the nearest
-    # three each side, as before the default grew to ten for the factor graph's corrected
-    # poses (with ten the median here is 0.037 m: the drifted far neighbours blur it).
-    run = drive(corridor, LoopConfig(submap_keyframes=3), seed=7)
+    run = drive(corridor, LoopConfig(), seed=7)
     errors = loop_errors(run, corridor.poses_true)
     assert len(errors) >= 5, run.closer.stats
     # A look-alike pilaster is a pitch away; every accepted loop is at the right one.

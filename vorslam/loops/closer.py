@@ -746,12 +746,16 @@ class LoopCloser:
         return chosen
 
     def _submap(self, candidate: int, current: int) -> np.ndarray:
-        """Points ``(M, 2)`` of the candidate and its old chain neighbours, candidate frame."""
+        """Points ``(M, 2)`` of the candidate and its old chain neighbours, candidate frame
+        (``submap_keyframes_graph`` each side when the factor graph places the keyframes,
+        else ``submap_keyframes``)."""
         cfg = self.config
         keyframe = self._keyframes[current]
         poses = self.graph.poses
-        low = max(0, candidate - cfg.submap_keyframes)
-        high = min(current - 1, candidate + cfg.submap_keyframes)
+        neighbours = (cfg.submap_keyframes_graph if self.back_end is not None
+                      else cfg.submap_keyframes)
+        low = max(0, candidate - neighbours)
+        high = min(current - 1, candidate + neighbours)
         parts = []
         for k in range(low, high + 1):
             other = self._keyframes[k]

@@ -50,11 +50,17 @@ class LoopConfig:
             "prediction does not use it ('auto': on when the prediction is wheel odometry; "
             "laser odometry already holds that information)")
     submap_keyframes: int = param(
-        10, unit="keyframes", min=0,
+        3, unit="keyframes", min=0,
         doc="the candidate is matched as a submap with this many chain neighbours each side "
-            "(for overlap: a revisit from another direction sees what farther neighbours "
-            "saw; MIT CSAIL relations 0.238 m with 3, 0.058 m with 6, 0.038 m with 10; "
-            "Intel 910 scans 0.0170, 0.0182, 0.0167 m)")
+            "(for overlap), when the keyframes are placed by the closer's own pose graph "
+            "(odometry and loops: farther neighbours are misplaced by the drift and blur "
+            "the submap; loop-world test, 10 neighbours: loop errors up to 0.16 m)")
+    submap_keyframes_graph: int = param(
+        10, unit="keyframes", min=0,
+        doc="... and when they are placed by the factor graph (backend.kind = graph), whose "
+            "poses hold every corner, registration and loop: a revisit from another "
+            "direction sees what farther neighbours saw (MIT CSAIL relations 0.238 m with "
+            "3, 0.058 m with 6, 0.038 m with 10; Intel 910 scans 0.0170, 0.0182, 0.0167 m)")
     submap_voxel: float = param(0.05, unit="m", min=0.0,
                                 doc="the submap keeps one point per voxel of this edge")
     # ---- search window
