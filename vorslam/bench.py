@@ -29,11 +29,14 @@ def _stats(durations_s: list[float] | np.ndarray) -> dict[str, float]:
 
 @single_threaded_blas()
 def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | None = None,
-                   stop_after: int | None = None) -> dict[str, Any]:
+                   stop_after: int | None = None, window: int | None = None
+                   ) -> dict[str, Any]:
     """Run the whole pipeline over a log in memory; per-stage timings and real-time factor.
 
     ``read`` is the time to parse each scan; the real-time factor is the log's duration
-    over the wall time of reading and processing (no result files are written).
+    over the wall time of reading and processing (no result files are written). With
+    ``window``, ``windows`` also lists every stage's total (s) per ``window`` scans, to
+    show which stage grows with the map.
     """
     started = time.perf_counter()
     started_cpu = time.process_time()
@@ -42,6 +45,21 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     read_times: list[float] = []
     step_times: list[float] = []
     first = last = None
+    windows: list[dict[str, Any]] = []
+    done_before: dict[str, float] = {}
+    window_start = (0, time.process_time())
+
+    def close_window(end: int) -> None:
+        nonlocal done_before, window_start
+        totals = {stage: float(sum(values)) for stage, values in slam.timer.durations.items()}
+        windows.append({"first_scan": window_start[0], "scans": end - window_start[0],
+                        "cpu_s": time.process_time() - window_start[1],
+                        "features": slam.num_features,
+                        "stages_s": {stage: total - done_before.get(stage, 0.0)
+                                     for stage, total in totals.items()}})
+        done_before = totals
+        window_start = (end, time.process_time())
+
     iterator = iter(reader)
     while True:
         t0 = time.perf_counter()
@@ -54,6 +72,10 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
         step_times.append(time.perf_counter() - t1)
         first = scan.timestamp if first is None else first
         last = scan.timestamp
+        if window and len(step_times) % window == 0:
+            close_window(len(step_times))
+    if window and len(step_times) > window_start[0]:
+        close_window(len(step_times))
     wall = time.perf_counter() - started
     cpu = time.process_time() - started_cpu
     duration = (last - first) if first is not None else 0.0
@@ -63,7 +85,8 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
             "real_time_factor": duration / wall if wall > 0 else float("nan"),
             "cpu_s": cpu,
             "real_time_factor_cpu": duration / cpu if cpu > 0 else float("nan"),
-            "stages": stages, "counts": dict(slam.counters)}
+            "stages": stages, "counts": dict(slam.counters),
+            **({"windows": windows} if window else {})}
 
 
 @single_threaded_blas()

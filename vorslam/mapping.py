@@ -178,12 +178,12 @@ class OccupancyGridBuilder:
             free_cells[:, axis] = np.floor((origin[axis] + t * unit[ray, axis])
                                            / self.resolution)
         end_cells = self._cells(ends[hit])
-        origin_cell = self._cells(origin[None, :])[0]
-        low, high = origin_cell.copy(), origin_cell.copy()
-        for cells in (end_cells, free_cells):
-            if len(cells):
-                low = np.minimum(low, cells.min(axis=0))
-                high = np.maximum(high, cells.max(axis=0))
+        # Every ray sample lies on the segment from the origin to its (clipped) end point,
+        # at least half a cell short of it, and floor is monotonic: the cells of the origin
+        # and of every end point bound the scan's box (min/max over the ~10⁵ samples was a
+        # third of a scan's cost).
+        corner_cells = self._cells(np.vstack((origin[None, :], ends)))
+        low, high = corner_cells.min(axis=0), corner_cells.max(axis=0)
         self._ensure(low, high)
         # Each touched cell once: marks in the scan's own box instead of sorting the
         # ~10⁵ ray samples (np.unique was most of a scan's cost).

@@ -20,6 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--method", choices=USER_METHODS,
                         help="association method of the full pipeline")
     parser.add_argument("--stop-after", type=int, metavar="N", help="only the first N scans")
+    parser.add_argument("--window", type=int, metavar="N",
+                        help="also print every stage's total per N scans (does a stage grow "
+                             "with the map?)")
     parser.add_argument("--repeat", type=int, default=3, metavar="R",
                         help="--stage: passes over the scans (median per scan; default 3)")
     parser.add_argument("--json", action="store_true", help="print JSON")
@@ -49,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.stage}: median {result['median_ms']:.3f} ms, p95 "
                   f"{result['p95_ms']:.3f} ms per scan over {result['scans']} scans{beams}")
         return 0
-    result = bench_pipeline(args.log, config, log_options(args), args.stop_after)
+    result = bench_pipeline(args.log, config, log_options(args), args.stop_after, args.window)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -61,4 +64,13 @@ def run(args: argparse.Namespace) -> int:
     for stage, s in result["stages"].items():
         print(f"{stage:16s} {s['calls']:7d} {s['median_ms']:10.3f} {s['p95_ms']:9.3f} "
               f"{s['total_s']:8.2f}")
+    if args.window:
+        names = [n for n in result["stages"] if n not in ("read", "step")]
+        print(f"\nper {args.window} scans, ms per scan:")
+        print(f"{'scans':>11s} {'feat':>5s} {'cpu':>6s} " + " ".join(f"{n[:9]:>9s}" for n in names))
+        for w in result["windows"]:
+            per = 1e3 / max(w["scans"], 1)
+            print(f"{w['first_scan']:5d}-{w['first_scan'] + w['scans']:<5d} {w['features']:5d} "
+                  f"{w['cpu_s'] * per:6.2f} "
+                  + " ".join(f"{w['stages_s'].get(n, 0.0) * per:9.2f}" for n in names))
     return 0
