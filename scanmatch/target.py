@@ -1,9 +1,12 @@
 """A registration target built once and matched many times: voxel map, KD-tree, local lines.
 
 The local line of a target point is the total-least-squares line through its
-``normal_neighbors`` nearest target points within ``normal_radius`` (local PCA). Lines are
-computed lazily, the first time a source point pairs with that target point, and cached,
-so a large map costs only the lines that are used; each is still computed once per target.
+``normal_neighbors`` nearest target points within ``normal_radius`` (local PCA), with a
+least-median search for the dominant line where the neighbourhood may straddle two walls.
+Lines are computed lazily, the first time a source point pairs with that target point, and
+cached, so a large map costs only the lines that are used; each is still computed once per
+target. The fits run in a compiled kernel (:mod:`scanmatch._lines_kernel`);
+:func:`fit_rows_reference` is the same algorithm in array code, its test reference.
 """
 
 from __future__ import annotations
@@ -143,44 +146,74 @@ class Target:
         neighbors = neighbors.reshape(len(indices), k)
         mask = np.isfinite(distances)
         neighbors = np.where(mask, neighbors, 0)
-        gathered = self.points[neighbors]                      # (K, k, 2)
-        fit = _fit(gathered, mask)
-        # The robust search is needed only where the plain fit may straddle two walls: a
-        # neighbourhood that is not thin, or has a point far off the line for its scatter.
-        offset = np.abs(np.einsum("ijc,ic->ij", fit.centred, fit.normal))
-        robust = _MAD_TO_SIGMA * _masked_median(offset, mask)
-        gate = _INLIER_GATE * np.maximum(robust, cfg.sigma_floor)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            thin = fit.minor <= _CLEAN_FLATNESS * fit.major
-        suspect = ~(thin & np.all(~mask | (offset <= gate[:, None]), axis=1))
-        if np.any(suspect):
-            mask = mask.copy()
-            mask[suspect] = _dominant_line_inliers(gathered[suspect], mask[suspect],
-                                                   cfg.sigma_floor)
-            fit = _fit(gathered, mask)
-        count = mask.sum(axis=1)
-        along = np.einsum("ijk,ik->ij", fit.centred, fit.tangent)
+        rows = fit_rows(self.points, neighbors, mask, cfg.sigma_floor, cfg.max_line_flatness)
+        mean, normal, tangent, mask, along, along_sq, count, is_line, scatter = rows
         kk = self._neighbors.shape[1]
         if k < kk:  # fewer target points than neighbours asked for: pad the cache rows
             pad = ((0, 0), (0, kk - k))
             neighbors, mask, along = (np.pad(a, pad) for a in (neighbors, mask, along))
-        self._mean[indices] = fit.mean
-        self._normal[indices] = fit.normal
-        self._tangent[indices] = fit.tangent
+        self._mean[indices] = mean
+        self._normal[indices] = normal
+        self._tangent[indices] = tangent
         self._neighbors[indices] = neighbors
         self._mask[indices] = mask
         self._along[indices] = along
-        self._along_sq[indices] = np.sum(along**2, axis=1)
+        self._along_sq[indices] = along_sq
         self._count[indices] = count
-        with np.errstate(divide="ignore", invalid="ignore"):
-            flatness = np.where(fit.major > 0.0, fit.minor / fit.major, 1.0)
-            # minor = (1/n) sum of squared offsets across the line; n - 2 dof remain after
-            # fitting its offset and angle.
-            scatter = np.where(count > 2, np.maximum(fit.minor, 0.0) * count / (count - 2),
-                               0.0)
-        self._is_line[indices] = (count >= 3) & (flatness <= cfg.max_line_flatness)
+        self._is_line[indices] = is_line
         self._scatter[indices] = scatter
         self._done[indices] = True
+
+
+def fit_rows(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarray, sigma_floor: float,
+             max_line_flatness: float) -> tuple[np.ndarray, ...]:
+    """The local line of each neighbourhood ``neighbors (K, k)`` (indices into
+    ``points (M, 2)``, target frame, m; valid where ``mask``), by the compiled kernel.
+
+    Returns ``(mean (K, 2), normal (K, 2), tangent (K, 2), mask (K, k), along (K, k),
+    along_sq (K,), count (K,), is_line (K,), scatter (K,))`` as in :class:`LocalLines`;
+    :func:`fit_rows_reference` is the same algorithm in array code.
+    """
+    from scanmatch._lines_kernel import fit_lines
+
+    n_rows, k = neighbors.shape
+    out = (np.empty((n_rows, 2)), np.empty((n_rows, 2)), np.empty((n_rows, 2)),
+           np.empty((n_rows, k), dtype=bool), np.empty((n_rows, k)), np.empty(n_rows),
+           np.empty(n_rows, dtype=np.intp), np.empty(n_rows, dtype=bool), np.empty(n_rows))
+    fit_lines(np.ascontiguousarray(points, dtype=np.float64),
+              np.ascontiguousarray(neighbors, dtype=np.intp), np.ascontiguousarray(mask),
+              float(sigma_floor), float(max_line_flatness), *out)
+    return out
+
+
+def fit_rows_reference(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarray,
+                       sigma_floor: float, max_line_flatness: float
+                       ) -> tuple[np.ndarray, ...]:
+    """:func:`fit_rows` in numpy array code (the reference the kernel is tested against)."""
+    gathered = points[neighbors]                      # (K, k, 2)
+    fit = _fit(gathered, mask)
+    # The robust search is needed only where the plain fit may straddle two walls: a
+    # neighbourhood that is not thin, or has a point far off the line for its scatter.
+    offset = np.abs(np.einsum("ijc,ic->ij", fit.centred, fit.normal))
+    robust = _MAD_TO_SIGMA * _masked_median(offset, mask)
+    gate = _INLIER_GATE * np.maximum(robust, sigma_floor)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        thin = fit.minor <= _CLEAN_FLATNESS * fit.major
+    suspect = ~(thin & np.all(~mask | (offset <= gate[:, None]), axis=1))
+    if np.any(suspect):
+        mask = mask.copy()
+        mask[suspect] = _dominant_line_inliers(gathered[suspect], mask[suspect], sigma_floor)
+        fit = _fit(gathered, mask)
+    count = mask.sum(axis=1)
+    along = np.einsum("ijk,ik->ij", fit.centred, fit.tangent)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        flatness = np.where(fit.major > 0.0, fit.minor / fit.major, 1.0)
+        # minor = (1/n) sum of squared offsets across the line; n - 2 dof remain after
+        # fitting its offset and angle.
+        scatter = np.where(count > 2, np.maximum(fit.minor, 0.0) * count / (count - 2), 0.0)
+    is_line = (count >= 3) & (flatness <= max_line_flatness)
+    return (fit.mean, fit.normal, fit.tangent, mask, along, np.sum(along**2, axis=1), count,
+            is_line, scatter)
 
 
 # Candidate directions tried per neighbourhood (through the point and its farthest

@@ -268,3 +268,55 @@ def test_reusable_target_gives_the_same_result_as_a_fresh_one() -> None:
 
 def test_package_docstring_example_runs() -> None:
     assert doctest.testmod(scanmatch).failed == 0
+
+
+def _compare_line_kernel(points: np.ndarray, config: ICPConfig) -> int:
+    """Fit every point's local line with the compiled kernel and with the array reference;
+    assert they agree; return how many neighbourhoods took the robust (suspect) path."""
+    from scipy.spatial import cKDTree
+
+    from scanmatch.target import _dominant_line_inliers, fit_rows, fit_rows_reference
+
+    distances, neighbors = cKDTree(points).query(points, k=config.normal_neighbors,
+                                                 distance_upper_bound=config.normal_radius)
+    mask = np.isfinite(distances)
+    neighbors = np.where(mask, neighbors, 0)
+    compiled = fit_rows(points, neighbors, mask, config.sigma_floor, config.max_line_flatness)
+    reference = fit_rows_reference(points, neighbors, mask, config.sigma_floor,
+                                   config.max_line_flatness)
+    names = ("mean", "normal", "tangent", "mask", "along", "along_sq", "count", "is_line",
+             "scatter")
+    for name, got, want in zip(names, compiled, reference, strict=True):
+        if got.dtype.kind in "bi":
+            np.testing.assert_array_equal(got, want, err_msg=name)
+        else:
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12, err_msg=name)
+    robust = _dominant_line_inliers(points[neighbors], mask, config.sigma_floor)
+    return int(np.sum(np.any(robust != mask, axis=1)))
+
+
+def test_compiled_line_fits_match_the_array_reference_on_noisy_corners() -> None:
+    # Noisy corridors and corners, so that both the clean and the robust path are taken.
+    rng = np.random.default_rng(3)
+    points = np.vstack([scan_world(*CELLS[cell], rng) for cell in CELLS])
+    assert _compare_line_kernel(points, ICPConfig()) > 0
+
+
+def test_compiled_line_fits_match_the_array_reference_on_intel_scans(shared_data) -> None:
+    from vorslam.io.logs import open_log
+    from vorslam.io.options import LogOptions
+
+    reader = open_log(shared_data / "intel" / "intel-910scans-odom.clf", LogOptions())
+    points = np.vstack([s.points_robot() for k, s in zip(range(300), reader, strict=False)
+                        if k % 30 == 0])
+    assert _compare_line_kernel(points, ICPConfig()) > 0
+
+
+def test_line_kernel_uses_the_reference_constants() -> None:
+    from scanmatch import _lines_kernel as kernel
+    from scanmatch import target
+
+    assert (kernel.CANDIDATES, kernel.INLIER_GATE, kernel.CLEAN_FLATNESS, kernel.MAD_TO_SIGMA,
+            kernel.LMEDS_SMALL_SAMPLE) == (
+        target._CANDIDATES, target._INLIER_GATE, target._CLEAN_FLATNESS,
+        target._MAD_TO_SIGMA, target._LMEDS_SMALL_SAMPLE)

@@ -1,0 +1,193 @@
+"""Compiled kernel of the local line fits (:class:`scanmatch.target.Target`).
+
+The same algorithm as the array code in :mod:`scanmatch.target` (which stays as its
+reference and is what the tests compare it with), one neighbourhood at a time: a line fit
+costs ~12 neighbours, so the array version spends its time in numpy's per-call overhead
+(about 10 µs per target point, 40 % of the laser odometry's and the ICP fitness's cost on
+the Intel log); this loop does a point in well under a microsecond.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# The constants of scanmatch.target (kept equal by tests/test_scanmatch_match.py).
+CANDIDATES = 8
+INLIER_GATE = 3.5
+CLEAN_FLATNESS = 0.005
+MAD_TO_SIGMA = 1.4826
+LMEDS_SMALL_SAMPLE = 5.0
+
+
+@njit(cache=True)
+def _lower_median(values: np.ndarray, mask: np.ndarray, scratch: np.ndarray) -> float:
+    """Lower median of ``values[mask]`` (inf when nothing is masked in)."""
+    n = 0
+    for j in range(len(values)):
+        if mask[j]:
+            scratch[n] = values[j]
+            n += 1
+    if n == 0:
+        return np.inf
+    # Insertion sort: a neighbourhood holds a dozen values.
+    for a in range(1, n):
+        value = scratch[a]
+        b = a - 1
+        while b >= 0 and scratch[b] > value:
+            scratch[b + 1] = scratch[b]
+            b -= 1
+        scratch[b + 1] = value
+    return scratch[(n - 1) // 2]
+
+
+@njit(cache=True)
+def _fit_one(g: np.ndarray, mask: np.ndarray, out_mean: np.ndarray, centred: np.ndarray
+             ) -> tuple[float, float, float, float, float]:
+    """Total-least-squares line through the masked rows of ``g`` ``(k, 2)``: fills
+    ``out_mean (2,)`` and ``centred (k, 2)`` (0 where masked out); returns
+    ``(tangent_x, tangent_y, major, minor, count)``."""
+    k = g.shape[0]
+    count = 0
+    for j in range(k):
+        if mask[j]:
+            count += 1
+    w = 1.0 / max(count, 1)
+    mx = 0.0
+    my = 0.0
+    for j in range(k):
+        if mask[j]:
+            mx += w * g[j, 0]
+            my += w * g[j, 1]
+    out_mean[0] = mx
+    out_mean[1] = my
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    for j in range(k):
+        if mask[j]:
+            cx = g[j, 0] - mx
+            cy = g[j, 1] - my
+            centred[j, 0] = cx
+            centred[j, 1] = cy
+            sxx += w * cx * cx
+            syy += w * cy * cy
+            sxy += w * cx * cy
+        else:
+            centred[j, 0] = 0.0
+            centred[j, 1] = 0.0
+    half_gap = math.hypot(0.5 * (sxx - syy), sxy)
+    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    mean_scatter = 0.5 * (sxx + syy)
+    return (math.cos(phi), math.sin(phi), mean_scatter + half_gap, mean_scatter - half_gap,
+            float(count))
+
+
+@njit(cache=True)
+def _dominant_inliers(g: np.ndarray, mask: np.ndarray, sigma_floor: float,
+                      out: np.ndarray, scratch: np.ndarray, centred: np.ndarray,
+                      offsets: np.ndarray, best_offsets: np.ndarray, inliers: np.ndarray,
+                      mean: np.ndarray) -> None:
+    """The neighbours on the dominant line of one neighbourhood into ``out (k,)`` (see
+    :func:`scanmatch.target._dominant_line_inliers`); the last five are work arrays."""
+    k = g.shape[0]
+    count = 0
+    for j in range(k):
+        if mask[j]:
+            count += 1
+    m = min(CANDIDATES, k - 1)
+    last_valid = max(count - 1, 1)
+    best_median = np.inf
+    best = -1
+    for p in range(k - m, k):
+        ci = min(max(last_valid - (k - 1 - p), 1), k - 1)
+        valid = mask[ci] and ci <= last_valid
+        dx = g[ci, 0] - g[0, 0]
+        dy = g[ci, 1] - g[0, 1]
+        length = math.sqrt(dx * dx + dy * dy)
+        valid = valid and length > 0.0
+        scale = max(length, 1e-12)
+        dx /= scale
+        dy /= scale
+        for j in range(k):
+            offsets[j] = abs(-dy * (g[j, 0] - g[0, 0]) + dx * (g[j, 1] - g[0, 1]))
+        median = _lower_median(offsets, mask, scratch) if valid else np.inf
+        if best < 0 or median < best_median:
+            best = p
+            best_median = median
+            best_offsets[:] = offsets
+    if not math.isfinite(best_median):
+        out[:] = mask
+        return
+    dof = max(count - 2, 1)
+    robust = MAD_TO_SIGMA * (1.0 + LMEDS_SMALL_SAMPLE / dof) * best_median
+    gate = INLIER_GATE * max(robust, sigma_floor)
+    for j in range(k):
+        inliers[j] = mask[j] and best_offsets[j] <= gate
+    tx, ty, _, _, _ = _fit_one(g, inliers, mean, centred)
+    nx, ny = -ty, tx
+    for j in range(k):
+        refined = abs((g[j, 0] - mean[0]) * nx + (g[j, 1] - mean[1]) * ny)
+        out[j] = mask[j] and refined <= gate
+
+
+@njit(cache=True)
+def fit_lines(points: np.ndarray, neighbors: np.ndarray, mask_in: np.ndarray,
+              sigma_floor: float, max_line_flatness: float,
+              mean: np.ndarray, normal: np.ndarray, tangent: np.ndarray, mask: np.ndarray,
+              along: np.ndarray, along_sq: np.ndarray, count: np.ndarray,
+              is_line: np.ndarray, scatter: np.ndarray) -> None:
+    """Fit the local line of every row of ``neighbors`` ``(K, k)`` (indices into
+    ``points (M, 2)``, valid where ``mask_in``) into the output rows ``(K, ...)``."""
+    n_rows, k = neighbors.shape
+    g = np.empty((k, 2))
+    centred = np.empty((k, 2))
+    scratch = np.empty(k)
+    offset = np.empty(k)
+    row_mask = np.empty(k, dtype=np.bool_)
+    robust_mask = np.empty(k, dtype=np.bool_)
+    row_mean = np.empty(2)
+    work = (np.empty(k), np.empty(k), np.empty(k, dtype=np.bool_), np.empty(2))
+    for i in range(n_rows):
+        for j in range(k):
+            g[j, 0] = points[neighbors[i, j], 0]
+            g[j, 1] = points[neighbors[i, j], 1]
+            row_mask[j] = mask_in[i, j]
+        tx, ty, major, minor, n = _fit_one(g, row_mask, row_mean, centred)
+        nx, ny = -ty, tx
+        for j in range(k):
+            offset[j] = abs(centred[j, 0] * nx + centred[j, 1] * ny)
+        gate = INLIER_GATE * max(MAD_TO_SIGMA * _lower_median(offset, row_mask, scratch),
+                                 sigma_floor)
+        clean = minor <= CLEAN_FLATNESS * major
+        if clean:
+            for j in range(k):
+                if row_mask[j] and not offset[j] <= gate:
+                    clean = False
+                    break
+        if not clean:
+            _dominant_inliers(g, row_mask, sigma_floor, robust_mask, scratch, centred,
+                              work[0], work[1], work[2], work[3])
+            row_mask[:] = robust_mask
+            tx, ty, major, minor, n = _fit_one(g, row_mask, row_mean, centred)
+            nx, ny = -ty, tx
+        total = 0.0
+        for j in range(k):
+            a = centred[j, 0] * tx + centred[j, 1] * ty
+            along[i, j] = a
+            total += a * a
+            mask[i, j] = row_mask[j]
+        mean[i, 0] = row_mean[0]
+        mean[i, 1] = row_mean[1]
+        normal[i, 0] = nx
+        normal[i, 1] = ny
+        tangent[i, 0] = tx
+        tangent[i, 1] = ty
+        along_sq[i] = total
+        c = int(n)
+        count[i] = c
+        flatness = minor / major if major > 0.0 else 1.0
+        scatter[i] = max(minor, 0.0) * c / (c - 2) if c > 2 else 0.0
+        is_line[i] = c >= 3 and flatness <= max_line_flatness
