@@ -8,6 +8,8 @@ inputs give ``(..., 3, 3)``). Angles are wrapped to ``(-pi, pi]`` by :func:`wrap
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
@@ -15,6 +17,8 @@ TWO_PI = 2.0 * np.pi
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles (rad) to ``(-pi, pi]``; works elementwise on arrays."""
+    if isinstance(angle, float) and math.isfinite(angle):  # the same arithmetic on scalars
+        return float(angle - TWO_PI * math.ceil((angle - math.pi) / TWO_PI))
     wrapped = angle - TWO_PI * np.ceil((np.asarray(angle) - np.pi) / TWO_PI)
     if np.ndim(wrapped) == 0:
         return float(wrapped)
@@ -25,6 +29,13 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a ⊕ b``: pose ``b`` (given in frame ``a``) expressed in ``a``'s parent frame."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == b.shape == (3,):
+        # One pose with another, the per-scan case (~10⁵ calls on a long log): the same
+        # arithmetic on scalars, without the broadcasting and stacking of arrays.
+        ax, ay, ath = a.tolist()
+        bx, by, bth = b.tolist()
+        c, s = float(np.cos(ath)), float(np.sin(ath))
+        return np.array([ax + c * bx - s * by, ay + s * bx + c * by, wrap_angle(ath + bth)])
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
     y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
@@ -90,6 +101,13 @@ def relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``⊖a ⊕ b``: pose ``b`` expressed in frame ``a`` (paper eq. 12: ``a = x_r``, ``b = f_i``)."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == b.shape == (3,):
+        # The single-pose case, as in compose.
+        ax, ay, ath = a.tolist()
+        bx, by, bth = b.tolist()
+        c, s = float(np.cos(ath)), float(np.sin(ath))
+        dx, dy = bx - ax, by - ay
+        return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(bth - ath)])
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     dx = b[..., 0] - a[..., 0]
     dy = b[..., 1] - a[..., 1]
