@@ -238,7 +238,8 @@ def _moved(pairs: _Pairs, source: np.ndarray, pose: np.ndarray,
 def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
                  config: ICPConfig | None = None,
                  registration: KissRegistration | None = None,
-                 source_origin: np.ndarray | None = None) -> MatchResult:
+                 source_origin: np.ndarray | None = None,
+                 with_covariance: bool = True) -> MatchResult:
     """Register ``source`` ``(N, 2)`` (source frame, m) onto a prepared :class:`Target`.
 
     Args:
@@ -250,6 +251,9 @@ def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
         source_origin: ``(2,)`` the sensor position in the source frame, m (default: the
             origin, as for a scan in its laser or robot frame); the beams from it carry the
             range noise of ``noise_model = "range"``.
+        with_covariance: False skips the covariance (NaN in the result; degeneracy is
+            then judged by the constraint strength alone), for callers that use the pose
+            only.
 
     Returns:
         The :class:`MatchResult`; check ``failure`` (None on success).
@@ -302,9 +306,13 @@ def match_target(source: np.ndarray, target: Target, initial_guess: np.ndarray,
                            iterations=iterations, initial_guess=guess)
 
     jac = _jacobian(pairs, pose)
-    estimate: CovarianceEstimate = covariance(
-        jac, pairs.residual, pairs.points_target, target.lines(pairs.target_index), config,
-        pairs.beam, pairs.gate_sigmas)
+    if with_covariance:
+        estimate: CovarianceEstimate = covariance(
+            jac, pairs.residual, pairs.points_target, target.lines(pairs.target_index),
+            config, pairs.beam, pairs.gate_sigmas)
+    else:
+        estimate = CovarianceEstimate(np.full((3, 3), np.nan), float("nan"), float("nan"),
+                                      True)
     min_eig = _constraint_strength(pairs.points_target, pairs.normal)
     degenerate = min_eig < config.degenerate_eigenvalue or not estimate.ok
 
@@ -375,7 +383,8 @@ def screen_starts(source: np.ndarray, target: Target, starts: np.ndarray,
 
 def match(source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | None = None,
           config: ICPConfig | None = None,
-          source_origin: np.ndarray | None = None) -> MatchResult:
+          source_origin: np.ndarray | None = None,
+          with_covariance: bool = True) -> MatchResult:
     """Register ``source`` ``(N, 2)`` onto ``target`` ``(M, 2)`` (the simple front door).
 
     Args:
@@ -385,6 +394,7 @@ def match(source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | No
             (m, rad); identity if None.
         config: parameters (:class:`ICPConfig` defaults if None).
         source_origin: ``(2,)`` the sensor position in the source frame (default origin).
+        with_covariance: False skips the covariance (see :func:`match_target`).
 
     Returns:
         The :class:`MatchResult` (pose, covariance, quality figures, failure reason).
@@ -394,4 +404,4 @@ def match(source: np.ndarray, target: np.ndarray, initial_guess: np.ndarray | No
     config = config if config is not None else ICPConfig()
     guess = np.zeros(3) if initial_guess is None else np.asarray(initial_guess, dtype=float)
     return match_target(source, Target.from_points(target, config), guess, config,
-                        source_origin=source_origin)
+                        source_origin=source_origin, with_covariance=with_covariance)

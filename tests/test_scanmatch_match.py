@@ -320,3 +320,17 @@ def test_line_kernel_uses_the_reference_constants() -> None:
             kernel.LMEDS_SMALL_SAMPLE) == (
         target._CANDIDATES, target._INLIER_GATE, target._CLEAN_FLATNESS,
         target._MAD_TO_SIGMA, target._LMEDS_SMALL_SAMPLE)
+
+
+@pytest.mark.parametrize("cell", ["corner", "cluttered"])
+def test_match_without_covariance_gives_the_same_pose(cell: str) -> None:
+    walls, sensor = CELLS[cell]
+    rng = np.random.default_rng(11)
+    target_points = scan_world(walls, sensor, rng)
+    source = scan(walls, sensor + np.array([0.05, -0.03, 0.02]), rng)
+    full = match(source, target_points, sensor, ICPConfig())
+    bare = match(source, target_points, sensor, ICPConfig(), with_covariance=False)
+    assert full.failure is None
+    np.testing.assert_array_equal(bare.pose, full.pose)
+    assert bare.correspondences == full.correspondences and bare.cost == full.cost
+    assert np.all(np.isnan(bare.covariance))

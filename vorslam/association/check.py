@@ -161,7 +161,9 @@ def icp_fitness(map_points: np.ndarray, observation_points: np.ndarray, icp_conf
     """
     import scanmatch
 
-    result = scanmatch.match(observation_points, map_points, np.zeros(3), icp_config)
+    # Only the pose is used: no covariance (a fifth of a registration's cost).
+    result = scanmatch.match(observation_points, map_points, np.zeros(3), icp_config,
+                             with_covariance=False)
     # The refinement's failure tests do not apply here: a partly mapped cell gives a low
     # inlier ratio and a corridor a degenerate Hessian, yet the alignment is what is
     # scored. Only without any estimate does the identity stand.
