@@ -191,3 +191,63 @@ def fit_lines(points: np.ndarray, neighbors: np.ndarray, mask_in: np.ndarray,
         flatness = minor / major if major > 0.0 else 1.0
         scatter[i] = max(minor, 0.0) * c / (c - 2) if c > 2 else 0.0
         is_line[i] = c >= 3 and flatness <= max_line_flatness
+
+
+# ----------------------------------------------------------------------------- nearest
+
+
+@njit(cache=True)
+def grid_build(points: np.ndarray, cell: float, x0: float, y0: float, nx: int, ny: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Bucket ``points (M, 2)`` into an ``nx × ny`` grid of ``cell`` m squares from
+    ``(x0, y0)``: ``(order (M,), start (nx·ny + 1,))``, the points of cell ``c`` being
+    ``order[start[c]:start[c + 1]]`` in index order."""
+    m = len(points)
+    key = np.empty(m, dtype=np.int64)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(m):
+        cx = min(int((points[i, 0] - x0) / cell), nx - 1)
+        cy = min(int((points[i, 1] - y0) / cell), ny - 1)
+        key[i] = cy * nx + cx
+        start[key[i] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+    return order, start
+
+
+@njit(cache=True)
+def grid_nearest(points: np.ndarray, order: np.ndarray, start: np.ndarray, cell: float,
+                 x0: float, y0: float, nx: int, ny: int, queries: np.ndarray,
+                 max_distance: float) -> np.ndarray:
+    """Index of the nearest of ``points`` to each of ``queries (N, 2)`` closer than
+    ``max_distance`` (≤ ``cell``, so the 3 × 3 cells around a query hold it), else -1;
+    of equally near points the lowest index."""
+    out = np.full(len(queries), -1, dtype=np.intp)
+    bound = max_distance * max_distance
+    for i in range(len(queries)):
+        fx = math.floor((queries[i, 0] - x0) / cell)
+        fy = math.floor((queries[i, 1] - y0) / cell)
+        if not (-2.0 < fx < nx + 1.0 and -2.0 < fy < ny + 1.0):
+            continue  # more than a cell outside the grid (or not finite): nothing near
+        cx, cy = int(fx), int(fy)
+        best = np.inf
+        arg = -1
+        for yy in range(max(cy - 1, 0), min(cy + 2, ny)):
+            for xx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                c = yy * nx + xx
+                for s in range(start[c], start[c + 1]):
+                    j = order[s]
+                    dx = queries[i, 0] - points[j, 0]
+                    dy = queries[i, 1] - points[j, 1]
+                    d = dx * dx + dy * dy
+                    if d < best or (d == best and j < arg):
+                        best = d
+                        arg = j
+        if best < bound:
+            out[i] = arg
+    return out

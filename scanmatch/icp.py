@@ -125,8 +125,8 @@ def _pair(source: np.ndarray, target: Target, pose: np.ndarray, config: ICPConfi
     """
     rot = rotation(pose[2])
     points_target = source @ rot.T + pose[:2]
-    distance, index = target.tree.query(points_target, distance_upper_bound=max_distance)
-    rows = np.flatnonzero(np.isfinite(distance))
+    index = target.nearest(points_target, max_distance)
+    rows = np.flatnonzero(index >= 0)
     index = index[rows]
     mean, normal, on_line = target.line_geometry(index)
     if not np.all(on_line):
@@ -376,8 +376,7 @@ def screen_starts(source: np.ndarray, target: Target, starts: np.ndarray,
             continue
         poses[k] = pose
         moved = source @ rotation(pose[2]).T + pose[:2]
-        distance, _ = target.tree.query(moved, distance_upper_bound=config.fine_distance)
-        scores[k] = float(np.mean(np.isfinite(distance)))
+        scores[k] = float(np.mean(target.nearest(moved, config.fine_distance) >= 0))
     return poses, scores
 
 

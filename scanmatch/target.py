@@ -94,6 +94,7 @@ class Target:
         self._count = np.zeros(m, dtype=np.intp)
         self._is_line = np.zeros(m, dtype=bool)
         self._scatter = np.zeros(m)
+        self._grids: dict[float, tuple | bool] = {}
 
     @classmethod
     def from_points(cls, points: np.ndarray, config: ICPConfig | None = None) -> Target:
@@ -112,6 +113,45 @@ class Target:
 
     def __len__(self) -> int:
         return len(self.points)
+
+    def nearest(self, points: np.ndarray, max_distance: float) -> np.ndarray:
+        """``(N,)`` index of the target point nearest to each of ``points`` ``(N, 2)``
+        (target frame, m) closer than ``max_distance`` m, -1 where none is.
+
+        The KD-tree's answer (up to exact ties), by a compiled search of a grid of
+        ``max_distance`` cells (built once per distance and cached): about a tenth of the
+        cost of a KD-tree query of a few hundred points, which is what registration does
+        at every iteration. A target too spread for a compact grid uses the tree.
+        """
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        if len(self.points) == 0 or len(points) == 0:
+            return np.full(len(points), -1, dtype=np.intp)
+        cell = float(max_distance)
+        grid = self._grids.get(cell)
+        if grid is None:
+            grid = self._grids[cell] = self._grid(cell)
+        if grid is False:
+            distance, index = self.tree.query(points, distance_upper_bound=max_distance)
+            return np.where(np.isfinite(distance), index, -1).astype(np.intp)
+        from scanmatch._lines_kernel import grid_nearest
+
+        order, start, x0, y0, nx, ny = grid
+        return grid_nearest(self.points, order, start, cell, x0, y0, nx, ny, points, cell)
+
+    def _grid(self, cell: float) -> tuple | bool:
+        """The bucket grid of the target points for :meth:`nearest` (False: too many
+        cells, e.g. a tiny distance over a large map)."""
+        from scanmatch._lines_kernel import grid_build
+
+        if not (np.isfinite(cell) and cell > 0.0):
+            return False
+        low = self.points.min(axis=0)
+        extent = self.points.max(axis=0) - low
+        nx, ny = (int(v) for v in np.floor(extent / cell) + 1)
+        if nx * ny > _MAX_GRID_CELLS:
+            return False
+        order, start = grid_build(self.points, cell, float(low[0]), float(low[1]), nx, ny)
+        return order, start, float(low[0]), float(low[1]), nx, ny
 
     def ensure_lines(self, indices: np.ndarray) -> None:
         """Fit the local lines of the target points ``indices`` not fitted yet."""
@@ -215,6 +255,9 @@ def fit_rows_reference(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarr
     return (fit.mean, fit.normal, fit.tangent, mask, along, np.sum(along**2, axis=1), count,
             is_line, scatter)
 
+
+# Cells a nearest-neighbour grid may have (8 MB of cell starts) before the tree is used.
+_MAX_GRID_CELLS = 1 << 20
 
 # Candidate directions tried per neighbourhood (through the point and its farthest
 # neighbours) and the inlier gate around the chosen line, in robust noise scales.

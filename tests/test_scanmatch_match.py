@@ -334,3 +334,29 @@ def test_match_without_covariance_gives_the_same_pose(cell: str) -> None:
     np.testing.assert_array_equal(bare.pose, full.pose)
     assert bare.correspondences == full.correspondences and bare.cost == full.cost
     assert np.all(np.isnan(bare.covariance))
+
+
+@pytest.mark.parametrize("max_distance", [0.05, 0.3, 1.0, 1e-7])
+def test_target_nearest_matches_the_kd_tree(max_distance: float) -> None:
+    rng = np.random.default_rng(5)
+    points = np.vstack([scan_world(*CELLS[cell], rng) for cell in CELLS])
+    target = Target.from_points(points, ICPConfig())
+    # Queries near the points, far outside the map, and exactly on target points.
+    queries = np.vstack((points[rng.integers(0, len(points), 300)]
+                         + rng.normal(scale=max_distance, size=(300, 2)),
+                         rng.uniform(-50.0, 50.0, size=(100, 2)), points[:20]))
+    distance, index = target.tree.query(queries, distance_upper_bound=max_distance)
+    expected = np.where(np.isfinite(distance), index, -1)
+    got = target.nearest(queries, max_distance)
+    np.testing.assert_array_equal(got, expected)
+    assert np.any(got >= 0) and np.any(got < 0)
+
+
+def test_target_nearest_of_an_empty_target_and_a_huge_spread() -> None:
+    empty = Target.from_points(np.zeros((0, 2)), ICPConfig())
+    np.testing.assert_array_equal(empty.nearest(np.ones((3, 2)), 0.3), [-1, -1, -1])
+    # Two points a kilometre apart at a millimetre: too many cells, the tree answers.
+    far = Target.from_points(np.array([[0.0, 0.0], [1000.0, 1000.0]]), ICPConfig())
+    np.testing.assert_array_equal(far.nearest(np.array([[0.0, 0.0005], [5.0, 5.0],
+                                                        [1000.0, 999.9995]]), 0.001),
+                                  [0, -1, 1])
