@@ -13,6 +13,7 @@ import numpy as np
 from vorslam.config import Config
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
+from vorslam.pipeline import StageTimer
 from vorslam.runner import make_slam
 from vorslam.threads import single_threaded_blas
 
@@ -33,8 +34,10 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
                    ) -> dict[str, Any]:
     """Run the whole pipeline over a log in memory; per-stage timings and real-time factor.
 
-    ``read`` is the time to parse each scan; the real-time factor is the log's duration
-    over the wall time of reading and processing (no result files are written). With
+    ``read`` (parsing a scan), ``step`` and the stages are timed on the process's CPU
+    time; the real-time factor is the log's duration over the wall time of reading
+    and processing, ``real_time_factor_cpu`` over its CPU time (no result files are
+    written). With
     ``window``, ``windows`` also lists every stage's total (s) per ``window`` scans, to
     show which stage grows with the map.
     """
@@ -42,6 +45,8 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     started_cpu = time.process_time()
     reader = open_log(log_path, options or LogOptions())
     slam = make_slam(config, simulated=reader.meta.simulated)
+    # Per-stage CPU time: on a shared machine wall time counts the other jobs' turns too.
+    slam.timer = StageTimer(time.process_time)
     read_times: list[float] = []
     step_times: list[float] = []
     first = last = None
@@ -62,14 +67,14 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
 
     iterator = iter(reader)
     while True:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         scan = next(iterator, None)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         if scan is None or (stop_after is not None and scan.index >= stop_after):
             break
         read_times.append(t1 - t0)
         slam.step(scan)
-        step_times.append(time.perf_counter() - t1)
+        step_times.append(time.process_time() - t1)
         first = scan.timestamp if first is None else first
         last = scan.timestamp
         if window and len(step_times) % window == 0:

@@ -143,18 +143,21 @@ class StepRecord:
 
 
 class StageTimer:
-    """Wall-clock durations per named stage (s), for the summary's median and p95."""
+    """Durations per named stage (s), for the summary's median and p95: wall clock by
+    default, or any other ``clock`` (``time.process_time``: the process's CPU time, which
+    a shared machine's load does not inflate)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
         self.durations: dict[str, list[float]] = defaultdict(list)
+        self.clock = clock
 
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
-        start = time.perf_counter()
+        start = self.clock()
         try:
             yield
         finally:
-            self.durations[stage].append(time.perf_counter() - start)
+            self.durations[stage].append(self.clock() - start)
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Per stage: calls, median and p95 in ms, total in s."""

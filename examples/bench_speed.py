@@ -1,0 +1,124 @@
+"""Before/after speed of the SLAM step: two source trees timed on the same logs, interleaved.
+
+Each tree runs ``vorslam bench LOG --json`` (the whole pipeline in memory, no result files)
+in a fresh process, ``--repeat`` times, the two trees alternating so that a change in the
+machine's load hits both alike; every timing is on the process's CPU time (the stage
+timers' clock is switched to it in both trees). Per stage the script prints the median
+over the repeats of the stage's cost per scan (its total over the scans processed, in ms;
+``predict`` includes ``odometry``, ``association`` includes ``shape_check``), the
+process's CPU time per scan and the real-time factor on CPU time (log duration / process
+CPU time, one core: BLAS and kiss-icp single-threaded), with the ratio before / after,
+and the load average (1 min) at the start and the end.
+
+Usage::
+
+    git worktree add /tmp/before <commit>          # or: git archive <commit> | tar -x -C DIR
+    python examples/bench_speed.py --before /tmp/before --log intel.log.gz --stop-after 2000
+    python examples/bench_speed.py --before /tmp/before --log a.clf --log b.clf.gz --repeat 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def bench(tree: Path, log: Path, stop_after: int | None, extra: list[str]) -> dict:
+    """One ``vorslam bench --json`` of the source tree ``tree`` in a fresh process."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1",
+           "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    # Every clock of the run on the process's CPU time, in both trees alike (an older tree
+    # times its stages on the wall clock, which a loaded machine inflates).
+    driver = ("import sys, time; time.perf_counter = time.process_time; "
+              "from vorslam.cli.main import main; sys.exit(main(sys.argv[1:]))")
+    command = [sys.executable, "-c", driver, "bench", str(log), "--json", *extra]
+    if stop_after is not None:
+        command += ["--stop-after", str(stop_after)]
+    done = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tree,
+                          check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"{tree}: vorslam bench failed ({done.returncode}):\n{done.stderr}")
+    return json.loads(done.stdout)
+
+
+def load() -> float:
+    """The 1-minute load average (nan where the system has none)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
+
+
+def table(log: Path, runs: dict[str, list[dict]]) -> str:
+    """The markdown table of one log: per stage, the medians before and after, the ratio."""
+    before, after = runs["before"], runs["after"]
+    stages = [s for s in after[0]["stages"] if s != "step"]
+    scans = after[0]["scans"]
+
+    def per_scan(results: list[dict], stage: str) -> float:
+        return float(np.median([1e3 * r["stages"].get(stage, {}).get("total_s", 0.0)
+                                / max(r["scans"], 1) for r in results]))
+
+    lines = [f"#### {log.name}: {scans} scans, {after[0]['log_duration_s']:.0f} s of log, "
+             f"{after[0]['features']} features (median of {len(after)} runs each)", "",
+             "| stage | before ms/scan | after ms/scan | before / after |",
+             "|---|---:|---:|---:|"]
+    for stage in [*stages, "step"]:
+        b, a = per_scan(before, stage), per_scan(after, stage)
+        ratio = b / a if a > 0 else float("nan")
+        lines.append(f"| {stage} | {b:.2f} | {a:.2f} | {ratio:.2f} |")
+    cpu_b = float(np.median([1e3 * r["cpu_s"] / r["scans"] for r in before]))
+    cpu_a = float(np.median([1e3 * r["cpu_s"] / r["scans"] for r in after]))
+    rtf_b = float(np.median([r["real_time_factor_cpu"] for r in before]))
+    rtf_a = float(np.median([r["real_time_factor_cpu"] for r in after]))
+    lines += [f"| **process CPU** | {cpu_b:.2f} | {cpu_a:.2f} | {cpu_b / cpu_a:.2f} |",
+              f"| **real-time factor (CPU)** | {rtf_b:.1f}× | {rtf_a:.1f}× | "
+              f"{rtf_a / rtf_b:.2f} |"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--before", type=Path, required=True, help="the baseline source tree")
+    parser.add_argument("--after", type=Path, default=REPO,
+                        help="the source tree to compare (default: this one)")
+    parser.add_argument("--log", type=Path, action="append", required=True,
+                        help="a log to time (repeatable)")
+    parser.add_argument("--stop-after", type=int, metavar="N", help="only the first N scans")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per tree and log (3)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="configuration override passed to every run")
+    args = parser.parse_args(argv)
+    extra = [item for kv in args.set for item in ("--set", kv)]
+    trees = {"before": args.before.resolve(), "after": args.after.resolve()}
+    for name, tree in trees.items():
+        if not (tree / "vorslam" / "__init__.py").is_file():
+            print(f"--{name} {tree}: not a VorSLAM source tree", file=sys.stderr)
+            return 1
+    print(f"load average at start: {load():.2f} (on {os.cpu_count()} cores)")
+    out = []
+    for log in args.log:
+        runs: dict[str, list[dict]] = {"before": [], "after": []}
+        for r in range(args.repeat):
+            for name in (("before", "after") if r % 2 == 0 else ("after", "before")):
+                result = bench(trees[name], log, args.stop_after, extra)
+                runs[name].append(result)
+                print(f"{log.name} {name} #{r + 1}: CPU {result['cpu_s']:.1f} s, "
+                      f"RTF {result['real_time_factor_cpu']:.1f} (load {load():.2f})",
+                      file=sys.stderr, flush=True)
+        out.append(table(log, runs))
+    print("\n\n".join(out))
+    print(f"\nload average at the end: {load():.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
