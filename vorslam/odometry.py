@@ -425,6 +425,10 @@ class LaserOdometry:
             self._map.add_points(self._keyframes[-1])
         self._map.remove_far_points(self.pose[:2])
         self._target = Target.from_voxel_map(self._map, self._icp)
+        # The registrations against it will pair most of its few hundred points: fit all
+        # their lines in one call now rather than a batch per iteration (5 % of the
+        # odometry's cost on the Intel log; the same lines).
+        self._target.ensure_lines(np.arange(len(self._target)))
         self._keyframe_pose = self.pose.copy()
 
     def _floor(self, increment: np.ndarray) -> np.ndarray:
