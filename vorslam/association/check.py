@@ -161,9 +161,11 @@ def icp_fitness(map_points: np.ndarray, observation_points: np.ndarray, icp_conf
     """
     import scanmatch
 
-    # Only the pose is used: no covariance (a fifth of a registration's cost).
-    result = scanmatch.match(observation_points, map_points, np.zeros(3), icp_config,
-                             with_covariance=False)
+    # One target for the registration and the outlier count; only the pose is used, so
+    # no covariance (a fifth of a registration's cost).
+    target = scanmatch.Target.from_points(map_points, icp_config)
+    result = scanmatch.match_target(observation_points, target, np.zeros(3), icp_config,
+                                    with_covariance=False)
     # The refinement's failure tests do not apply here: a partly mapped cell gives a low
     # inlier ratio and a corridor a degenerate Hessian, yet the alignment is what is
     # scored. Only without any estimate does the identity stand.
@@ -173,8 +175,7 @@ def icp_fitness(map_points: np.ndarray, observation_points: np.ndarray, icp_conf
     if len(points) == 0:
         return float("nan"), float("nan"), pose if has_pose else None
     moved = transform_points(pose, points)
-    distance, _ = cKDTree(map_points).query(moved, distance_upper_bound=outlier_distance)
-    outliers = float(np.mean(~np.isfinite(distance)))
+    outliers = float(np.mean(target.nearest(moved, outlier_distance) < 0))
     shift = float(np.hypot(pose[0], pose[1]) + abs(pose[2]))
     return outliers, shift, pose if has_pose else None
 
