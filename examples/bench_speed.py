@@ -15,6 +15,9 @@ Usage::
     git worktree add /tmp/before <commit>          # or: git archive <commit> | tar -x -C DIR
     python examples/bench_speed.py --before /tmp/before --log intel.log.gz --stop-after 2000
     python examples/bench_speed.py --before /tmp/before --log a.clf --log b.clf.gz --repeat 3
+    vorslam run intel.log.gz -o run --stop-after 7000 --save s7000.npz   # a late window:
+    python examples/bench_speed.py --before /tmp/before --log intel.log.gz \\
+        --resume s7000.npz --stop-after 8000
 """
 
 from __future__ import annotations
@@ -31,22 +34,65 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def bench(tree: Path, log: Path, stop_after: int | None, extra: list[str]) -> dict:
-    """One ``vorslam bench --json`` of the source tree ``tree`` in a fresh process."""
+def child(log: str, stop_after: int | None, resume: str | None, overrides: list[str]) -> None:
+    """The timed run, in a fresh process whose ``vorslam`` is the tree being timed: the
+    pipeline over ``log`` (from a saved state with ``resume``: the scans after it), every
+    clock on the process's CPU time; prints the result as JSON."""
+    import time
+
+    # Every timer of the run on the process's CPU time, in both trees alike (an older tree
+    # times its stages on the wall clock, which a loaded machine inflates).
+    time.perf_counter = time.process_time
+    if resume is None:
+        from vorslam.cli.main import main
+
+        main(["bench", log, "--json",
+              *(["--stop-after", str(stop_after)] if stop_after is not None else []),
+              *(item for kv in overrides for item in ("--set", kv))])
+        return
+    from vorslam.config import config_from_toml
+    from vorslam.io.logs import open_log
+    from vorslam.io.options import LogOptions
+    from vorslam.runner import make_slam
+    from vorslam.state import load_state
+    from vorslam.threads import single_threaded_blas
+
+    saved = load_state(resume)
+    slam = make_slam(config_from_toml(saved.config_toml, resume), simulated=False)
+    slam.load_state_dict(saved.slam)
+    scans = []
+    for scan in open_log(log, LogOptions()):
+        if stop_after is not None and scan.index >= stop_after:
+            break
+        if scan.index > slam.last_index:
+            scans.append(scan)
+    with single_threaded_blas():
+        started = time.process_time()
+        for scan in scans:
+            slam.step(scan)
+        cpu = time.process_time() - started
+    duration = scans[-1].timestamp - scans[0].timestamp if scans else 0.0
+    print(json.dumps({"scans": len(scans), "cpu_s": cpu, "log_duration_s": duration,
+                      "features": slam.num_features,
+                      "real_time_factor_cpu": duration / cpu if cpu > 0 else float("nan"),
+                      "stages": {**slam.timer.summary(), "step": {"total_s": cpu}}}))
+
+
+def bench(tree: Path, log: Path, stop_after: int | None, resume: Path | None,
+          overrides: list[str]) -> dict:
+    """One timed run of the source tree ``tree`` in a fresh process (:func:`child`)."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1",
            "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
-    # Every clock of the run on the process's CPU time, in both trees alike (an older tree
-    # times its stages on the wall clock, which a loaded machine inflates).
-    driver = ("import sys, time; time.perf_counter = time.process_time; "
-              "from vorslam.cli.main import main; sys.exit(main(sys.argv[1:]))")
-    command = [sys.executable, "-c", driver, "bench", str(log), "--json", *extra]
-    if stop_after is not None:
-        command += ["--stop-after", str(stop_after)]
+    command = [sys.executable, str(Path(__file__).resolve()), "--child", "--log", str(log)]
+    command += ["--stop-after", str(stop_after)] if stop_after is not None else []
+    command += ["--resume", str(resume)] if resume is not None else []
+    command += [item for kv in overrides for item in ("--set", kv)]
     done = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tree,
                           check=False)
     if done.returncode != 0:
-        raise SystemExit(f"{tree}: vorslam bench failed ({done.returncode}):\n{done.stderr}")
-    return json.loads(done.stdout)
+        raise SystemExit(f"{tree}: the timed run failed ({done.returncode}):\n{done.stderr}")
+    text = done.stdout
+    return json.loads(text[text.index("{"):])
 
 
 def load() -> float:
@@ -87,17 +133,26 @@ def table(log: Path, runs: dict[str, list[dict]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--before", type=Path, required=True, help="the baseline source tree")
     parser.add_argument("--after", type=Path, default=REPO,
                         help="the source tree to compare (default: this one)")
     parser.add_argument("--log", type=Path, action="append", required=True,
                         help="a log to time (repeatable)")
     parser.add_argument("--stop-after", type=int, metavar="N", help="only the first N scans")
     parser.add_argument("--repeat", type=int, default=3, help="runs per tree and log (3)")
+    parser.add_argument("--resume", type=Path, metavar="STATE",
+                        help="time the scans after a state saved by 'vorslam run --save' "
+                             "(a late window of a long log; its configuration is used)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="configuration override passed to every run")
+                        help="configuration override passed to every run (not with --resume)")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--before", type=Path, help="the baseline source tree (required)")
     args = parser.parse_args(argv)
-    extra = [item for kv in args.set for item in ("--set", kv)]
+    if args.child:
+        child(str(args.log[0]), args.stop_after, None if args.resume is None
+              else str(args.resume), args.set)
+        return 0
+    if args.before is None:
+        parser.error("--before is required")
     trees = {"before": args.before.resolve(), "after": args.after.resolve()}
     for name, tree in trees.items():
         if not (tree / "vorslam" / "__init__.py").is_file():
@@ -109,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         runs: dict[str, list[dict]] = {"before": [], "after": []}
         for r in range(args.repeat):
             for name in (("before", "after") if r % 2 == 0 else ("after", "before")):
-                result = bench(trees[name], log, args.stop_after, extra)
+                result = bench(trees[name], log, args.stop_after, args.resume, args.set)
                 runs[name].append(result)
                 print(f"{log.name} {name} #{r + 1}: CPU {result['cpu_s']:.1f} s, "
                       f"RTF {result['real_time_factor_cpu']:.1f} (load {load():.2f})",

@@ -23,7 +23,7 @@ import numpy as np
 from scanmatch._kiss import KissRegistration
 from scanmatch._se2 import rotation, wrap_angle
 from scanmatch.config import ICPConfig
-from scanmatch.covariance import CovarianceEstimate, covariance, incidence_profile
+from scanmatch.covariance import CovarianceEstimate, covariance, incidence_profile, median
 from scanmatch.target import Target
 
 FAILURE_REASONS = ("too_few_points", "empty_target", "registration_failed", "out_of_plane",
@@ -138,7 +138,7 @@ def _pair(source: np.ndarray, target: Target, pose: np.ndarray, config: ICPConfi
     if gated and len(rows):
         profile = incidence_profile(normal, beam)
         scaled = np.abs(residual) / np.sqrt(profile)
-        sigma = _MAD_TO_SIGMA * float(np.median(scaled))
+        sigma = _MAD_TO_SIGMA * median(scaled)
         keep = ((scaled <= config.residual_gate * sigma)
                 | (np.abs(residual) <= config.min_residual_gate))
         if sigma > 0.0:

@@ -62,3 +62,13 @@ def test_plain_hessian_estimate_is_over_confident() -> None:
     nees, failures = nees_study("cluttered", ICPConfig(target_noise="none"), 100, seed=7)
     assert not failures
     assert float(np.mean(nees)) > 1.5 * band(len(nees))[1]
+
+
+def test_median_equals_numpy_median_for_odd_and_even_counts() -> None:
+    from scanmatch.covariance import median
+
+    rng = np.random.default_rng(4)
+    for n in range(1, 200):
+        values = np.abs(rng.normal(size=n))
+        assert median(values) == float(np.median(values))
+    assert median(np.array([3.0, 1.0, 2.0, 2.0])) == 2.0
