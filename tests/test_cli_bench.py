@@ -29,3 +29,31 @@ def test_one_stage_alone(capsys) -> None:
 def test_unknown_stage_is_an_error(capsys) -> None:
     assert main(["bench", str(SAMPLE), "--stage", "nonsense"]) == 1
     assert "nonsense" in capsys.readouterr().err
+
+
+def test_windows_add_up_to_the_stage_totals(capsys) -> None:
+    assert main(["bench", str(SAMPLE), "--method", "nn", "--stop-after", "25", "--window",
+                 "10", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    windows = result["windows"]
+    assert [w["first_scan"] for w in windows] == [0, 10, 20]
+    assert [w["scans"] for w in windows] == [10, 10, 5]
+    for stage in ("segmentation", "association", "update"):
+        total = sum(w["stages_s"].get(stage, 0.0) for w in windows)
+        assert abs(total - result["stages"][stage]["total_s"]) < 1e-9, stage
+
+
+def test_bench_speed_compares_a_tree_with_itself(tmp_path, capsys) -> None:
+    import importlib.util
+
+    repo = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("bench_speed",
+                                                  repo / "examples" / "bench_speed.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--before", str(repo), "--after", str(repo), "--log", str(SAMPLE),
+                        "--stop-after", "10", "--repeat", "1", "--set",
+                        "pipeline.method=nn"]) == 0
+    out = capsys.readouterr().out
+    assert "#### log.clf: 10 scans" in out
+    assert "| **real-time factor (CPU)** |" in out and "| segmentation |" in out
