@@ -43,6 +43,13 @@ class BackendConfig:
     relinearize_threshold: float = param(
         0.01, unit="m or rad", min=1e-6,
         doc="iSAM2 relinearizes a variable whose update exceeds this")
+    relinearize_skip: int = param(
+        1, unit="updates", min=1,
+        doc="iSAM2 checks for variables to relinearize every this many updates (a loop's "
+            "updates always do). 10, GTSAM's default, makes the whole Intel log's updates "
+            "4x cheaper (replayed: 0.62 against 2.30 ms median, estimates within 3.5 mm) "
+            "but MIT CSAIL then misses its end-of-run closure (relations 0.367 against "
+            "0.038 m): every update checks")
     loop_iterations: int = param(
         3, unit="updates", min=0,
         doc="extra iSAM2 iterations after a loop factor (a metre-sized correction is not "
@@ -61,6 +68,60 @@ class BackendConfig:
     prior_sigma: float = param(
         1e-4, unit="m and rad", min=1e-9,
         doc="standard deviation of the prior that holds the first pose (the world frame)")
+
+    segments: bool = param(
+        True, unit="",
+        doc="a tracking loss (tracking.*) starts a new map segment: no motion factor across "
+            "the loss, a weak prior on the new segment's first pose, the EKF's robot "
+            "covariance inflated; loops, re-observed features or fixes join the segments "
+            "(segments.csv)")
+    segment_prior_xy: float = param(
+        100.0, unit="m", min=1e-3,
+        doc="standard deviation of the weak prior that holds a new segment's first pose (it "
+            "keeps the graph determinate; a join overrides it)")
+    segment_prior_theta: float = param(
+        3.0, unit="rad", min=1e-3, doc="its heading's standard deviation")
+    loss_inflation_xy: float = param(
+        0.3, unit="m", min=0.0,
+        doc="at a tracking loss this standard deviation is added to the EKF's robot x and y "
+            "(the dead-reckoned pose is that much less sure); more admits aliases: 1 m made "
+            "a 4 s blackout in the arched corridor match arches one bay back (ATE 1.2 m "
+            "against 0.03 m)")
+    loss_inflation_theta: float = param(
+        0.2, unit="rad", min=0.0, doc="... and this to its heading")
+    bridge_gaps: bool = param(
+        False, unit="",
+        doc="a scan gap the wheel odometry went on through keeps its dead-reckoned motion as "
+            "a factor, its covariance grown by loss_inflation_*: the new segment starts tied "
+            "to the old one ('odometry'; arched corridor, 10 s blackout, fixes only in the "
+            "first and last 20 %: final ATE 0.12 m bridged, 1.25 m not); off: no motion "
+            "factor across any loss")
+    relocalise_scans: int = param(
+        0, unit="scans", min=0,
+        doc="the first this many scans of a new segment are each registered against the "
+            "older segments' dense map until two finds agree (a loop factor then joins "
+            "them: 'relocalised'); 0 = off, the default: in the arched corridor's kidnaps "
+            "every find was refused as ambiguous or, once accepted, wrong (two bays of "
+            "arches back, the same over two scans); 10 is a reasonable value where places "
+            "are distinct")
+    relocalise_xy: float = param(
+        3.0, unit="m", min=0.0,
+        doc="half width of that search around the dead-reckoned pose (the loop closer's "
+            "correlative search and acceptance tests; not a global search)")
+    relocalise_theta: float = param(
+        1.0, unit="rad", min=0.0, doc="... and of its headings")
+    relocalise_agreement_xy: float = param(
+        0.1, unit="m", min=0.0,
+        doc="a relocalisation is taken only when two finds agree with the segment's own "
+            "motion between them to this ...")
+    relocalise_agreement_theta: float = param(
+        0.035, unit="rad", min=0.0, doc="... and this (a single find in the arched "
+                                         "corridor's arches fitted one bay back)")
+    relocalise_max_range: float = param(
+        10.0, unit="m", min=0.0,
+        doc="only the scan's points within this range are registered (the search's field "
+            "covers what they reach: on the Freiburg campus an attempt with every point "
+            "took 1.2 s of CPU; 0 = all)")
 
     # The paper's method is the EKF alone.
     PAPER: ClassVar[dict] = {"kind": "ekf"}
