@@ -1,8 +1,9 @@
 """Before/after speed of the SLAM step: two source trees timed on the same logs, interleaved.
 
 Each tree runs ``vorslam bench LOG --json`` (the whole pipeline in memory, no result files)
-in a fresh process, ``--repeat`` times, the two trees alternating so that a change in the
-machine's load hits both alike; every timing is on the process's CPU time (the stage
+in a fresh process, ``--repeat`` times, the two trees alternating (or, with
+``--parallel``, side by side on the two cores) so that a change in the machine's load hits
+both alike; every timing is on the process's CPU time (the stage
 timers' clock is switched to it in both trees). Per stage the script prints the median
 over the repeats of the stage's cost per scan (its total over the scans processed, in ms;
 ``predict`` includes ``odometry``, ``association`` includes ``shape_check``), the
@@ -78,21 +79,25 @@ def child(log: str, stop_after: int | None, resume: str | None, overrides: list[
                       "stages": {**slam.timer.summary(), "step": {"total_s": cpu}}}))
 
 
-def bench(tree: Path, log: Path, stop_after: int | None, resume: Path | None,
-          overrides: list[str]) -> dict:
-    """One timed run of the source tree ``tree`` in a fresh process (:func:`child`)."""
+def start(tree: Path, log: Path, stop_after: int | None, resume: Path | None,
+          overrides: list[str]) -> subprocess.Popen:
+    """Start one timed run of the source tree ``tree`` in a fresh process (:func:`child`)."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1",
            "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     command = [sys.executable, str(Path(__file__).resolve()), "--child", "--log", str(log)]
     command += ["--stop-after", str(stop_after)] if stop_after is not None else []
     command += ["--resume", str(resume)] if resume is not None else []
     command += [item for kv in overrides for item in ("--set", kv)]
-    done = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tree,
-                          check=False)
-    if done.returncode != 0:
-        raise SystemExit(f"{tree}: the timed run failed ({done.returncode}):\n{done.stderr}")
-    text = done.stdout
-    return json.loads(text[text.index("{"):])
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env, cwd=tree)
+
+
+def finish(tree: Path, process: subprocess.Popen) -> dict:
+    """Wait for a run started by :func:`start`; its result."""
+    out, err = process.communicate()
+    if process.returncode != 0:
+        raise SystemExit(f"{tree}: the timed run failed ({process.returncode}):\n{err}")
+    return json.loads(out[out.index("{"):])
 
 
 def load() -> float:
@@ -144,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                              "(a late window of a long log; its configuration is used)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="configuration override passed to every run (not with --resume)")
+    parser.add_argument("--parallel", action="store_true",
+                        help="run the two trees at the same time (one core each), so that "
+                             "the machine's other load hits both alike")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--before", type=Path, help="the baseline source tree (required)")
     args = parser.parse_args(argv)
@@ -163,8 +171,18 @@ def main(argv: list[str] | None = None) -> int:
     for log in args.log:
         runs: dict[str, list[dict]] = {"before": [], "after": []}
         for r in range(args.repeat):
-            for name in (("before", "after") if r % 2 == 0 else ("after", "before")):
-                result = bench(trees[name], log, args.stop_after, args.resume, args.set)
+            order = ("before", "after") if r % 2 == 0 else ("after", "before")
+            if args.parallel:
+                # Both at once, one per core: whatever else loads the machine loads both.
+                started = {name: start(trees[name], log, args.stop_after, args.resume,
+                                       args.set) for name in order}
+                done = {name: finish(trees[name], started[name]) for name in order}
+            else:
+                done = {name: finish(trees[name], start(trees[name], log, args.stop_after,
+                                                        args.resume, args.set))
+                        for name in order}
+            for name in order:
+                result = done[name]
                 runs[name].append(result)
                 print(f"{log.name} {name} #{r + 1}: CPU {result['cpu_s']:.1f} s, "
                       f"RTF {result['real_time_factor_cpu']:.1f} (load {load():.2f})",
