@@ -3,8 +3,10 @@
 The same algorithm as the array code in :mod:`scanmatch.target` (which stays as its
 reference and is what the tests compare it with), one neighbourhood at a time: a line fit
 costs ~12 neighbours, so the array version spends its time in numpy's per-call overhead
-(about 10 µs per target point, 40 % of the laser odometry's and the ICP fitness's cost on
-the Intel log); this loop does a point in well under a microsecond.
+(about 10 µs per target point; 73 % of the Intel log's neighbourhoods take the robust
+least-median path). :func:`scanmatch.target.fit_rows` takes only the kept neighbours from
+here and fits the lines to them in array code, so that the lines are bit-identical to the
+reference's. Also here: the grid search behind :meth:`scanmatch.target.Target.nearest`.
 """
 
 from __future__ import annotations

@@ -5,8 +5,9 @@ The local line of a target point is the total-least-squares line through its
 least-median search for the dominant line where the neighbourhood may straddle two walls.
 Lines are computed lazily, the first time a source point pairs with that target point, and
 cached, so a large map costs only the lines that are used; each is still computed once per
-target. The fits run in a compiled kernel (:mod:`scanmatch._lines_kernel`);
-:func:`fit_rows_reference` is the same algorithm in array code, its test reference.
+target. Which neighbours a line keeps is found by a compiled kernel
+(:mod:`scanmatch._lines_kernel`), the fit to them by array code; :func:`fit_rows_reference`
+is the whole algorithm in array code, the kernel's test reference.
 """
 
 from __future__ import annotations
@@ -208,11 +209,15 @@ class Target:
 def fit_rows(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarray, sigma_floor: float,
              max_line_flatness: float) -> tuple[np.ndarray, ...]:
     """The local line of each neighbourhood ``neighbors (K, k)`` (indices into
-    ``points (M, 2)``, target frame, m; valid where ``mask``), by the compiled kernel.
+    ``points (M, 2)``, target frame, m; valid where ``mask``).
 
     Returns ``(mean (K, 2), normal (K, 2), tangent (K, 2), mask (K, k), along (K, k),
-    along_sq (K,), count (K,), is_line (K,), scatter (K,))`` as in :class:`LocalLines`;
-    :func:`fit_rows_reference` is the same algorithm in array code.
+    along_sq (K,), count (K,), is_line (K,), scatter (K,))`` as in :class:`LocalLines`.
+    Which neighbours each line keeps (the robust least-median search, most of the cost)
+    comes from the compiled kernel; the fit to them is the array code's, so the lines are
+    bit-identical to :func:`fit_rows_reference`'s wherever the kernel keeps the same
+    neighbours (a 1e-15 difference in a line moves a registration by as much and a
+    filter's later decisions by more).
     """
     from scanmatch._lines_kernel import fit_lines
 
@@ -223,7 +228,7 @@ def fit_rows(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarray, sigma_
     fit_lines(np.ascontiguousarray(points, dtype=np.float64),
               np.ascontiguousarray(neighbors, dtype=np.intp), np.ascontiguousarray(mask),
               float(sigma_floor), float(max_line_flatness), *out)
-    return out
+    return _line_rows(points[neighbors], out[3], max_line_flatness)
 
 
 def fit_rows_reference(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarray,
@@ -243,7 +248,13 @@ def fit_rows_reference(points: np.ndarray, neighbors: np.ndarray, mask: np.ndarr
     if np.any(suspect):
         mask = mask.copy()
         mask[suspect] = _dominant_line_inliers(gathered[suspect], mask[suspect], sigma_floor)
-        fit = _fit(gathered, mask)
+    return _line_rows(gathered, mask, max_line_flatness)
+
+
+def _line_rows(gathered: np.ndarray, mask: np.ndarray, max_line_flatness: float
+               ) -> tuple[np.ndarray, ...]:
+    """The lines through the kept neighbours ``mask (K, k)`` of ``gathered (K, k, 2)``."""
+    fit = _fit(gathered, mask)
     count = mask.sum(axis=1)
     along = np.einsum("ijk,ik->ij", fit.centred, fit.tangent)
     with np.errstate(divide="ignore", invalid="ignore"):

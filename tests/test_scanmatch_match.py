@@ -272,7 +272,7 @@ def test_package_docstring_example_runs() -> None:
 
 def _compare_line_kernel(points: np.ndarray, config: ICPConfig) -> int:
     """Fit every point's local line with the compiled kernel and with the array reference;
-    assert they agree; return how many neighbourhoods took the robust (suspect) path."""
+    assert they are identical; return how many neighbourhoods took the robust (suspect) path."""
     from scipy.spatial import cKDTree
 
     from scanmatch.target import _dominant_line_inliers, fit_rows, fit_rows_reference
@@ -287,10 +287,8 @@ def _compare_line_kernel(points: np.ndarray, config: ICPConfig) -> int:
     names = ("mean", "normal", "tangent", "mask", "along", "along_sq", "count", "is_line",
              "scatter")
     for name, got, want in zip(names, compiled, reference, strict=True):
-        if got.dtype.kind in "bi":
-            np.testing.assert_array_equal(got, want, err_msg=name)
-        else:
-            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12, err_msg=name)
+        # Bit for bit: a 1e-15 difference in a line is amplified by the filter downstream.
+        np.testing.assert_array_equal(got, want, err_msg=name)
     robust = _dominant_line_inliers(points[neighbors], mask, config.sigma_floor)
     return int(np.sum(np.any(robust != mask, axis=1)))
 
