@@ -20,6 +20,7 @@ like a binary counter). Nothing here reads files or prints.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -125,11 +126,17 @@ def _stack(global_map: EKF, local_map: EKF) -> tuple[np.ndarray, np.ndarray]:
     return x, P
 
 
+@functools.lru_cache(maxsize=1024)
+def _chi2_gate(probability: float, dof: int) -> float:
+    """``chi²(dof)``'s ``probability`` quantile (JCBB asks for it at every node)."""
+    return float(chi2.ppf(probability, dof))
+
+
 def _candidates(x: np.ndarray, P: np.ndarray, n: int, m: int, global_ids: np.ndarray,
                 local_ids: np.ndarray, compatible: Compatible | None, config: JoinConfig
                 ) -> list[np.ndarray]:
     """Individually compatible global slots of every local feature, nearest first."""
-    gate = float(chi2.ppf(config.gate_probability, 3))
+    gate = _chi2_gate(config.gate_probability, 3)
     out = []
     if n == 0:
         return [np.zeros(0, dtype=int) for _ in range(m)]
@@ -229,22 +236,36 @@ def impose_identities(x: np.ndarray, P: np.ndarray, g_idx: np.ndarray, l_idx: np
 
 
 def join(global_map: EKF, local_map: EKF, compatible: Compatible | None = None,
-         config: JoinConfig | None = None) -> JoinResult:
+         config: JoinConfig | None = None,
+         known_pairs: list[tuple[int, int]] | None = None) -> JoinResult:
     """Join ``local_map`` (in its base frame) into ``global_map``, whose robot is that base.
 
     Returns the joined map in the global frame, its robot the local map's last robot pose;
-    the inputs are not modified. ``compatible`` restricts the pairings by descriptor."""
+    the inputs are not modified. ``compatible`` restricts the pairings by descriptor.
+    ``known_pairs`` ``(local id, global id)``: the pairs a previous join of the same two
+    maps found; kept without a new search when they are still jointly compatible."""
     config = config or JoinConfig()
     n, m = global_map.num_features, local_map.num_features
     x, P = _stack(global_map, local_map)
     global_ids, local_ids = global_map.ids, local_map.ids
-    candidates = _candidates(x, P, n, m, global_ids, local_ids, compatible, config)
     nis_of = _joint_nis(x, P, n)
     def gate(dof: int) -> float:
-        return float(chi2.ppf(config.gate_probability, dof))
+        return _chi2_gate(config.gate_probability, dof)
 
-    pairs, nis, _, truncated = branch_and_bound(candidates, nis_of, gate, config.max_nodes)
-    pairs, nis = _extend(pairs, nis, candidates, nis_of, gate)
+    pairs: list[tuple[int, int]] | None = None
+    truncated = False
+    if known_pairs:
+        local_slot = {int(v): i for i, v in enumerate(local_ids)}
+        global_slot = {int(v): s for s, v in enumerate(global_ids)}
+        pairs = [(local_slot[a], global_slot[b]) for a, b in known_pairs
+                 if a in local_slot and b in global_slot]
+        nis = nis_of(pairs) if pairs else float("inf")
+        if not (len(pairs) == len(known_pairs) and nis < gate(3 * len(pairs))):
+            pairs = None
+    if pairs is None:
+        candidates = _candidates(x, P, n, m, global_ids, local_ids, compatible, config)
+        pairs, nis, _, truncated = branch_and_bound(candidates, nis_of, gate, config.max_nodes)
+        pairs, nis = _extend(pairs, nis, candidates, nis_of, gate)
     pairs = sorted(pairs)
     if pairs:
         g_idx = np.concatenate([3 + 3 * s + np.arange(3) for _, s in pairs])
@@ -278,6 +299,51 @@ def join(global_map: EKF, local_map: EKF, compatible: Compatible | None = None,
     return JoinResult(joined, ids, identity_pairs, float(nis) if pairs else 0.0, truncated)
 
 
+def pairable_submap(global_map: EKF, local_map: EKF, config: JoinConfig | None = None) -> EKF:
+    """The marginal of ``global_map`` on its robot and the features a join with
+    ``local_map`` could pair (those within the individual gate's reach of a local feature,
+    as :func:`join` prefilters them); the others are left out.
+
+    Joining this submap instead of the whole map gives the same pairs and the same joined
+    robot and local features (the identity update touches the subset only, and a Gaussian
+    update of a subset leaves its marginal depending on the subset's prior alone), at a cost
+    of O(n m) for the selection instead of O(n²) for the join."""
+    config = config or JoinConfig()
+    n, m = global_map.num_features, local_map.num_features
+    keep = np.zeros(n, dtype=bool)
+    if n and m:
+        robot_only = EKF.from_state_dict({"x": global_map.x[:3], "P": global_map.P[:3, :3],
+                                          "ids": np.zeros(0, dtype=int),
+                                          "next_id": np.array(global_map.next_id)})
+        x_l, p_l = _stack(robot_only, local_map)  # the moved local map: as in the join
+        diag_g = np.diagonal(global_map.P)
+        g_sigma = np.sqrt(diag_g[3::3] + diag_g[4::3])
+        l_sigma = np.sqrt(np.diagonal(p_l)[3::3] + np.diagonal(p_l)[4::3])
+        g_xy = global_map.x[3:].reshape(n, 3)[:, :2]
+        l_xy = x_l[3:].reshape(m, 3)[:, :2]
+        gate = _chi2_gate(config.gate_probability, 3)
+        reach = np.minimum(config.max_distance,
+                           np.sqrt(gate) * (g_sigma[:, None] + l_sigma[None, :]) + 1e-9)
+        dist = np.hypot(g_xy[:, None, 0] - l_xy[None, :, 0], g_xy[:, None, 1] - l_xy[None, :, 1])
+        keep = np.any(dist <= reach, axis=1)
+    slots = np.flatnonzero(keep)
+    idx = np.concatenate([np.arange(3), (3 + 3 * slots[:, None] + np.arange(3)).ravel()])
+    return EKF.from_state_dict({"x": global_map.x[idx], "P": global_map.P[np.ix_(idx, idx)],
+                                "ids": global_map.ids[slots],
+                                "next_id": np.array(global_map.next_id)},
+                               capacity=max(len(slots), 1))
+
+
+def _marginal(ekf: EKF, ids: list[int]) -> EKF:
+    """``ekf``'s marginal on its robot and the features ``ids`` (in that order)."""
+    slots = np.array([ekf.slot(int(i)) for i in ids], dtype=int)
+    idx = np.concatenate([np.arange(3), (3 + 3 * slots[:, None] + np.arange(3)).ravel()])
+    return EKF.from_state_dict({"x": ekf.x[idx], "P": ekf.P[np.ix_(idx, idx)],
+                                "ids": np.asarray(ids, dtype=int),
+                                "next_id": np.array(ekf.next_id)},
+                               capacity=max(len(ids), 1))
+
+
 def robot_in_world(maps: list[EKF]) -> tuple[np.ndarray, np.ndarray]:
     """The robot ``(3,)`` and its covariance ``(3, 3)`` at the end of a chain of
     independent maps, each in the frame of the previous one's robot (the first in the world)."""
@@ -299,19 +365,31 @@ class MapJoiner:
     The stack holds independent maps, each in the frame of the previous map's final robot
     (the first in the world frame); sequential joining keeps one map, the tree order keeps
     at most log2(k) maps of 1, 2, 4, ... local maps each.
+
+    ``max_features`` > 0 bounds the joined maps (the two-level map of Estrada, Neira and
+    Tardós 2005 without its loop constraints): a map that holds that many features takes
+    no more joins, the next local maps start a new one chained to it through its final
+    robot. Memory is O(n · max_features) instead of O(n²) and a join costs at most
+    O(max_features²) per pairing; the price is the identities between two such maps (the
+    corners seen on both sides of their boundary stay twice, each copy with its own
+    estimate). :meth:`world_features` reads such a stack without joining it.
     """
 
     def __init__(self, order: str = "sequential", compatible: Compatible | None = None,
-                 config: JoinConfig | None = None) -> None:
+                 config: JoinConfig | None = None, max_features: int = 0) -> None:
         if order not in ("sequential", "tree"):
             raise ValueError(f"map joining order must be 'sequential' or 'tree', got {order!r}")
+        if max_features < 0:
+            raise ValueError(f"map joining max_features must be >= 0, got {max_features}")
         self.order = order
+        self.max_features = max_features
         self.compatible = compatible
         self.config = config or JoinConfig()
         self.maps: list[EKF] = []
         self._sizes: list[int] = []  # local maps joined into each stacked map
         self.joins = 0
         self.pairs = 0
+        self._answer_pairs: tuple[tuple[int, ...] | None, list[tuple[int, int]]] = (None, [])
 
     def add(self, local_map: EKF) -> dict[int, int]:
         """Close ``local_map`` (in the frame of the previous map's robot; the first in the
@@ -330,7 +408,8 @@ class MapJoiner:
 
     def _reduce(self, should_join: Callable[[], bool]) -> dict[int, int]:
         moved: dict[int, int] = {}
-        while len(self.maps) > 1 and should_join():
+        while (len(self.maps) > 1 and should_join()
+               and not (self.max_features and self.maps[-2].num_features >= self.max_features)):
             local = self.maps.pop()
             size = self._sizes.pop()
             result = join(self.maps[-1], local, self.compatible, self.config)
@@ -343,6 +422,39 @@ class MapJoiner:
             moved.update(removed)
         return moved
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The stack as plain arrays (``--save``): every map's EKF state under ``{k}/``,
+        the local maps joined into each (``sizes (k,)``), the order and the counters."""
+        state: dict[str, np.ndarray] = {
+            "order": np.array(self.order),
+            "sizes": np.asarray(self._sizes, dtype=np.int64),
+            "counts": np.array([self.joins, self.pairs, self.max_features], dtype=np.int64)}
+        for k, ekf in enumerate(self.maps):
+            state.update({f"{k}/{key}": v for key, v in ekf.state_dict().items()})
+        key, pairs = self._answer_pairs
+        state["answer_key"] = np.asarray(key or (), dtype=np.int64)
+        state["answer_pairs"] = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, np.ndarray], compatible: Compatible | None = None,
+                        config: JoinConfig | None = None) -> MapJoiner:
+        """Rebuild a stack saved by :meth:`state_dict` (``compatible`` and ``config`` are
+        not saved: the caller's, as when it was made)."""
+        counts = [int(v) for v in state["counts"]]
+        joiner = cls(str(state["order"]), compatible, config,
+                     max_features=counts[2] if len(counts) > 2 else 0)
+        joiner._sizes = [int(v) for v in state["sizes"]]
+        joiner.joins, joiner.pairs = counts[:2]
+        for k in range(len(joiner._sizes)):
+            part = {key.split("/", 1)[1]: v for key, v in state.items()
+                    if key.startswith(f"{k}/")}
+            joiner.maps.append(EKF.from_state_dict(part, capacity=max(len(part["ids"]), 1)))
+        if len(state.get("answer_key", ())):
+            joiner._answer_pairs = (tuple(int(v) for v in state["answer_key"]),
+                                    [(int(a), int(b)) for a, b in state["answer_pairs"]])
+        return joiner
+
     @property
     def next_id(self) -> int:
         """The first id no stacked map has used (the next local map's ``first_id``)."""
@@ -352,6 +464,72 @@ class MapJoiner:
         """The robot pose and covariance in the world at the end of the stack (and of the
         open ``current`` local map)."""
         return robot_in_world(self.maps + ([current] if current is not None else []))
+
+    def world_features(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every stacked map's features in the world without joining the stack: ids
+        ``(n,)``, features ``(n, 3)`` and their marginal covariances ``(n, 3, 3)`` (each
+        map's ``b ⊕ f``, ``b`` the chain of the previous maps' robots, independent of it)."""
+        ids, feats, covs = [], [], []
+        base, base_cov = np.zeros(3), np.zeros((3, 3))
+        for ekf in self.maps:
+            local = ekf.features()
+            world = compose(base, local)
+            jac_b, jac_f = compose_jacobians(base, local)
+            covs.append(jac_b @ base_cov @ jac_b.transpose(0, 2, 1)
+                        + jac_f @ ekf.feature_covariances() @ np.swapaxes(jac_f, 1, 2))
+            world[:, 2] = wrap_angle(world[:, 2])
+            feats.append(world)
+            ids.append(ekf.ids)
+            base, base_cov = compose_with_covariance(base, base_cov, ekf.robot,
+                                                     ekf.robot_covariance)
+        return (np.concatenate(ids), np.concatenate(feats).reshape(-1, 3),
+                np.concatenate(covs).reshape(-1, 3, 3))
+
+    def world_table(self, current: EKF | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The map as :meth:`world_features` reads it once ``current`` (the open local
+        map) is added and the stack joined as far as the order and ``max_features`` allow;
+        nothing is modified (the joins make new maps)."""
+        probe = MapJoiner(self.order, self.compatible, self.config, self.max_features)
+        probe.maps, probe._sizes = list(self.maps), list(self._sizes)
+        if current is not None:
+            probe.add(current)
+        probe.collapse()
+        return probe.world_features()
+
+    def robot_joined(self, current: EKF) -> tuple[np.ndarray, np.ndarray]:
+        """The robot pose ``(3,)`` and covariance ``(3, 3)`` in the world that joining the
+        open ``current`` local map into the stack would give (the on-line answer of map
+        joining, as the full EKF's at every step), at a cost of O(n m): the join is made
+        with the last map's :func:`pairable_submap` only; nothing is modified.
+
+        Composing the last map's robot with ``current``'s (:meth:`robot_in_world`) is
+        the estimate before the identities: the base pose keeps the uncertainty and the
+        error it had when the local map was opened until the next join."""
+        if not self.maps:
+            return current.robot.copy(), current.robot_covariance.copy()
+        # The pairs change when the open map gains a feature or the stack is joined: until
+        # then the last search's pairs are kept (checked jointly again), JCBB is not rerun.
+        key = (self.joins, len(self.maps), *(int(v) for v in current.ids))
+        known = self._answer_pairs[1] if self._answer_pairs[0] == key else None
+        result = None
+        if known is not None:
+            # The robot's marginal after the identities depends only on the prior of the
+            # base, the paired features and the local robot: join those alone.
+            tiny = join(_marginal(self.maps[-1], [g for _, g in known]),
+                        _marginal(current, [loc for loc, _ in known]), self.compatible,
+                        self.config, known_pairs=known)
+            if tiny.pairs == known:
+                result = tiny
+        if result is None:
+            sub = pairable_submap(self.maps[-1], current, self.config)
+            result = join(sub, current, self.compatible, self.config, known_pairs=known)
+        self._answer_pairs = (key, result.pairs)
+        if len(self.maps) == 1:
+            return result.map.robot.copy(), result.map.robot_covariance.copy()
+        base, base_cov = robot_in_world(self.maps[:-1])
+        return compose_with_covariance(base, base_cov, result.map.robot,
+                                       result.map.robot_covariance)
 
     def joined(self, current: EKF | None = None) -> tuple[EKF, dict[int, int]]:
         """The whole map in the world frame (the stack and the open ``current`` map joined
