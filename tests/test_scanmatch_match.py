@@ -268,3 +268,93 @@ def test_reusable_target_gives_the_same_result_as_a_fresh_one() -> None:
 
 def test_package_docstring_example_runs() -> None:
     assert doctest.testmod(scanmatch).failed == 0
+
+
+def _compare_line_kernel(points: np.ndarray, config: ICPConfig) -> int:
+    """Fit every point's local line with the compiled kernel and with the array reference;
+    assert they are identical; return how many neighbourhoods took the robust (suspect) path."""
+    from scipy.spatial import cKDTree
+
+    from scanmatch.target import _dominant_line_inliers, fit_rows, fit_rows_reference
+
+    distances, neighbors = cKDTree(points).query(points, k=config.normal_neighbors,
+                                                 distance_upper_bound=config.normal_radius)
+    mask = np.isfinite(distances)
+    neighbors = np.where(mask, neighbors, 0)
+    compiled = fit_rows(points, neighbors, mask, config.sigma_floor, config.max_line_flatness)
+    reference = fit_rows_reference(points, neighbors, mask, config.sigma_floor,
+                                   config.max_line_flatness)
+    names = ("mean", "normal", "tangent", "mask", "along", "along_sq", "count", "is_line",
+             "scatter")
+    for name, got, want in zip(names, compiled, reference, strict=True):
+        # Bit for bit: a 1e-15 difference in a line is amplified by the filter downstream.
+        np.testing.assert_array_equal(got, want, err_msg=name)
+    robust = _dominant_line_inliers(points[neighbors], mask, config.sigma_floor)
+    return int(np.sum(np.any(robust != mask, axis=1)))
+
+
+def test_compiled_line_fits_match_the_array_reference_on_noisy_corners() -> None:
+    # Noisy corridors and corners, so that both the clean and the robust path are taken.
+    rng = np.random.default_rng(3)
+    points = np.vstack([scan_world(*CELLS[cell], rng) for cell in CELLS])
+    assert _compare_line_kernel(points, ICPConfig()) > 0
+
+
+def test_compiled_line_fits_match_the_array_reference_on_intel_scans(shared_data) -> None:
+    from vorslam.io.logs import open_log
+    from vorslam.io.options import LogOptions
+
+    reader = open_log(shared_data / "intel" / "intel-910scans-odom.clf", LogOptions())
+    points = np.vstack([s.points_robot() for k, s in zip(range(300), reader, strict=False)
+                        if k % 30 == 0])
+    assert _compare_line_kernel(points, ICPConfig()) > 0
+
+
+def test_line_kernel_uses_the_reference_constants() -> None:
+    from scanmatch import _lines_kernel as kernel
+    from scanmatch import target
+
+    assert (kernel.CANDIDATES, kernel.INLIER_GATE, kernel.CLEAN_FLATNESS, kernel.MAD_TO_SIGMA,
+            kernel.LMEDS_SMALL_SAMPLE) == (
+        target._CANDIDATES, target._INLIER_GATE, target._CLEAN_FLATNESS,
+        target._MAD_TO_SIGMA, target._LMEDS_SMALL_SAMPLE)
+
+
+@pytest.mark.parametrize("cell", ["corner", "cluttered"])
+def test_match_without_covariance_gives_the_same_pose(cell: str) -> None:
+    walls, sensor = CELLS[cell]
+    rng = np.random.default_rng(11)
+    target_points = scan_world(walls, sensor, rng)
+    source = scan(walls, sensor + np.array([0.05, -0.03, 0.02]), rng)
+    full = match(source, target_points, sensor, ICPConfig())
+    bare = match(source, target_points, sensor, ICPConfig(), with_covariance=False)
+    assert full.failure is None
+    np.testing.assert_array_equal(bare.pose, full.pose)
+    assert bare.correspondences == full.correspondences and bare.cost == full.cost
+    assert np.all(np.isnan(bare.covariance))
+
+
+@pytest.mark.parametrize("max_distance", [0.05, 0.3, 1.0, 1e-7])
+def test_target_nearest_matches_the_kd_tree(max_distance: float) -> None:
+    rng = np.random.default_rng(5)
+    points = np.vstack([scan_world(*CELLS[cell], rng) for cell in CELLS])
+    target = Target.from_points(points, ICPConfig())
+    # Queries near the points, far outside the map, and exactly on target points.
+    queries = np.vstack((points[rng.integers(0, len(points), 300)]
+                         + rng.normal(scale=max_distance, size=(300, 2)),
+                         rng.uniform(-50.0, 50.0, size=(100, 2)), points[:20]))
+    distance, index = target.tree.query(queries, distance_upper_bound=max_distance)
+    expected = np.where(np.isfinite(distance), index, -1)
+    got = target.nearest(queries, max_distance)
+    np.testing.assert_array_equal(got, expected)
+    assert np.any(got >= 0) and np.any(got < 0)
+
+
+def test_target_nearest_of_an_empty_target_and_a_huge_spread() -> None:
+    empty = Target.from_points(np.zeros((0, 2)), ICPConfig())
+    np.testing.assert_array_equal(empty.nearest(np.ones((3, 2)), 0.3), [-1, -1, -1])
+    # Two points a kilometre apart at a millimetre: too many cells, the tree answers.
+    far = Target.from_points(np.array([[0.0, 0.0], [1000.0, 1000.0]]), ICPConfig())
+    np.testing.assert_array_equal(far.nearest(np.array([[0.0, 0.0005], [5.0, 5.0],
+                                                        [1000.0, 999.9995]]), 0.001),
+                                  [0, -1, 1])
