@@ -18,7 +18,8 @@ The three are scored on the same scans (those present in all three files). ``--r
 adds public logs (``../shared/data`` beside the clone), scored with the Kümmerle et al.
 (2009) relations metric (mean translational error of all relations whose two ends match a
 scan within 1 ms): ``intel`` (the 910-scan excerpt with raw odometry), ``intel-full``
-(the whole Intel log) and ``csail`` (MIT CSAIL); ``--stop-after N`` cuts them short.
+(the whole Intel log), ``csail`` (MIT CSAIL) and ``fr079`` (the whole raw Freiburg 079
+log); ``--stop-after N`` cuts them short.
 
 Every simulation goes into ``OUT/sims/NAME`` and every run into its own folder
 ``OUT/runs/NAME`` (the files of ``vorslam run`` and ``score.json``); a finished run (one
@@ -69,6 +70,7 @@ REAL = {
     "intel": ("intel/intel-910scans-odom.clf", "intel/intel.relations"),
     "intel-full": ("intel/intel.log.gz", "intel/intel.relations"),
     "csail": ("mit-csail/mit-csail.clf.gz", "mit-csail/mit-csail.relations"),
+    "fr079": ("fr079/fr079-complete.log.gz", "fr079/fr079.relations"),
 }
 RELATION_MATCH = 1e-3  # s: both ends of a relation within this of a scan
 TRUTH_MATCH = 1e-6  # s: simulated scans and the ground truth share their timestamps
