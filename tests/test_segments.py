@@ -381,3 +381,31 @@ def test_relocalisation_finds_a_scan_in_a_map_and_refuses_an_empty_one(worlds_di
     far = relocalise(run.scans[10].points_robot(), map_points + 100.0, guess,
                      np.array([3.0, 3.0, 1.0]), LoopConfig())
     assert far == "too_few_points"
+
+
+def test_laser_odometry_failing_while_the_wheels_go_on_keeps_one_segment(worlds_dir, tmp_path):
+    """The laser sees (almost) nothing for 15 scans; the wheel odometry goes on. The loss is
+    reported, but the chain goes on with the wheels' motion: one segment, unless asked."""
+    import dataclasses
+
+    from vorslam.pipeline import SLAM
+    from vorslam.sim.simulate import simulate
+    from vorslam.sim.world import load_world
+
+    sim = simulate(load_world(worlds_dir / "arched_corridor.geojson"), 3, steps=60)
+    scans = []
+    for k, scan in enumerate(sim.scans):
+        if 20 <= k < 35:  # all but 3 beams gone: too few points for the laser odometry
+            valid = np.zeros_like(scan.valid)
+            valid[np.flatnonzero(scan.valid)[:3]] = True
+            scan = dataclasses.replace(scan, valid=valid)
+        scans.append(scan)
+    counts = {}
+    for split in (False, True):
+        slam = SLAM(_config(**{"backend.segment_wheel_tracked": split}), simulated=True)
+        for scan in scans:
+            slam.step(scan)
+        reasons = [loss["reason"] for loss in slam.tracking_losses()]
+        assert "odometry_failed" in reasons
+        counts[split] = len(slam.segments.rows())
+    assert counts == {False: 1, True: 2}

@@ -722,7 +722,12 @@ class SLAM:
             self._failed_since = None
         elif self._failed_since is None:
             self._failed_since = int(scan.index)
-        if loss is not None and self._segmenting:
+        # A laser odometry that fails while the wheels go on has not lost the robot: its
+        # fallback is the wheels' motion with a covariance that says how little it knows.
+        wheels_tracked = (loss is not None and loss.reason == "odometry_failed"
+                          and wheel is not None
+                          and not self.config.backend.segment_wheel_tracked)
+        if loss is not None and self._segmenting and not wheels_tracked:
             self._loss_pending = loss
             self._loss_wheel = wheel is not None  # the wheel odometry saw the gap through
             # The scan a kidnapped robot lands on may fail to register without contradicting

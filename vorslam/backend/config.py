@@ -75,6 +75,13 @@ class BackendConfig:
             "the loss, a weak prior on the new segment's first pose, the EKF's robot "
             "covariance inflated; loops, re-observed features or fixes join the segments "
             "(segments.csv)")
+    segment_wheel_tracked: bool = param(
+        False, unit="",
+        doc="also start a segment when the laser odometry failed while the wheel odometry "
+            "went on (off: the loss is reported, the chain goes on with the wheels' motion "
+            "and the failure covariance the laser odometry gives it — Freiburg 079: laser "
+            "odometry failing at scan 4146 split off a segment that never rejoined, "
+            "relations 0.164 m)")
     segment_prior_xy: float = param(
         100.0, unit="m", min=1e-3,
         doc="standard deviation of the weak prior that holds a new segment's first pose (it "
