@@ -214,6 +214,11 @@ def test_retracted_associations_are_marked_in_the_csv(tmp_path):
     lines = [line.split(",") for line in path.read_text().splitlines()[1:]]
     assert [line[10] for line in lines] == ["matched", "retracted", "new"]
     assert lines[1][-1] == "retracted_at:99"
+    # A feature's first observation retracted: the row still says it made the feature.
+    assert mark_retracted(path, [(4, 9)], at_step=99) == 1
+    lines = [line.split(",") for line in path.read_text().splitlines()[1:]]
+    assert [line[10] for line in lines] == ["matched", "retracted", "new"]
+    assert lines[2][-1] == "first_observation_retracted_at:99"
 
 
 def test_a_solver_failure_leaves_the_run_on_the_ekf(worlds_dir, tmp_path, monkeypatch):

@@ -164,9 +164,13 @@ def write_pose_covariance_csv(path: str | Path, stamps: list[str],
 
 
 def mark_retracted(path: str | Path, pairs: Iterable[tuple[int, int]], at_step: int) -> int:
-    """Mark the ``associations.csv`` rows of ``pairs`` ``(step, feature id)`` — matched or
-    new — as ``retracted`` (reason ``retracted_at:STEP``), rewriting the file atomically;
-    returns how many rows changed."""
+    """Mark the ``associations.csv`` rows of ``pairs`` ``(step, feature id)``, rewriting the
+    file atomically; returns how many rows changed. A matched row becomes ``retracted``
+    (reason ``retracted_at:STEP``); a ``new`` row stays ``new`` — the feature it made still
+    exists, only its first observation's factor went — with reason
+    ``first_observation_retracted_at:STEP`` (marked ``retracted`` it would hide which
+    observation made the feature, and an evaluation would count every later match to it as
+    wrong)."""
     import io
 
     wanted = {(int(a), int(b)) for a, b in pairs}
@@ -180,8 +184,11 @@ def mark_retracted(path: str | Path, pairs: Iterable[tuple[int, int]], at_step: 
     changed = 0
     for row in rows[1:]:
         if row[decision] in ("matched", "new") and (int(row[step]), int(row[chosen])) in wanted:
-            row[decision] = "retracted"
-            row[reason] = f"retracted_at:{at_step}"
+            if row[decision] == "new":
+                row[reason] = f"first_observation_retracted_at:{at_step}"
+            else:
+                row[decision] = "retracted"
+                row[reason] = f"retracted_at:{at_step}"
             changed += 1
     buffer = io.StringIO()
     csv.writer(buffer, lineterminator="\n").writerows(rows)
