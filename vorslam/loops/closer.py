@@ -542,9 +542,7 @@ class LoopCloser:
                 or result.inlier_ratio < cfg.min_inlier_ratio or result.rms > cfg.max_rms):
             self._counts["keyframe_registrations_failed"] += 1
             return
-        floor = np.diag([cfg.covariance_floor_xy**2, cfg.covariance_floor_xy**2,
-                         cfg.covariance_floor_theta**2])
-        covariance = _spd(cfg.covariance_scale * result.covariance) + floor
+        covariance = self._match_covariance(result.covariance)
         if result.failure == "degenerate":
             # A corridor still fixes the heading and the lateral offset; along the
             # direction it leaves free the match says nothing (as in the laser odometry).
@@ -562,6 +560,14 @@ class LoopCloser:
                                        self._keyframes[current].index, result.pose,
                                        covariance)
         self._counts["keyframe_registrations"] += 1
+
+    def _match_covariance(self, icp_covariance: np.ndarray) -> np.ndarray:
+        """``(3, 3)`` covariance (SPD) of a registration (a loop or a keyframe-to-keyframe
+        factor): the ICP's ``(3, 3)`` times ``covariance_scale`` plus the floor."""
+        cfg = self.config
+        floor = np.diag([cfg.covariance_floor_xy**2, cfg.covariance_floor_xy**2,
+                         cfg.covariance_floor_theta**2])
+        return _spd(cfg.covariance_scale * icp_covariance) + floor
 
     def _add_edge(self, i: int, j: int, measured: np.ndarray, covariance: np.ndarray,
                   kind: int) -> int:
@@ -848,9 +854,7 @@ class LoopCloser:
         shift = relative(found.poses[chosen], result.pose)
         if math.hypot(shift[0], shift[1]) > cfg.max_icp_shift or abs(shift[2]) > cfg.max_icp_turn:
             return "unstable"
-        floor = np.diag([cfg.covariance_floor_xy**2, cfg.covariance_floor_xy**2,
-                         cfg.covariance_floor_theta**2])
-        relative_cov = _spd(cfg.covariance_scale * result.covariance) + floor
+        relative_cov = self._match_covariance(result.covariance)
         innovation = relative(predicted, result.pose)
         # The innovation is in the predicted pose's frame; its covariance there.
         spread = frame @ (window_cov + relative_cov) @ frame.T
