@@ -419,3 +419,35 @@ def test_job_configuration_pins_kiss_icp_to_one_thread(tmp_path) -> None:
         world = "square_room"
     """, "explicit.toml"), tmp_path / "out2")
     assert job_config(explicit.jobs[0]).scanmatch.max_threads == 2
+
+
+def test_two_attempts_of_one_job_do_not_delete_each_others_files(tmp_path,
+                                                                  monkeypatch) -> None:
+    """A cancelled attempt may still run on a worker while the resumed batch runs the job
+    again: here a second attempt runs from start to end between the first one's run and
+    its evaluation. The first attempt's files survive it, both end ok, and the job's
+    folder is left with one attempt's complete files and no attempt folders."""
+    import vorslam.runner as runner
+
+    plan = load_plan(write_plan(tmp_path, SMALL_PLAN), tmp_path / "out")
+    job = plan.jobs[0]
+    real_run_log = runner.run_log
+    second = []
+
+    def run_log_then_a_second_attempt(log_path, out, *args, **kwargs):
+        result = real_run_log(log_path, out, *args, **kwargs)
+        if not second:
+            second.append(None)  # the second attempt's own run_log goes straight through
+            written = sorted(p.name for p in Path(out).iterdir())
+            second[0] = run_job(job)
+            assert sorted(p.name for p in Path(out).iterdir()) == written
+        return result
+
+    monkeypatch.setattr(runner, "run_log", run_log_then_a_second_attempt)
+    first = run_job(job)
+    assert second[0]["status"] == "ok", second[0]["error"]
+    assert first["status"] == "ok", first["error"]
+    out = Path(job.out_dir)
+    assert json.loads((out / JOB_FILE).read_text())["row"]["status"] == "ok"
+    assert (out / "eval.json").is_file() and (out / "trajectory.tum").is_file()
+    assert not [p.name for p in out.parent.iterdir() if p.name.startswith(".")]

@@ -242,11 +242,12 @@ def failed_row(job: Job, error: str, trace: str = "") -> dict[str, Any]:
 
 
 def write_job_file(job: Job, row: dict[str, Any], trace: str = "",
-                   extra: dict[str, Any] | None = None) -> None:
-    """Write ``job.json`` atomically (the last file a job writes)."""
+                   extra: dict[str, Any] | None = None, folder: Path | None = None) -> None:
+    """Write ``job.json`` atomically (the last file a job writes) into ``folder`` (the
+    job's ``out_dir`` by default)."""
     from vorslam.io.results import atomic_write_json
 
-    out = Path(job.out_dir)
+    out = Path(job.out_dir) if folder is None else folder
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / JOB_FILE, {"row": row, "job": job.as_dict(), "traceback": trace,
                                        **(extra or {})})
@@ -261,15 +262,48 @@ def run_job(job: Job) -> dict[str, Any]:
     A failure of any step is recorded (status ``failed``, error, traceback) and returned,
     not raised; only an interruption (Ctrl-C) propagates.
     """
+    started = time.perf_counter()
+    started_cpu = time.process_time()
+    final = Path(job.out_dir)
+    # Each attempt writes into a folder of its own and moves it into place when done: an
+    # attempt cancelled by an interrupted batch may still be running on a worker when the
+    # resumed batch starts the job again, and two attempts in one folder delete each
+    # other's files.
+    final.parent.mkdir(parents=True, exist_ok=True)
+    out = final.parent / f".attempt-{final.name}-{uuid.uuid4().hex[:8]}"
+    out.mkdir()
+    try:
+        row = _attempt(job, out, started, started_cpu)
+        _publish(out, final)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    return row
+
+
+def _publish(attempt: Path, final: Path) -> None:
+    """Move a finished attempt's folder to ``final``, replacing what an earlier attempt
+    left there (renames: a reader sees the old folder or the new one, never a mix)."""
+    for _ in range(3):  # another attempt may publish between our two renames
+        try:
+            os.rename(attempt, final)
+            return
+        except OSError:
+            if not final.exists():
+                raise
+        stale = final.parent / f".stale-{final.name}-{uuid.uuid4().hex[:8]}"
+        try:
+            os.rename(final, stale)
+        except FileNotFoundError:
+            continue
+        shutil.rmtree(stale, ignore_errors=True)
+    os.rename(attempt, final)
+
+
+def _attempt(job: Job, out: Path, started: float, started_cpu: float) -> dict[str, Any]:
+    """One attempt of :func:`run_job`, written into the folder ``out``."""
     from vorslam.io.options import LogOptions
     from vorslam.runner import run_log
 
-    started = time.perf_counter()
-    started_cpu = time.process_time()
-    out = Path(job.out_dir)
-    if out.exists():
-        shutil.rmtree(out)  # what an interrupted attempt left: this attempt starts afresh
-    out.mkdir(parents=True)
     _reset_peak_memory()
     row = base_row(job)
     trace = ""
@@ -304,5 +338,5 @@ def run_job(job: Job) -> dict[str, Any]:
     row["peak_memory_mb"] = _peak_memory_mb()
     info = worker_info()
     row["worker"] = info["worker"] or f"pid {info['pid']}"
-    write_job_file(job, row, trace, {"worker": info})
+    write_job_file(job, row, trace, {"worker": info}, folder=out)
     return row
