@@ -59,6 +59,9 @@ REJECTED = "rejected"
 # test cannot tell apart: neither matched nor made a feature (decided by a later scan).
 DEFERRED = "deferred"
 RETRACTED = "retracted"  # set at the end of a run, by the final solve (associations.csv)
+# The robot moves less than this between two processed scans at indoor speeds: a feature
+# this far beyond the scan's farthest return may be seen by the next one.
+REANCHOR_MARGIN = 1.0  # m
 
 
 @dataclass(frozen=True)
@@ -212,6 +215,13 @@ def take_pending_motion(pending: np.ndarray, pending_cov: np.ndarray, increment:
     return pending, pending_cov, True
 
 
+def _reach(points_robot: np.ndarray) -> float:
+    """The farthest of the ``(N, 2)`` points from the robot, m (0 with none)."""
+    if len(points_robot) == 0:
+        return 0.0
+    return float(np.sqrt((points_robot * points_robot).sum(axis=1).max()))
+
+
 def _fitness(score: PairScore) -> float:
     """How well a passing pair fits: the ICP outlier fraction, else VS (smaller is better)."""
     return score.icp_outlier if np.isfinite(score.icp_outlier) else score.vs
@@ -276,6 +286,7 @@ class SLAM:
         # them into its odometry edges.
         self._last_increment = np.zeros(3)
         self._last_increment_cov = np.zeros((3, 3))
+        self._scan_reach = 0.0  # m: the farthest return of the step's scan (robot frame)
         self._graph_pose: np.ndarray | None = None  # the robot in the loop closer's frame
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
@@ -343,6 +354,7 @@ class SLAM:
         self._join_local_map()
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
+        self._scan_reach = _reach(points_robot)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -401,6 +413,7 @@ class SLAM:
         self._motion(scan)
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
+        self._scan_reach = _reach(points_robot)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -476,7 +489,7 @@ class SLAM:
         if moved and self.config.backend.reanchor != "never":
             self._reanchor()  # a segment moved as a whole: the filter's map follows it
         elif self.config.backend.reanchor == "step":
-            self._reanchor(np.asarray(seen, dtype=int))
+            self._reanchor(self._features_in_reach(seen))
 
     def _drop_back_end(self, error: RuntimeError) -> None:
         """GTSAM gave up on the graph (an indeterminate system): the run goes on with the
@@ -487,6 +500,20 @@ class SLAM:
         self.back_end = None
         if self.loops is not None:
             self.loops.back_end = None
+
+    def _features_in_reach(self, seen: list[int]) -> np.ndarray:
+        """``(k,)`` ids of the features to re-anchor after a step: those observed and,
+        with ``backend.reanchor_nearby``, every feature within the scan's reach of the
+        graph's robot (the ones the next scans may see)."""
+        ekf = self.ekf
+        seen_ids = np.asarray(seen, dtype=int)
+        if not self.config.backend.reanchor_nearby or ekf.num_features == 0:
+            return seen_ids
+        robot = self.back_end.pose(self.back_end.num_nodes - 1)
+        offsets = ekf.features()[:, :2] - robot[:2]
+        reach = self._scan_reach + REANCHOR_MARGIN
+        near = (offsets * offsets).sum(axis=1) <= reach * reach
+        return np.union1d(seen_ids, ekf.ids[near])
 
     def _reanchor(self, feature_ids: np.ndarray | None = None) -> None:
         """Set the EKF's robot (and the features ``feature_ids``, all when None) to the
