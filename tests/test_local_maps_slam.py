@@ -68,3 +68,25 @@ def test_nn_with_estimated_poses_keeps_points_in_their_cells(corridor) -> None:
     slam = run(sim, "nn")
     fraction, _, _ = own_cell_fraction(slam)
     assert fraction >= 0.99
+
+
+def test_retracted_associations_take_their_points_out_of_the_local_maps(corridor) -> None:
+    """The final solve retracts corner factors (seed 1, 300 steps: 7); the points those
+    associations added leave the local maps: the maps then hold what was integrated less
+    what was taken out, and most of the kept points are found (a transfer may have merged
+    some into another voxel)."""
+    sim = simulate(corridor, 1, steps=300)
+    slam = run(sim, "nn", **{"loops.enabled": False})
+    stats = slam.local_maps.stats
+    assert len(slam.retracted_associations()) > 0
+    assert stats["retracted"] > 0
+    assert stats["retracted"] >= 0.75 * (stats["retracted"] + stats["retracted_not_found"])
+    assert slam.local_maps.total_count() == (stats["integrated"] - stats["retracted"]
+                                             - stats["dropped_on_remove"])
+    assert slam.local_maps.kept_points() == 0  # released after the final solve
+    kept = with_overrides(Config(), {"pipeline.method": "nn", "loops.enabled": False,
+                                     "backend.retract_chi2": 0.0})
+    none = SLAM(kept, simulated=True)
+    for scan in sim.scans[:50]:
+        none.step(scan)
+    assert none.local_maps.kept_points() == 0  # nothing kept when nothing can be retracted

@@ -347,6 +347,54 @@ def test_transfer_moves_a_voxel_with_its_weight() -> None:
                                atol=1e-12)
 
 
+def test_take_out_leaves_the_map_that_the_other_observations_made() -> None:
+    """Points kept by integrate(keep_as=...) and taken out again: the map is the one the
+    remaining observations would have made alone (voxels, counts and means)."""
+    rng = np.random.default_rng(3)
+    features = np.array([[1.0, 2.0, 0.3]])
+    config = LocalMapConfig(voxel_size=0.1)
+    right = rng.uniform(-2.0, 2.0, (300, 2))
+    wrong = rng.uniform(-2.0, 2.0, (120, 2))
+    maps, alone = LocalMaps(config), LocalMaps(config)
+    maps.integrate(0, right[:150], features, [0])
+    maps.integrate(0, wrong, features, [0], keep_as=(7, 0))
+    maps.integrate(0, right[150:], features, [0])
+    alone.integrate(0, right, features, [0])
+    assert maps.take_out((7, 0), features, [0]) == (120, 0)
+    assert sorted(maps.counts(0).tolist()) == sorted(alone.counts(0).tolist())
+    np.testing.assert_allclose(sorted_rows(maps.points(0)), sorted_rows(alone.points(0)),
+                               atol=1e-9)
+    assert maps.stats["retracted"] == 120 and maps.stats["retracted_not_found"] == 0
+    assert maps.take_out((7, 0), features, [0]) == (0, 0)  # taken once
+
+
+def test_take_out_finds_points_a_new_feature_took_over() -> None:
+    """A kept voxel moved by transfer_to_new into a new feature's map is taken from there;
+    a point whose voxel a transfer merged away is counted as not found."""
+    features = np.array([[0.0, 0.0, 0.0]])
+    maps = LocalMaps(LocalMapConfig(voxel_size=0.5))
+    kept = np.array([[3.25, 0.25], [0.75, 0.25]])          # two voxel centres in F_0
+    maps.integrate(0, kept, features, [0], keep_as=(5, 0))
+    maps.integrate(0, np.array([[0.7, 0.2]]), features, [0])
+    features_new = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]])
+    maps.transfer_to_new(1, features_new, [0, 1], radius=10.0)
+    assert maps.counts(1).tolist() == [1]                   # (3.25, 0.25) moved to F_1
+    assert maps.take_out((5, 0), features_new, [0, 1]) == (2, 0)
+    assert maps.counts(1).size == 0 and maps.counts(0).tolist() == [1]
+    np.testing.assert_allclose(maps.points(0), [[0.7, 0.2]], atol=1e-12)
+
+    merged = LocalMaps(LocalMapConfig(voxel_size=0.5))
+    merged.integrate(0, np.array([[3.05, 0.45]]), features, [0], keep_as=(5, 0))
+    merged.integrate(0, np.array([[3.45, 0.05]]), features, [0])
+    # both points share one voxel in F_0, of mean (3.25, 0.25); in F_1 (a quarter turn)
+    # the mean is at (0.15, 0.85), voxel (0, 1), the kept point at (0.35, 1.05), voxel (0, 2)
+    rotated = np.array([[0.0, 0.0, 0.0], [4.1, 0.1, 0.5 * np.pi]])
+    merged.transfer_to_new(1, rotated, [0, 1], radius=10.0)
+    assert merged.counts(1).tolist() == [2]
+    assert merged.take_out((5, 0), rotated, [0, 1]) == (0, 1)
+    assert merged.total_count() == 2 and merged.stats["retracted_not_found"] == 1
+
+
 def test_remove_feature_gives_its_points_to_the_cells_that_hold_them() -> None:
     rng = np.random.default_rng(8)
     n = 30
@@ -440,6 +488,13 @@ def test_state_dict_round_trip() -> None:
     extra = rng.uniform(-2, 2, (100, 2))
     assert (restored.integrate(4, extra, features, ids) == maps.integrate(4, extra, features, ids))
     np.testing.assert_array_equal(restored.points(4), maps.points(4))
+    # points kept for a later retraction survive the round trip and are taken out alike
+    wrong = rng.uniform(-2, 2, (60, 2))
+    maps.integrate(6, wrong, features, ids, keep_as=(30, 6))
+    restored = LocalMaps.from_state_dict(maps.state_dict(), maps.config)
+    assert restored.kept_points() == maps.kept_points() > 0
+    assert restored.take_out((30, 6), features, ids) == maps.take_out((30, 6), features, ids)
+    np.testing.assert_array_equal(restored.points(6), maps.points(6))
     assert maps.memory_bytes() == sum(a.nbytes for k, a in maps.state_dict().items()
                                       if k in ("keys", "sums", "counts"))
 

@@ -373,7 +373,7 @@ class SLAM:
         with self.timer("augment"):
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
-            self._grow_local_maps(rows, parts)
+            self._grow_local_maps(rows, parts, scan.index)
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, refined, rows)
@@ -423,7 +423,7 @@ class SLAM:
             self._add_features(scan.index, observations, rows, np.arange(len(observations)),
                                labels)
         with self.timer("local_maps"):
-            self._grow_local_maps(rows, parts)
+            self._grow_local_maps(rows, parts, scan.index)
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, observations, rows, first=True)
@@ -803,7 +803,8 @@ class SLAM:
         return [points_robot[labels == j] for j in range(len(observations))]
 
     # ------------------------------------------------------------------ 9. local maps
-    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
+    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray],
+                         index: int) -> None:
         """Grow the local maps from this step's matched and new corners (docs/method.md step 9).
 
         New features first take over the points of their neighbours that now lie in their
@@ -815,9 +816,14 @@ class SLAM:
         feature without the robot's world pose, but the posterior fuses every observation
         of the feature, while one corner's bisector is off by about 1.5° (2.5 cm at 1 m),
         which would smear the map around its vertex.
+
+        When the final solve may retract associations (``backend.retract_chi2``), the
+        points each association added are kept under ``(index, feature id)``, so that a
+        retraction can take them out again (:meth:`_retract_local_map_points`).
         """
         if self.localize:
             return
+        keep = self._smoothing and self.config.backend.retract_chi2 > 0
         ids = self.ekf.ids
         features_world = self.ekf.features()
         robot = self.ekf.robot
@@ -828,7 +834,8 @@ class SLAM:
             if row.decision in (MATCHED, NEW):
                 frame = relative(robot, features_world[self.ekf.slot(row.chosen)])
                 points_feature = inverse_transform_points(frame, parts[row.obs])
-                self.local_maps.integrate(row.chosen, points_feature, features_world, ids)
+                self.local_maps.integrate(row.chosen, points_feature, features_world, ids,
+                                          keep_as=(index, row.chosen) if keep else None)
         if self.steps_done > 0 and self.steps_done % self.config.local_maps.repartition_every == 0:
             self.local_maps.repartition(features_world, ids)
 
@@ -983,6 +990,8 @@ class SLAM:
                 self._reanchor()
             except RuntimeError as exc:
                 self._drop_back_end(exc)
+            else:
+                self._retract_local_map_points()
         if self.joiner is not None:  # a chain of bounded joined maps stays after the end
             table = self.feature_table()
             if len(table["ids"]):
@@ -998,6 +1007,15 @@ class SLAM:
                 "optimizations": stats["optimizations"],
                 "applied_to_filter": self.counters.get("loops_applied", 0),
                 "inconsistent_with_filter": self.counters.get("loops_ekf_inconsistent", 0)}
+
+    def _retract_local_map_points(self) -> None:
+        """Take the points every association the final solve retracted added out of the
+        local maps (``local_maps.retracted``; ``retracted_not_found`` counts those a
+        transfer had merged into another voxel)."""
+        features_world, ids = self.ekf.features(), self.ekf.ids
+        for scan_index, feature_id in self.retracted_associations():
+            self.local_maps.take_out((int(scan_index), int(feature_id)), features_world, ids)
+        self.local_maps.forget_kept()
 
     # ------------------------------------------------------------------ 4. propose
     def _descriptor_arrays(self, ids: np.ndarray | None = None

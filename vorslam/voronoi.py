@@ -50,6 +50,8 @@ STATS_KEYS = (
     "repartitions",           # calls of repartition()
     "removed_features",       # calls of remove_feature()
     "dropped_on_remove",      # count lost because the last feature of the map was removed
+    "retracted",              # points removed again by take_out() (a retracted association)
+    "retracted_not_found",    # points take_out() did not find (merged away by a transfer)
 )
 
 
@@ -340,6 +342,33 @@ class _VoxelGrid:
         self.keys, self.sums, self.counts = keys_out, sums_out, counts_out
         return len(new), dropped
 
+    def subtract(self, keys: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Take the ``(K, 2)`` points out of their voxels ``keys (K,)``; a voxel left with
+        no count goes. Returns ``(K,)`` bool, the points taken: not those whose voxel is
+        not here, nor those beyond their voxel's count (a transfer merged it away)."""
+        taken = np.zeros(len(keys), dtype=bool)
+        if len(keys) == 0 or len(self.keys) == 0:
+            return taken
+        unique_keys, inverse = np.unique(keys, return_inverse=True)
+        pos = np.minimum(np.searchsorted(self.keys, unique_keys), len(self.keys) - 1)
+        found = self.keys[pos] == unique_keys
+        available = np.where(found, self.counts[pos], 0)
+        order = np.argsort(inverse, kind="stable")
+        group_start = np.searchsorted(inverse[order], np.arange(len(unique_keys)))
+        rank = np.empty(len(keys), dtype=np.int64)
+        rank[order] = np.arange(len(keys)) - group_start[inverse[order]]
+        taken = rank < available[inverse]
+        wanted = np.bincount(inverse[taken], minlength=len(unique_keys))
+        sums = np.zeros((len(unique_keys), 2))
+        np.add.at(sums, inverse[taken], points[taken])
+        touched = found & (wanted > 0)
+        hit = pos[touched]
+        self.sums[hit] -= sums[touched]
+        self.counts[hit] -= wanted[touched]
+        if (self.counts[hit] <= 0).any():
+            self.keep(self.counts > 0)
+        return taken
+
     @property
     def nbytes(self) -> int:
         return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes
@@ -363,6 +392,8 @@ class LocalMaps:
         self._grids: dict[int, _VoxelGrid] = {}
         self._stats = dict.fromkeys(STATS_KEYS, 0)
         self._cache: _FeatureIndex | None = None
+        # integrate(keep_as=(step, id)): -> (feature id, (N, 2) float32 points in its frame)
+        self._kept: dict[tuple[int, int], tuple[int, np.ndarray]] = {}
         # an upper bound of the distance of any stored voxel mean from its feature's vertex
         self._reach = 0.0
 
@@ -399,7 +430,7 @@ class LocalMaps:
         return index.nearest_rows(points) == row
 
     def integrate(self, fid: int, points_feature: np.ndarray, features_world: np.ndarray,
-                  ids: Iterable[int]) -> int:
+                  ids: Iterable[int], keep_as: tuple[int, int] | None = None) -> int:
         """Add observed points to feature ``fid``'s local map (docs/method.md step 9).
 
         Args:
@@ -408,6 +439,8 @@ class LocalMaps:
                 scan part ``o'_j`` of the observed corner it was matched with.
             features_world: ``(n, 3)`` current map features ``(x, y, phi)``, world frame.
             ids: ``(n,)`` their ids.
+            keep_as: a key ``(step, association id)`` under which the points added are kept, so that
+                :meth:`take_out` can remove them again (an association retracted later).
 
         Returns:
             The number of points added. Points outside ``VP_fid`` (judged with ``fid``'s
@@ -435,6 +468,8 @@ class LocalMaps:
         points = points[inside]
         if len(points) == 0:
             return 0
+        if keep_as is not None:
+            self._kept[(int(keep_as[0]), int(keep_as[1]))] = (int(fid), points.astype(np.float32))
         _, capped = grid.accumulate(voxel_keys(points, self.config.voxel_size), points,
                                     np.ones(len(points), dtype=np.int64),
                                     self.config.max_voxels_per_cell)
@@ -443,6 +478,51 @@ class LocalMaps:
         self._stats["dropped_capped"] += capped
         self._stats["integrated"] += added
         return added
+
+    def kept_points(self) -> int:
+        """How many points :meth:`integrate` keeps for a later :meth:`take_out`."""
+        return sum(len(points) for _, points in self._kept.values())
+
+    def forget_kept(self) -> None:
+        """Drop every point kept for :meth:`take_out` (when no retraction can follow)."""
+        self._kept.clear()
+
+    def take_out(self, keep_as: tuple[int, int], features_world: np.ndarray,
+                 ids: Iterable[int]) -> tuple[int, int]:
+        """Remove the points an :meth:`integrate` call kept as ``keep_as`` added, from the
+        map that holds them now (their feature's, or the one a transfer moved them to,
+        found through the map ``features_world (n, 3)`` / ``ids (n,)``, world frame).
+
+        Returns ``(points removed, points not found)``; a transfer that merged a point's
+        voxel into another leaves it unfound. Unknown keys give ``(0, 0)``.
+        """
+        kept = self._kept.pop((int(keep_as[0]), int(keep_as[1])), None)
+        if kept is None:
+            return 0, 0
+        fid, points = kept[0], kept[1].astype(float)
+        size = self.config.voxel_size
+        left = np.ones(len(points), dtype=bool)
+        grid = self._grids.get(fid)
+        if grid is not None:
+            left = ~grid.subtract(voxel_keys(points, size), points)
+        index = self._index(features_world, ids)
+        if left.any() and fid in index.row_of:
+            # moved by a transfer: now in the map of the feature whose cell holds them
+            world = transform_points(index.features[index.row(fid)], points[left])
+            rows = index.nearest_rows(world)
+            still = np.ones(len(world), dtype=bool)
+            for row in np.unique(rows).tolist():
+                other = int(index.ids[row])
+                if other == fid or other not in self._grids:
+                    continue
+                mine = rows == row
+                local = inverse_transform_points(index.features[row], world[mine])
+                still[mine] = ~self._grids[other].subtract(voxel_keys(local, size), local)
+            left[left] = still
+        removed = int(len(points) - left.sum())
+        self._stats["retracted"] += removed
+        self._stats["retracted_not_found"] += len(points) - removed
+        return removed, len(points) - removed
 
     # -- moving points between maps -----------------------------------------------------
 
@@ -692,6 +772,21 @@ class LocalMaps:
             "counts": np.concatenate([g.counts for g in grids] or [np.empty(0, np.int64)]),
             "stats": np.array([self._stats[k] for k in STATS_KEYS], dtype=np.int64),
             "reach": np.array(self._reach),
+            **self._kept_state(),
+        }
+
+    def _kept_state(self) -> dict[str, np.ndarray]:
+        """The points kept for :meth:`take_out`: ``kept_keys (K, 2)``, ``kept_fids (K,)``,
+        ``kept_offsets (K+1,)``, ``kept_points (P, 2)`` float32."""
+        keys = list(self._kept)
+        chunks = [self._kept[k][1] for k in keys]
+        return {
+            "kept_keys": np.array(keys, dtype=np.int64).reshape(-1, 2),
+            "kept_fids": np.array([self._kept[k][0] for k in keys], dtype=np.int64),
+            "kept_offsets": np.r_[0, np.cumsum([len(c) for c in chunks], dtype=np.int64)
+                                  ].astype(np.int64),
+            "kept_points": np.concatenate(chunks or [np.empty((0, 2), np.float32)]
+                                          ).astype(np.float32),
         }
 
     @classmethod
@@ -710,7 +805,7 @@ class LocalMaps:
         total = len(keys)
         if (len(offsets) != len(ids) + 1 or offsets[0] != 0 or offsets[-1] != total
                 or np.any(np.diff(offsets) < 0) or len(sums) != total or len(counts) != total
-                or len(stats) != len(STATS_KEYS)):
+                or len(stats) > len(STATS_KEYS)):
             raise StateFormatError("local maps: inconsistent array sizes in the saved state")
         if total and counts.min() < 1:
             raise StateFormatError("local maps: voxel counts must be positive")
@@ -722,7 +817,20 @@ class LocalMaps:
                 part].copy()
             if np.any(np.diff(grid.keys) <= 0):
                 raise StateFormatError(f"local maps: voxel keys of feature {fid} not sorted")
+        # a state saved before newer counters existed has fewer: they start at zero
+        stats = np.r_[stats, np.zeros(len(STATS_KEYS) - len(stats), dtype=np.int64)]
         maps._stats = dict(zip(STATS_KEYS, (int(v) for v in stats), strict=True))
+        if "kept_keys" in state:
+            kept_keys = np.asarray(state["kept_keys"], dtype=np.int64).reshape(-1, 2)
+            kept_fids = np.asarray(state["kept_fids"], dtype=np.int64)
+            kept_offsets = np.asarray(state["kept_offsets"], dtype=np.int64)
+            kept_points = np.asarray(state["kept_points"], dtype=np.float32).reshape(-1, 2)
+            if (len(kept_fids) != len(kept_keys) or len(kept_offsets) != len(kept_keys) + 1
+                    or kept_offsets[-1] != len(kept_points)):
+                raise StateFormatError("local maps: inconsistent kept points in the saved state")
+            for k, key in enumerate(kept_keys.tolist()):
+                maps._kept[(key[0], key[1])] = (
+                    int(kept_fids[k]), kept_points[kept_offsets[k]:kept_offsets[k + 1]].copy())
         if "reach" in state:
             maps._reach = float(state["reach"])
         elif total:
