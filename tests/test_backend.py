@@ -252,3 +252,34 @@ def test_a_solver_failure_leaves_the_run_on_the_ekf(worlds_dir, tmp_path, monkey
     assert len(final.poses) == len(sim.scans)
     np.testing.assert_array_equal(final.poses, online.poses)
     assert result.slam.back_end is None
+
+
+def test_joint_marginal_matches_the_batch_marginals_and_their_diagonal_blocks():
+    """iSAM2's joint marginal of a pose and landmarks equals GTSAM's batch Marginals of the
+    same graph (world-frame components), and its diagonal blocks are the per-variable
+    marginals the back end already reports. Noise-free measurements: iSAM2's Bayes tree
+    is then linearized where the batch solve linearizes (with noise it relinearizes only
+    variables that moved more than its threshold, and the two differ by a few %)."""
+    backend, _, _ = build(np.random.default_rng(4), noise=0.0)
+    node, features = backend.num_nodes - 1, np.array([4, 0, 3])
+    joint = backend.joint_marginal(node, features)
+    assert joint.shape == (12, 12)
+    np.testing.assert_allclose(joint, joint.T, atol=0)
+    assert np.linalg.eigvalsh(joint).min() > 0
+    batch = gtsam.Marginals(backend.isam.getFactorsUnsafe(), backend.isam.calculateEstimate())
+    keys = gtsam.KeyVector()
+    for key in [gtsam.symbol("x", node)] + [gtsam.symbol("l", int(f)) for f in features]:
+        keys.append(key)
+    full = batch.jointMarginalCovariance(keys)
+    rotation = []
+    for key in keys:
+        pose = backend.isam.calculateEstimatePose2(key)
+        c, s = np.cos(pose.theta()), np.sin(pose.theta())
+        rotation.append(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
+    for i, key_i in enumerate(keys):
+        for j, key_j in enumerate(keys):
+            expected = rotation[i] @ full.at(key_i, key_j) @ rotation[j].T
+            np.testing.assert_allclose(joint[3 * i:3 * i + 3, 3 * j:3 * j + 3], expected,
+                                       rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(joint[3:6, 3:6], backend.landmark_marginals(features[:1])[0],
+                               rtol=1e-6, atol=1e-12)

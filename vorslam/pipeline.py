@@ -34,6 +34,7 @@ from vorslam.errors import ConfigError
 from vorslam.fixes import Fixes
 from vorslam.geometry import (
     compose,
+    compose_jacobians,
     compose_with_covariance,
     inverse,
     inverse_jacobian,
@@ -1045,6 +1046,54 @@ class SLAM:
         m = len(observations)
         if m == 0:
             return {}, np.zeros(0, dtype=int)
+        with self._gate_covariance(observations):
+            return self._associate_with(observations, rows, labels, points_robot, step)
+
+    @contextmanager
+    def _gate_covariance(self, observations: Observations):
+        """With ``association.gate_covariance = "graph"``, the filter's covariance of the
+        robot and of the features the scan may see is, during association only, the
+        graph's joint marginal (the last pose propagated by this step's motion), with no
+        correlation to the other features; the filter's own is put back afterwards."""
+        ekf, back_end = self.ekf, self.back_end
+        if (self.config.association.gate_covariance != "graph" or not self._smoothing
+                or back_end.num_nodes == 0 or ekf.num_features == 0
+                or self._loss_pending is not None):
+            yield
+            return
+        reach = (float(np.hypot(observations.z[:, 0], observations.z[:, 1]).max())
+                 + self.config.association.candidate_range + 3.0)
+        offsets = ekf.features()[:, :2] - ekf.robot[:2]
+        slots = np.flatnonzero((offsets * offsets).sum(axis=1) <= reach * reach)
+        ids = ekf.ids[slots]
+        if len(slots) == 0 or not all(int(f) in back_end.landmarks for f in ids):
+            yield
+            return
+        node = back_end.num_nodes - 1
+        joint = back_end.joint_marginal(node, ids)
+        jac_pose, jac_motion = compose_jacobians(back_end.pose(node), self._last_increment)
+        k = len(slots)
+        lift = np.eye(3 + 3 * k)
+        lift[0:3, 0:3] = jac_pose
+        graph = lift @ joint @ lift.T
+        graph[0:3, 0:3] += jac_motion @ self._last_increment_cov @ jac_motion.T
+        rows = np.r_[0:3, (3 + 3 * slots[:, None] + np.arange(3)).ravel()]
+        P = ekf.P
+        saved = P[rows, :].copy()
+        P[rows, :] = 0.0
+        P[:, rows] = 0.0
+        P[np.ix_(rows, rows)] = 0.5 * (graph + graph.T)
+        try:
+            yield
+        finally:
+            P[rows, :] = saved
+            P[:, rows] = saved.T
+
+    def _associate_with(
+        self, observations: Observations, rows: list[AssociationRow],
+        labels: np.ndarray | None, points_robot: np.ndarray, step: int,
+    ) -> tuple[dict[int, int], np.ndarray]:
+        m = len(observations)
         kinds, angles, angle_var = self._descriptor_arrays()
         cfg = self.config.association
         gating: Gating = individual_compatibility(self.ekf, observations, kinds, angles, cfg,

@@ -31,6 +31,12 @@ class AssociationConfig:
         doc="descriptor compatibility: ... or by this many stds of the difference, the std "
             "coming from the two walls' line fits (a corner on a short wall has an uncertain "
             "angle: at 3 m a 0.3 m pilaster face gives about 5 deg)")
+    gate_covariance: str = param(
+        "ekf", unit="", choices=("ekf", "graph"),
+        doc="the covariance of the robot and the candidate features that the gate, the "
+            "joint test and the checks use: the EKF's, or with the graph back end the "
+            "joint marginal of the last pose and the candidates from iSAM2's Bayes tree, "
+            "propagated by this step's motion")
     candidate_range: float = param(
         2.0, unit="m", min=0.0,
         doc="map features farther than the observed corner's range plus this margin from the "

@@ -438,6 +438,29 @@ class GraphBackend:
         values = self.isam.calculateEstimate()
         return _values_dict(values)
 
+    def joint_marginal(self, node: int, feature_ids: np.ndarray) -> np.ndarray:
+        """The joint marginal covariance ``(3 + 3k, 3 + 3k)`` of pose node ``node`` and the
+        landmarks ``feature_ids`` ``(k,)``, in that order, world-frame ``(x, y, theta)``
+        components each, from iSAM2's Bayes tree (no batch solve)."""
+        keys = [X(int(node))] + [L(int(f)) for f in feature_ids]
+        vector = gtsam.KeyVector()
+        for key in keys:
+            vector.append(key)
+        joint = self.isam.jointMarginalCovariance(vector)
+        size = 3 * len(keys)
+        out = np.empty((size, size))
+        rotations = []
+        for key in keys:
+            theta = self._pose_of(key).theta()
+            c, s = math.cos(theta), math.sin(theta)
+            rotations.append(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
+        for i, key_i in enumerate(keys):
+            for j in range(i, len(keys)):
+                block = rotations[i] @ joint.at(key_i, keys[j]) @ rotations[j].T
+                out[3 * i:3 * i + 3, 3 * j:3 * j + 3] = block
+                out[3 * j:3 * j + 3, 3 * i:3 * i + 3] = block.T
+        return 0.5 * (out + out.T)
+
     def pose_marginals(self) -> np.ndarray:
         """The marginal covariance ``(N, 3, 3)`` of every pose node in its world-frame
         ``(x, y, theta)`` components, from the graph after the last solve."""
