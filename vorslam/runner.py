@@ -214,9 +214,6 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
         if localize:
             slam.start_localization()
         elif map_state:
-            if not hasattr(slam, "start_session"):
-                raise ConfigError("pipeline.method", "continuing a map (--map) needs an EKF "
-                                                     "method with the factor graph")
             slam.start_session()
         else:
             resume_after = slam.last_index
@@ -407,7 +404,7 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
     if drawn_poses is not None and reopen is not None:
         # The grid, not the scans, is what a run keeps: the log is read once more.
         grid = _grid_from_poses(reopen(), grid_indices, grid_poses, config)
-    segment_rows = slam.segment_rows() if hasattr(slam, "segment_rows") else None
+    segment_rows = slam.segment_rows()
     if segment_rows is not None:
         write_segments_csv(out / "segments.csv", segment_rows)
     table = slam.feature_table()
@@ -451,8 +448,7 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
         "map_source": map_source if grid is not None else None,
         "backend": slam.backend_stats(),
         "tracking_losses": slam.tracking_losses(),
-        "segments": (slam.segments_summary() if hasattr(slam, "segments_summary")
-                     else {"enabled": False, "note": "map segments need the factor graph"}),
+        "segments": slam.segments_summary(),
         **slam.registrations,
         "config": config_to_dict(config),
         "versions": _versions(),

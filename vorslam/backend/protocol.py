@@ -87,3 +87,16 @@ class Estimator(Protocol):
     def start_localization(self) -> None:
         """From now on localize on the current map without growing it."""
         ...
+
+    def start_session(self) -> None:
+        """A saved map continued by a new log (``--map``): the next scan starts a new
+        session (a new map segment); raises ``VorSLAMError`` when the estimator cannot."""
+        ...
+
+    def segment_rows(self) -> list[dict] | None:
+        """The rows of ``segments.csv``, or None when the run keeps no map segments."""
+        ...
+
+    def segments_summary(self) -> dict:
+        """For ``summary.json`` ``segments`` (``enabled`` first)."""
+        ...

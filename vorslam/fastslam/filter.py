@@ -81,9 +81,7 @@ from vorslam.fastslam.weights import (
     normalise_log_weights,
     systematic_resample,
 )
-from vorslam.geometry import compose, compose_jacobians, relative, relative_jacobians, wrap_angle
-from vorslam.methods import PARTICLE_METHODS
-from vorslam.pipeline import (
+from vorslam.frontend import (
     MATCHED,
     NEW,
     REJECTED,
@@ -95,6 +93,8 @@ from vorslam.pipeline import (
     extract_observations,
     take_pending_motion,
 )
+from vorslam.geometry import compose, compose_jacobians, relative, relative_jacobians, wrap_angle
+from vorslam.methods import PARTICLE_METHODS
 from vorslam.scan import Scan
 from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps
@@ -730,6 +730,18 @@ class FastSLAM:
     def start_localization(self) -> None:
         """Not available (see :meth:`state_dict`)."""
         self.state_dict()
+
+    def start_session(self) -> None:
+        """Not available (see :meth:`state_dict`)."""
+        self.state_dict()
+
+    def segment_rows(self) -> list[dict] | None:
+        """None: a particle filter keeps no map segments."""
+        return None
+
+    def segments_summary(self) -> dict:
+        """For ``summary.json`` ``segments``: none without the factor graph."""
+        return {"enabled": False, "note": "map segments need the factor graph"}
 
     @property
     def num_features(self) -> int:
