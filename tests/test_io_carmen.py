@@ -682,3 +682,19 @@ def test_gmapping_pose_file_matches_the_log_stamps(shared_data: Path) -> None:
     difference = swapped - expected
     difference[:, 2] = wrap_angle(difference[:, 2])
     assert np.abs(difference).max() <= 1e-6
+
+
+def test_a_negative_reading_is_no_point(tmp_path: Path) -> None:
+    """A bad beam (a reading of -1, as a faulty log writes it) is a beam without a point:
+    never a point behind the laser; every other beam of the scan is read as written."""
+    ranges = [2.0 + 0.01 * k for k in range(180)]
+    ranges[50] = -1.0
+    line = ("FLASER 180 " + " ".join(f"{r:g}" for r in ranges)
+            + " 0 0 0 0 0 0 1.0 host 1.0\n")
+    path = tmp_path / "bad_beam.clf"
+    path.write_text(line)
+    (scan,) = list(open_log(path))
+    assert not scan.valid[50] and scan.valid.sum() == 179
+    points = scan.points_robot()
+    assert len(points) == 179
+    assert np.all(np.hypot(points[:, 0], points[:, 1]) >= 2.0 - 1e-9)
