@@ -135,15 +135,18 @@ class LikelihoodField:
         # grids[l][i, j] = max of fine[i:i+f^l, j:j+f^l] (origin -(size // 2) puts the
         # filter's window there; zero beyond the grid). Only windows that reach into the
         # box can be non-zero: those starting up to f^l - 1 cells before it.
-        self.grids = [fine.ravel()]
+        # All levels in one (levels + 1, cells) array, which the compiled search takes;
+        # grids[l] are its rows (views).
+        self.stack = np.zeros((int(levels) + 1, fine.size))
+        self.stack[0] = fine.ravel()
         for level in range(1, int(levels) + 1):
             size = self.factor**level
             start = np.maximum(low_cell - (size - 1), 0)
             reach = (slice(start[0], high_cell[0]), slice(start[1], high_cell[1]))
-            block = np.zeros(shape)
+            block = self.stack[level].reshape(shape)
             block[reach] = maximum_filter(fine[reach], size=size, origin=-(size // 2),
                                           mode="constant", cval=0.0)
-            self.grids.append(block.ravel())
+        self.grids = list(self.stack)
 
     @property
     def levels(self) -> int:
@@ -172,6 +175,68 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
                        ratio_of_interest: float = 0.8, min_score: float = 0.0,
                        max_peaks: int = 2, batch: int = 32) -> SearchResult:
     """The pose in ``window`` that puts ``source`` best onto the field's target.
+
+    The branch and bound of :func:`correlative_search_reference` compiled
+    (:mod:`vorslam.loops._search_kernel`): the same arguments and a bit-identical result.
+    """
+    source = np.asarray(source, dtype=float).reshape(-1, 2)
+    if len(source) == 0:
+        raise ValueError("correlative search of an empty source")
+    from vorslam.loops._search_kernel import branch_and_bound
+
+    center = np.asarray(window.center, dtype=float)
+    plan = _plan(source, field, window, angle_step)
+    thetas, base_x, base_y, clip, top, size, n_x, n_y = plan
+    stack = getattr(field, "stack", None)
+    if stack is None:  # a field built elsewhere: its levels stacked here
+        stack = np.vstack([np.asarray(g, dtype=float) for g in field.grids])
+    scores, poses, found, expanded = branch_and_bound(
+        stack, int(field.shape[0]), int(field.shape[1]),
+        np.ascontiguousarray(base_x, dtype=np.int64),
+        np.ascontiguousarray(base_y, dtype=np.int64), bool(clip), thetas, center,
+        float(field.resolution), size.astype(np.int64), int(top), int(n_x), int(n_y),
+        int(field.factor), float(exclusion_xy), float(exclusion_theta),
+        float(ratio_of_interest), float(min_score), max(int(max_peaks), 1),
+        max(int(batch), 1))
+    poses = poses[:found].copy()
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    return SearchResult(scores=scores[:found].copy(), poses=poses, headings=len(thetas),
+                        nodes=int(expanded))
+
+
+def _plan(source: np.ndarray, field: LikelihoodField, window: SearchWindow,
+          angle_step: float) -> tuple:
+    """The search's headings ``(T,)``, the source's cells ``(T, N)`` at each (x, y), whether
+    lookups must be clipped, the top level, the levels' block edges, the half-widths in
+    cells."""
+    center = np.asarray(window.center, dtype=float)
+    half = np.asarray(window.half_width, dtype=float)
+    res = field.resolution
+    f = field.factor
+    n_theta = int(math.floor(half[2] / angle_step + 1e-9))
+    thetas = center[2] + angle_step * np.arange(-n_theta, n_theta + 1)
+    n_x = int(math.ceil(half[0] / res))
+    n_y = int(math.ceil(half[1] / res))
+    top = 0
+    while top < field.levels and f**top * 4 < 2 * max(n_x, n_y) + 1:
+        top += 1
+    size = np.array([f**level for level in range(top + 1)])
+    base = np.array([field.cells(source @ rotation(theta).T + center[:2]) for theta in thetas])
+    base_x, base_y = base[:, :, 0], base[:, :, 1]
+    block = int(size[top])
+    clip = (base_x.min() - n_x < 0 or base_y.min() - n_y < 0
+            or base_x.max() + n_x + block >= field.shape[0]
+            or base_y.max() + n_y + block >= field.shape[1])
+    return thetas, base_x, base_y, clip, top, size, n_x, n_y
+
+
+def correlative_search_reference(source: np.ndarray, field: LikelihoodField,
+                                 window: SearchWindow, angle_step: float,
+                                 exclusion_xy: float = 0.5,
+                                 exclusion_theta: float = math.radians(10.0),
+                                 ratio_of_interest: float = 0.8, min_score: float = 0.0,
+                                 max_peaks: int = 2, batch: int = 32) -> SearchResult:
+    """:func:`correlative_search` in array code (its reference; the tests compare them).
 
     Args:
         source: ``(N, 2)`` source points in the source frame, m.
