@@ -92,3 +92,94 @@ def test_compiled_search_finds_several_peaks_like_the_reference() -> None:
     np.testing.assert_array_equal(got.scores, expected.scores)
     np.testing.assert_array_equal(got.poses, expected.poses)
     assert got.nodes == expected.nodes
+
+
+def scipy_field_levels(points: np.ndarray, resolution: float, sigma: float, factor: int,
+                       levels: int, region: tuple[np.ndarray, np.ndarray] | None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The likelihood field's origin and levels ``(L + 1, H, W)`` as built with scipy's
+    distance transform and maximum filter (the construction the compiled one replaced)."""
+    from scipy.ndimage import distance_transform_edt, maximum_filter
+
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if region is not None:
+        low_r = np.asarray(region[0]) - 4.0 * sigma
+        high_r = np.asarray(region[1]) + 4.0 * sigma
+        points = points[np.all((points >= low_r) & (points <= high_r), axis=1)]
+    factor = max(int(factor), 2)
+    pad = int(math.ceil(4.0 * sigma / resolution)) + 2
+    low, high = points.min(axis=0), points.max(axis=0)
+    if region is not None:
+        extra = factor ** int(levels) * resolution
+        low = np.minimum(low, np.asarray(region[0]) - extra)
+        high = np.maximum(high, np.asarray(region[1]) + extra)
+    origin = low - pad * resolution
+    shape = np.ceil((high - origin) / resolution).astype(int) + pad + 1
+    cells = np.floor((points - origin) / resolution).astype(int)
+    margin = int(math.ceil(8.0 * sigma / resolution)) + 1
+    low_cell = np.maximum(cells.min(axis=0) - margin, 0)
+    high_cell = np.minimum(cells.max(axis=0) + margin + 1, shape)
+    box = (slice(low_cell[0], high_cell[0]), slice(low_cell[1], high_cell[1]))
+    free = np.ones(high_cell - low_cell, dtype=bool)
+    free[cells[:, 0] - low_cell[0], cells[:, 1] - low_cell[1]] = False
+    distance = distance_transform_edt(free) * resolution
+    near = distance < 8.0 * sigma
+    fine = np.zeros(shape)
+    fine_box = np.zeros(free.shape)
+    fine_box[near] = np.exp(-0.5 * (distance[near] / sigma) ** 2)
+    fine[box] = fine_box
+    fine[0, :] = fine[-1, :] = fine[:, 0] = fine[:, -1] = 0.0
+    out = [fine]
+    for level in range(1, int(levels) + 1):
+        size = factor**level
+        start = np.maximum(low_cell - (size - 1), 0)
+        reach = (slice(start[0], high_cell[0]), slice(start[1], high_cell[1]))
+        block = np.zeros(shape)
+        block[reach] = maximum_filter(fine[reach], size=size, origin=-(size // 2),
+                                      mode="constant", cval=0.0)
+        out.append(block)
+    return origin, np.array(out)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_compiled_field_equals_scipys(seed: int) -> None:
+    """Bit-identical fine and coarse levels, with and without a region, for any factor."""
+    rng = np.random.default_rng(200 + seed)
+    clusters = [rng.normal(rng.uniform(-4.0, 4.0, 2), rng.uniform(0.05, 1.5), (80, 2))
+                for _ in range(rng.integers(1, 5))]
+    points = np.vstack(clusters)
+    resolution = float(rng.choice([0.03, 0.05, 0.1]))
+    sigma = float(rng.uniform(0.03, 0.15))
+    factor, levels = int(rng.integers(2, 5)), int(rng.integers(0, 4))
+    region = None
+    if seed % 2:
+        centre = rng.uniform(-2.0, 2.0, 2)
+        region = (centre - rng.uniform(0.5, 6.0, 2), centre + rng.uniform(0.5, 6.0, 2))
+    field = LikelihoodField(points, resolution, sigma, factor, levels, region=region)
+    origin, expected = scipy_field_levels(points, resolution, sigma, factor, levels, region)
+    np.testing.assert_array_equal(field.origin, origin)
+    assert field.shape == expected.shape[1:]
+    assert len(field.grids) == levels + 1
+    for level in range(levels + 1):
+        np.testing.assert_array_equal(field.grids[level].reshape(field.shape),
+                                      expected[level])
+    assert np.count_nonzero(expected[0]) > 0
+
+
+@pytest.mark.parametrize("radius", [1, 3, 8, 100])
+def test_squared_distance_within_a_radius_is_exact(radius: int) -> None:
+    """Against brute force on a sparse random grid: the minimum squared cell distance
+    where it is below radius², inf elsewhere."""
+    from vorslam.loops._search_kernel import squared_distance_within
+
+    rng = np.random.default_rng(radius)
+    occupied = rng.random((37, 53)) < 0.01
+    occupied[5, 7] = True
+    got = squared_distance_within(occupied, radius)
+    filled = np.argwhere(occupied)
+    cells = np.indices(occupied.shape).reshape(2, -1).T
+    brute = ((cells[:, None, :] - filled[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    brute = brute.reshape(occupied.shape).astype(float)
+    brute[brute >= radius**2] = np.inf
+    assert np.isfinite(brute).any() and (radius == 100 or np.isinf(brute).any())
+    np.testing.assert_array_equal(got, brute)

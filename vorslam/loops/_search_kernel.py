@@ -335,3 +335,100 @@ def branch_and_bound(grids: np.ndarray, shape0: int, width: int, base_x: np.ndar
         floor = max(ratio_of_interest * scores[0], 1e-12)
         distinct = True
     return scores, peaks, num_peaks, expanded
+
+
+# ---------------------------------------------------------------- likelihood field
+
+
+@njit(cache=True)
+def squared_distance_within(occupied: np.ndarray, radius: int) -> np.ndarray:
+    """``(H, W)`` squared distance (cells²) from every cell to the nearest occupied cell of
+    the boolean ``(H, W)`` grid: exact where it is below ``radius²``, inf elsewhere.
+
+    Exact because a nearest cell closer than ``radius`` lies fewer than ``radius`` rows
+    away: per row the distance to the nearest occupied cell of that row (two sweeps), then
+    per cell the minimum over the rows within ``radius`` of (row offset)² + that, along
+    rows (contiguous, vectorised)."""
+    h, w = occupied.shape
+    far = np.inf
+    along = np.empty((h, w))                 # squared distance within the row
+    for i in range(h):
+        last = -1
+        for j in range(w):
+            if occupied[i, j]:
+                last = j
+            along[i, j] = far if last < 0 else float((j - last) * (j - last))
+        last = -1
+        for j in range(w - 1, -1, -1):
+            if occupied[i, j]:
+                last = j
+            if last >= 0:
+                d = float((last - j) * (last - j))
+                if d < along[i, j]:
+                    along[i, j] = d
+    out = np.empty((h, w))
+    limit = float(radius * radius)
+    for i in range(h):
+        row = out[i]
+        row[:] = along[i]
+        for di in range(1, radius):
+            extra = float(di * di)
+            for ii in (i - di, i + di):
+                if ii < 0 or ii >= h:
+                    continue
+                other = along[ii]
+                for j in range(w):
+                    value = other[j] + extra
+                    if value < row[j]:
+                        row[j] = value
+        for j in range(w):
+            if row[j] >= limit:
+                row[j] = far
+    return out
+
+
+@njit(cache=True)
+def block_maxima(stack: np.ndarray, shape0: int, shape1: int, factor: int,
+                 low_cell: np.ndarray, high_cell: np.ndarray) -> None:
+    """Fill rows ``1..L`` of ``stack`` ``(L + 1, shape0 * shape1)``: level ``l`` at cell
+    ``(i, j)`` is the maximum of the finest level (row 0, non-negative, zero outside the
+    box ``low_cell..high_cell``) over ``[i, i + f^l) × [j, j + f^l)`` (zero beyond the
+    grid), from level ``l - 1`` at ``f`` strides per axis (max is exact in any order)."""
+    levels = stack.shape[0] - 1
+    h0, h1 = high_cell[0], high_cell[1]
+    # Work array over the rows and columns any level can reach (box offset (g0, g1)).
+    top = factor**levels
+    g0 = max(low_cell[0] - (top - 1), 0)
+    g1 = max(low_cell[1] - (top - 1), 0)
+    tmp = np.empty((max(h0 - g0, 0), max(h1 - g1, 0)))
+    stride = 1
+    for level in range(1, levels + 1):
+        size = stride * factor
+        r0 = max(low_cell[0] - (size - 1), 0)
+        c0 = max(low_cell[1] - (size - 1), 0)
+        prev = stack[level - 1]
+        cur = stack[level]
+        # Along rows (j), then along columns (i); outside [r0, h0) × [c0, h1) all zero
+        # (the levels are zero outside their reach, so windows are cut there).
+        for i in range(r0, h0):
+            base = i * shape1
+            t = tmp[i - g0]
+            for j in range(c0, h1):
+                t[j - g1] = prev[base + j]
+            for a in range(1, factor):
+                shift = a * stride
+                for j in range(c0, min(h1, shape1 - shift)):
+                    t[j - g1] = max(t[j - g1], prev[base + j + shift])
+        for i in range(r0, h0):
+            base = i * shape1
+            t = tmp[i - g0]
+            for j in range(c0, h1):
+                cur[base + j] = t[j - g1]
+            for a in range(1, factor):
+                ii = i + a * stride
+                if ii >= h0:
+                    break
+                other = tmp[ii - g0]
+                for j in range(c0, h1):
+                    cur[base + j] = max(cur[base + j], other[j - g1])
+        stride = size

@@ -27,9 +27,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt, maximum_filter
 
 from vorslam.geometry import rotation, wrap_angle
+from vorslam.loops._search_kernel import (
+    block_maxima,
+    branch_and_bound,
+    squared_distance_within,
+)
 
 
 @dataclass(frozen=True)
@@ -122,30 +126,26 @@ class LikelihoodField:
         low_cell = np.maximum(cells.min(axis=0) - margin, 0)
         high_cell = np.minimum(cells.max(axis=0) + margin + 1, shape)
         box = (slice(low_cell[0], high_cell[0]), slice(low_cell[1], high_cell[1]))
-        free = np.ones(high_cell - low_cell, dtype=bool)
-        free[cells[:, 0] - low_cell[0], cells[:, 1] - low_cell[1]] = False
-        distance = distance_transform_edt(free) * resolution
+        occupied = np.zeros(high_cell - low_cell, dtype=bool)
+        occupied[cells[:, 0] - low_cell[0], cells[:, 1] - low_cell[1]] = True
+        # The exact squared distance in cells where it is within the margin, inf beyond
+        # (compiled; the same distances as scipy's distance_transform_edt, the square root
+        # of these integers, wherever they are below 8σ, the only ones used).
+        distance = np.sqrt(squared_distance_within(occupied, margin)) * resolution
         near = distance < 8.0 * sigma
-        fine = np.zeros(shape)
-        fine_box = np.zeros(free.shape)
+        # All levels in one (levels + 1, cells) array, which the compiled search takes;
+        # grids[l] are its rows (views), grids[0] the fine likelihood.
+        self.stack = np.zeros((int(levels) + 1, int(shape[0]) * int(shape[1])))
+        fine = self.stack[0].reshape(shape)
+        fine_box = np.zeros(occupied.shape)
         fine_box[near] = np.exp(-0.5 * (distance[near] / sigma) ** 2)
         fine[box] = fine_box
         fine[0, :] = fine[-1, :] = fine[:, 0] = fine[:, -1] = 0.0
         self.shape = fine.shape
-        # grids[l][i, j] = max of fine[i:i+f^l, j:j+f^l] (origin -(size // 2) puts the
-        # filter's window there; zero beyond the grid). Only windows that reach into the
-        # box can be non-zero: those starting up to f^l - 1 cells before it.
-        # All levels in one (levels + 1, cells) array, which the compiled search takes;
-        # grids[l] are its rows (views).
-        self.stack = np.zeros((int(levels) + 1, fine.size))
-        self.stack[0] = fine.ravel()
-        for level in range(1, int(levels) + 1):
-            size = self.factor**level
-            start = np.maximum(low_cell - (size - 1), 0)
-            reach = (slice(start[0], high_cell[0]), slice(start[1], high_cell[1]))
-            block = self.stack[level].reshape(shape)
-            block[reach] = maximum_filter(fine[reach], size=size, origin=-(size // 2),
-                                          mode="constant", cval=0.0)
+        # grids[l][i, j] = max of fine[i:i+f^l, j:j+f^l] (zero beyond the grid); only
+        # windows that reach into the box can be non-zero.
+        block_maxima(self.stack, int(shape[0]), int(shape[1]), self.factor,
+                     low_cell.astype(np.int64), high_cell.astype(np.int64))
         self.grids = list(self.stack)
 
     @property
@@ -182,8 +182,6 @@ def correlative_search(source: np.ndarray, field: LikelihoodField, window: Searc
     source = np.asarray(source, dtype=float).reshape(-1, 2)
     if len(source) == 0:
         raise ValueError("correlative search of an empty source")
-    from vorslam.loops._search_kernel import branch_and_bound
-
     center = np.asarray(window.center, dtype=float)
     plan = _plan(source, field, window, angle_step)
     thetas, base_x, base_y, clip, top, size, n_x, n_y = plan
