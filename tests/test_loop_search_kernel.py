@@ -183,3 +183,78 @@ def test_squared_distance_within_a_radius_is_exact(radius: int) -> None:
     brute[brute >= radius**2] = np.inf
     assert np.isfinite(brute).any() and (radius == 100 or np.isinf(brute).any())
     np.testing.assert_array_equal(got, brute)
+
+
+def fresh_submap(closer, candidate: int, current: int) -> np.ndarray:
+    """The submap built from scratch from the closer's keyframes and poses (no cache)."""
+    from vorslam.geometry import relative, transform_points
+    from vorslam.loops.closer import voxel_subsample
+
+    poses = closer.graph.poses
+    parts = [transform_points(relative(poses[candidate], poses[k]),
+                              closer._keyframes[k].points_robot)
+             for k in closer._submap_members(candidate, current)]
+    return voxel_subsample(np.concatenate(parts), closer.config.submap_voxel)
+
+
+def test_cached_submap_equals_a_fresh_one_and_follows_moved_keyframes() -> None:
+    """The submap cache returns the same object for the same keyframes at the same poses,
+    and a rebuilt submap, equal to one built from scratch, once a member keyframe moves
+    (by as little as 1e-12 m) or the candidate does."""
+    from vorslam.geometry import compose
+    from vorslam.loops import LoopCloser, LoopConfig
+
+    rng = np.random.default_rng(21)
+    closer = LoopCloser(LoopConfig(enabled=False, min_separation_steps=5,
+                                   min_separation_distance=1.0))
+    pose = np.zeros(3)
+    for k in range(60):
+        increment = np.array([0.3, 0.0, 0.05])
+        pose = compose(pose, increment) if k else pose
+        closer.add_scan(k, pose, np.eye(3) * 0.01, rng.uniform(-4.0, 4.0, (200, 2)),
+                        increment, np.eye(3) * 1e-4)
+    current = closer.num_keyframes - 1
+    candidate = 3
+    members = closer._submap_members(candidate, current)
+    assert len(members) > 3 and candidate in members
+    first = closer._cached_submap(candidate, current)
+    np.testing.assert_array_equal(first[0], fresh_submap(closer, candidate, current))
+    assert closer._cached_submap(candidate, current) is first
+    for moved in (members[-1], candidate):
+        closer.graph.set_pose(moved, closer.graph.poses[moved] + [1e-12, 0.0, 0.0])
+        again = closer._cached_submap(candidate, current)
+        assert again is not first
+        np.testing.assert_array_equal(again[0], fresh_submap(closer, candidate, current))
+        first = again
+    closer.graph.set_pose(members[-1], closer.graph.poses[members[-1]] + [0.5, 0.2, 0.1])
+    moved = closer._cached_submap(candidate, current)[0]
+    np.testing.assert_array_equal(moved, fresh_submap(closer, candidate, current))
+    assert not np.array_equal(moved, first[0])
+
+
+def test_a_reused_icp_target_registers_like_a_fresh_one() -> None:
+    """The cached submap's Target has lines fitted by earlier registrations; a later one
+    gives bit-identically what a fresh Target gives (its lines do not depend on which
+    were fitted before)."""
+    from scanmatch import Target, match_target
+    from vorslam.loops import LoopConfig
+
+    rng = np.random.default_rng(31)
+    t = np.linspace(0.0, 6.0, 400)
+    room = np.vstack([np.column_stack([t, 0 * t]), np.column_stack([0 * t, t * 0.7]),
+                      np.column_stack([t, 0 * t + 4.2]),
+                      np.column_stack([3.0 + 0.3 * np.cos(t), 2.0 + 0.3 * np.sin(t)])])
+    room = room + rng.normal(0.0, 0.01, room.shape)
+    config = LoopConfig().icp_config()
+    used = Target(room, config)
+    for guess in ([0.3, 0.2, 0.05], [1.5, 1.0, -0.1], [2.0, 2.0, 0.2]):
+        scan = inverse_transform_points(np.array(guess), room[rng.random(len(room)) < 0.3])
+        match_target(scan, used, np.array(guess) + 0.05, config)
+    truth = np.array([1.0, 0.5, 0.1])
+    scan = inverse_transform_points(truth, room[::3]) + rng.normal(0.0, 0.01, (len(room[::3]), 2))
+    fresh_result = match_target(scan, Target(room, config), truth + [0.1, -0.05, 0.03], config)
+    used_result = match_target(scan, used, truth + [0.1, -0.05, 0.03], config)
+    assert fresh_result.failure is None
+    np.testing.assert_array_equal(used_result.pose, fresh_result.pose)
+    np.testing.assert_array_equal(used_result.covariance, fresh_result.covariance)
+    assert used_result.correspondences == fresh_result.correspondences

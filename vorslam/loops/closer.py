@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -75,6 +76,9 @@ FAILURE_REASONS = ("low_score", "ambiguous", "too_few_points", "low_overlap", "h
                    "rejected_by_graph")
 """Why a registration attempt was not accepted (``stats["failures"]`` keys; ICP failures
 other than degenerate and too few points count as ``registration_failed``)."""
+
+_SUBMAP_CACHE = 8
+"""Submaps (and their ICP targets) the closer keeps for repeated attempts."""
 
 
 @dataclass
@@ -242,6 +246,8 @@ class LoopCloser:
         self._chain_motion = 0.0
         self._path_length = 0.0
         self._tree: _Tree | None = None               # cache of _tree_for
+        # Cache of _cached_submap (not part of the state: it only saves work).
+        self._submaps: OrderedDict[tuple, list] = OrderedDict()
         self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
                         "accepted": 0, "events": 0, "optimizations": 0,
                         "keyframe_registrations": 0, "keyframe_registrations_failed": 0}
@@ -755,23 +761,46 @@ class LoopCloser:
         """Points ``(M, 2)`` of the candidate and its old chain neighbours, candidate frame
         (``submap_keyframes_graph`` each side when the factor graph places the keyframes,
         else ``submap_keyframes``)."""
+        return self._cached_submap(candidate, current)[0]
+
+    def _submap_members(self, candidate: int, current: int) -> list[int]:
+        """The keyframes of the candidate's submap, seen from keyframe ``current``."""
         cfg = self.config
         keyframe = self._keyframes[current]
-        poses = self.graph.poses
         neighbours = (cfg.submap_keyframes_graph if self.back_end is not None
                       else cfg.submap_keyframes)
         low = max(0, candidate - neighbours)
         high = min(current - 1, candidate + neighbours)
-        parts = []
+        members = []
         for k in range(low, high + 1):
             other = self._keyframes[k]
             if (k != candidate and (keyframe.index - other.index < cfg.min_separation_steps
                                     or keyframe.path_length - other.path_length
                                     < cfg.min_separation_distance)):
                 continue
-            parts.append(transform_points(relative(poses[candidate], poses[k]),
-                                          other.points_robot))
-        return voxel_subsample(np.concatenate(parts), cfg.submap_voxel)
+            members.append(k)
+        return members
+
+    def _cached_submap(self, candidate: int, current: int) -> list:
+        """``[submap points (M, 2), its ICP Target or None]`` of :meth:`_submap`, from the
+        cache when the same keyframes sit at bit-identical poses (the submap and the
+        target's lines are then the same; on the Intel 910-scan log half the attempts
+        repeat a submap, nearly all within two attempts). Least recently used first out,
+        at most ``_SUBMAP_CACHE`` entries (a target of ~1600 points is ~0.5 MB)."""
+        members = self._submap_members(candidate, current)
+        poses = self.graph.poses
+        key = (candidate, tuple(members), poses[[candidate, *members]].tobytes())
+        entry = self._submaps.get(key)
+        if entry is not None:
+            self._submaps.move_to_end(key)
+            return entry
+        parts = [transform_points(relative(poses[candidate], poses[k]),
+                                  self._keyframes[k].points_robot) for k in members]
+        entry = [voxel_subsample(np.concatenate(parts), self.config.submap_voxel), None]
+        self._submaps[key] = entry
+        if len(self._submaps) > _SUBMAP_CACHE:
+            self._submaps.popitem(last=False)
+        return entry
 
     def _window(self, predicted: np.ndarray, cov: np.ndarray | None) -> tuple[SearchWindow,
                                                                              np.ndarray]:
@@ -795,7 +824,8 @@ class LoopCloser:
         """Match the current keyframe's scan against the candidate's submap: the attempt,
         or the failure reason."""
         cfg = self.config
-        submap = self._submap(candidate, current)
+        cached = self._cached_submap(candidate, current)
+        submap = cached[0]
         scan = self._keyframes[current].points_robot
         if len(scan) < cfg.min_points or len(submap) < cfg.min_points:
             return "too_few_points"
@@ -837,7 +867,9 @@ class LoopCloser:
         if cfg.max_flatness < 1.0 and self._flatness(field, source, found.poses[chosen],
                                                      found.scores[chosen]) >= cfg.max_flatness:
             return "degenerate"
-        target = Target(submap, self.icp_config)
+        if cached[1] is None:
+            cached[1] = Target(submap, self.icp_config)
+        target = cached[1]
         result = match_target(even_subsample(scan, cfg.icp_max_points), target,
                               found.poses[chosen],
                               self.icp_config, source_origin=sensor_origin)
