@@ -258,3 +258,48 @@ def test_a_reused_icp_target_registers_like_a_fresh_one() -> None:
     np.testing.assert_array_equal(used_result.pose, fresh_result.pose)
     np.testing.assert_array_equal(used_result.covariance, fresh_result.covariance)
     assert used_result.correspondences == fresh_result.correspondences
+
+
+def test_pose_arithmetic_on_arrays_is_the_per_pose_arithmetic() -> None:
+    """compose(after, inverse(before)) on (K, 3) arrays equals it row by row, bit for bit
+    (the loop event's corrections are computed on the arrays)."""
+    from vorslam.geometry import compose, inverse
+
+    rng = np.random.default_rng(41)
+    after = rng.uniform([-50.0, -50.0, -4.0], [50.0, 50.0, 4.0], (3000, 3))
+    before = after + rng.normal(0.0, [0.3, 0.3, 0.05], after.shape)
+    rows = np.array([compose(after[k], inverse(before[k])) for k in range(len(after))])
+    np.testing.assert_array_equal(compose(after, inverse(before)), rows)
+
+
+@pytest.mark.parametrize("mode", ["min", "graph", "pose"])
+def test_relative_covariances_at_once_equal_candidate_by_candidate(mode: str) -> None:
+    """The stacked computation of the candidates' covariances equals the per-candidate
+    reference bit for bit, on a chain with a loop edge (graph paths of both kinds)."""
+    from vorslam.geometry import compose
+    from vorslam.loops import LoopCloser, LoopConfig
+    from vorslam.loops.graph import LOOP
+
+    rng = np.random.default_rng(51)
+    closer = LoopCloser(LoopConfig(enabled=False, search_covariance=mode))
+    pose = np.zeros(3)
+    for k in range(80):
+        increment = rng.normal([0.3, 0.0, 0.08], [0.05, 0.02, 0.05])
+        pose = compose(pose, increment) if k else pose
+        cov = np.diag(rng.uniform(0.001, 0.05, 3))
+        closer.add_scan(k, pose, cov, np.zeros((0, 2)), increment,
+                        np.diag(rng.uniform(1e-5, 1e-3, 3)))
+    current = closer.num_keyframes - 1
+    closer._add_edge(2, current - 3, np.array([0.1, 0.2, 0.3]), np.eye(3) * 1e-3, LOOP)
+    closer._tree = None
+    candidates = list(range(0, current - 2))
+    pose_cov = np.diag([0.02, 0.03, 0.004])
+    expected = closer._relative_covariances_each(current, candidates, pose_cov)
+    got = closer._relative_covariances(current, candidates, pose_cov)
+    assert list(got) == list(expected)
+    assert sum(v is not None for v in expected.values()) > 5
+    for node in candidates:
+        if expected[node] is None:
+            assert got[node] is None
+        else:
+            np.testing.assert_array_equal(got[node], expected[node])

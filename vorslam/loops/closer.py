@@ -690,7 +690,53 @@ class LoopCloser:
     def _relative_covariances(self, current: int, candidates: list[int],
                               pose_cov: np.ndarray) -> dict[int, np.ndarray | None]:
         """Covariance of the current keyframe's pose in each candidate's frame (None: more
-        uncertain than the capped window)."""
+        uncertain than the capped window).
+
+        On the stacked ``(K, 3, 3)`` arrays of all candidates at once: numpy's stacked
+        matmul multiplies matrix by matrix as ``@`` on one does, so the result is the
+        per-candidate arithmetic's (:meth:`_relative_covariances_each`, tested)."""
+        cfg = self.config
+        poses = self.graph.poses
+        nodes = np.asarray(candidates, dtype=np.intp).reshape(-1)
+        if len(nodes) == 0:
+            return {}
+        use_graph = cfg.search_covariance in ("min", "graph")
+        use_pose = cfg.search_covariance in ("min", "pose")
+        graph_cov = np.zeros((len(nodes), 3, 3))
+        in_tree = np.zeros(len(nodes), dtype=bool)
+        if use_graph:
+            tree = self._tree_for(current)
+            where = np.full(max(int(nodes.max()), int(tree.nodes.max(initial=0))) + 1, -1)
+            where[tree.nodes] = np.arange(len(tree.nodes))
+            rows = where[nodes]
+            in_tree = rows >= 0
+            if np.any(in_tree):
+                # The tree holds the candidate in the current frame; invert to the current
+                # pose in the candidate's frame.
+                jac = inverse_jacobian(tree.poses[rows[in_tree]])
+                spread = jac @ tree.covariances[rows[in_tree]] @ np.transpose(jac, (0, 2, 1))
+                graph_cov[in_tree] = 0.5 * (spread + np.transpose(spread, (0, 2, 1)))
+        if use_pose:
+            pose_cov_nodes = np.array([self._keyframes[n].pose_cov for n in nodes.tolist()]
+                                      ).reshape(-1, 3, 3)
+            jac_a, jac_b = relative_jacobians(poses[nodes], poses[current])
+            spread = (jac_a @ pose_cov_nodes @ np.transpose(jac_a, (0, 2, 1))
+                      + jac_b @ pose_cov @ np.transpose(jac_b, (0, 2, 1)))
+            pose_based = 0.5 * (spread + np.transpose(spread, (0, 2, 1)))
+        out: dict[int, np.ndarray | None] = {}
+        for i, node in enumerate(nodes.tolist()):
+            options = []
+            if in_tree[i]:
+                options.append(graph_cov[i])
+            if use_pose:
+                options.append(pose_based[i])
+            # min keeps the first of equals: the graph's, as before.
+            out[node] = min(options, key=self._uncertainty).copy() if options else None
+        return out
+
+    def _relative_covariances_each(self, current: int, candidates: list[int],
+                                   pose_cov: np.ndarray) -> dict[int, np.ndarray | None]:
+        """:meth:`_relative_covariances` candidate by candidate (its reference)."""
         cfg = self.config
         poses = self.graph.poses
         out: dict[int, np.ndarray | None] = {}
@@ -701,8 +747,6 @@ class LoopCloser:
             for node in candidates:
                 row = where.get(node)
                 if row is not None:
-                    # The tree holds the candidate in the current frame; invert to the
-                    # current pose in the candidate's frame.
                     jac = inverse_jacobian(tree.poses[row])
                     graph_cov[node] = _spd(jac @ tree.covariances[row] @ jac.T)
         for node in candidates:
@@ -944,8 +988,10 @@ class LoopCloser:
             if not accepted:
                 return None
             after = self.graph.poses
-            corrections = {node: compose(after[node], inverse(before[node]))
-                           for node in range(len(after))}
+            # All nodes at once (the same elementwise arithmetic as node by node: ~10 ms
+            # per loop on a thousand keyframes otherwise).
+            delta = compose(after, inverse(before)).reshape(-1, 3)
+            corrections = {node: delta[node].copy() for node in range(len(after))}
             optimized_pose = after[current].copy()
         self._counts["accepted"] += len(accepted)
         self._counts["events"] += 1
