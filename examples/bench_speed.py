@@ -16,6 +16,7 @@ Usage::
     git worktree add /tmp/before <commit>          # or: git archive <commit> | tar -x -C DIR
     python examples/bench_speed.py --before /tmp/before --log intel.log.gz --stop-after 2000
     python examples/bench_speed.py --before /tmp/before --log a.clf --log b.clf.gz --repeat 3
+    python examples/bench_speed.py --before /tmp/before --log a.clf --loop-split  # + loop parts
     vorslam run intel.log.gz -o run --stop-after 7000 --save s7000.npz   # a late window:
     python examples/bench_speed.py --before /tmp/before --log intel.log.gz \\
         --resume s7000.npz --stop-after 8000
@@ -35,15 +36,71 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def child(log: str, stop_after: int | None, resume: str | None, overrides: list[str]) -> None:
+LOOP_PARTS = (
+    # (label, module, attribute): the parts of the loop stage --loop-split times.
+    ("loops.candidates", "vorslam.loops.closer", "LoopCloser._candidates"),
+    ("loops.submap", "vorslam.loops.closer", "LoopCloser._submap"),
+    ("loops.submap", "vorslam.loops.closer", "LoopCloser._cached_submap"),
+    ("loops.field", "vorslam.loops.closer", "LikelihoodField"),
+    ("loops.search", "vorslam.loops.closer", "correlative_search"),
+    ("loops.icp", "vorslam.loops.closer", "match_target"),
+)
+"""What ``--loop-split`` times inside the loop stage (``loops.icp`` also holds the
+keyframe-to-keyframe registrations; a name a tree lacks is left out, and a tree calls
+only one of the two submap builders from its registration)."""
+
+
+def time_loop_parts(totals: dict[str, float]) -> None:
+    """Wrap the :data:`LOOP_PARTS` of the tree being timed so that their CPU time adds up
+    in ``totals`` (s); only the closer's module bindings are wrapped."""
+    import importlib
+    import time
+
+    for label, module_name, attribute in LOOP_PARTS:
+        owner = importlib.import_module(module_name)
+        *path, name = attribute.split(".")
+        for part in path:
+            owner = getattr(owner, part, None)
+        if owner is None or not hasattr(owner, name):
+            continue
+        original = getattr(owner, name)
+
+        def timed(*args, _original=original, _label=label, **kwargs):
+            started = time.process_time()
+            try:
+                return _original(*args, **kwargs)
+            finally:
+                totals[_label] = totals.get(_label, 0.0) + time.process_time() - started
+
+        setattr(owner, name, timed)
+        totals.setdefault(label, 0.0)
+
+
+def child(log: str, stop_after: int | None, resume: str | None, overrides: list[str],
+          loop_split: bool = False) -> None:
     """The timed run, in a fresh process whose ``vorslam`` is the tree being timed: the
     pipeline over ``log`` (from a saved state with ``resume``: the scans after it), every
-    clock on the process's CPU time; prints the result as JSON."""
+    clock on the process's CPU time; prints the result as JSON (with ``loop_split``, the
+    parts of the loop stage as extra stages)."""
     import time
 
     # Every timer of the run on the process's CPU time, in both trees alike (an older tree
     # times its stages on the wall clock, which a loaded machine inflates).
     time.perf_counter = time.process_time
+    if loop_split:
+        import contextlib
+        import io
+
+        parts: dict[str, float] = {}
+        time_loop_parts(parts)
+        captured = io.StringIO()
+        with contextlib.redirect_stdout(captured):
+            child(log, stop_after, resume, overrides)
+        text = captured.getvalue()
+        result = json.loads(text[text.index("{"):])
+        result["stages"].update({label: {"total_s": total} for label, total in parts.items()})
+        print(json.dumps(result))
+        return
     if resume is None:
         from vorslam.cli.main import main
 
@@ -80,7 +137,7 @@ def child(log: str, stop_after: int | None, resume: str | None, overrides: list[
 
 
 def start(tree: Path, log: Path, stop_after: int | None, resume: Path | None,
-          overrides: list[str]) -> subprocess.Popen:
+          overrides: list[str], loop_split: bool = False) -> subprocess.Popen:
     """Start one timed run of the source tree ``tree`` in a fresh process (:func:`child`)."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1",
            "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
@@ -88,6 +145,7 @@ def start(tree: Path, log: Path, stop_after: int | None, resume: Path | None,
     command += ["--stop-after", str(stop_after)] if stop_after is not None else []
     command += ["--resume", str(resume)] if resume is not None else []
     command += [item for kv in overrides for item in ("--set", kv)]
+    command += ["--loop-split"] if loop_split else []
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env, cwd=tree)
 
@@ -152,12 +210,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parallel", action="store_true",
                         help="run the two trees at the same time (one core each), so that "
                              "the machine's other load hits both alike")
+    parser.add_argument("--loop-split", action="store_true",
+                        help="also time the parts of the loop stage (candidates, submap, "
+                             "likelihood field, correlative search, ICP) in both trees")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--before", type=Path, help="the baseline source tree (required)")
     args = parser.parse_args(argv)
     if args.child:
         child(str(args.log[0]), args.stop_after, None if args.resume is None
-              else str(args.resume), args.set)
+              else str(args.resume), args.set, args.loop_split)
         return 0
     if args.before is None:
         parser.error("--before is required")
@@ -175,11 +236,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.parallel:
                 # Both at once, one per core: whatever else loads the machine loads both.
                 started = {name: start(trees[name], log, args.stop_after, args.resume,
-                                       args.set) for name in order}
+                                       args.set, args.loop_split) for name in order}
                 done = {name: finish(trees[name], started[name]) for name in order}
             else:
                 done = {name: finish(trees[name], start(trees[name], log, args.stop_after,
-                                                        args.resume, args.set))
+                                                        args.resume, args.set,
+                                                        args.loop_split))
                         for name in order}
             for name in order:
                 result = done[name]
