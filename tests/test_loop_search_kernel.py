@@ -303,3 +303,27 @@ def test_relative_covariances_at_once_equal_candidate_by_candidate(mode: str) ->
             assert got[node] is None
         else:
             np.testing.assert_array_equal(got[node], expected[node])
+
+
+def test_reversed_edge_covariance_cache_equals_the_inversion() -> None:
+    """The cached covariance of an inverted edge is J Σ Jᵀ of its measurement (J of the
+    inverse), computed once; the propagation tree reads it for edges walked backwards."""
+    from vorslam.geometry import compose, inverse_jacobian
+    from vorslam.loops import LoopCloser, LoopConfig
+
+    rng = np.random.default_rng(61)
+    closer = LoopCloser(LoopConfig(enabled=False))
+    pose = np.zeros(3)
+    for k in range(30):
+        increment = rng.normal([0.4, 0.0, 0.1], [0.05, 0.02, 0.05])
+        pose = compose(pose, increment) if k else pose
+        closer.add_scan(k, pose, np.eye(3) * 0.01, np.zeros((0, 2)), increment,
+                        np.diag(rng.uniform(1e-5, 1e-3, 3)))
+    # From the last keyframe every path runs backwards along the odometry edges.
+    tree = closer._full_tree(closer.num_keyframes - 1)
+    assert len(tree.nodes) > 3
+    assert len(closer._edge_cov_reversed) >= len(tree.nodes) - 1
+    for edge, cached in list(closer._edge_cov_reversed.items()):
+        jac = inverse_jacobian(closer.graph.edge_z[edge])
+        np.testing.assert_array_equal(cached, jac @ closer._edge_cov[edge] @ jac.T)
+        assert closer._reversed_edge_cov(edge) is cached

@@ -248,6 +248,7 @@ class LoopCloser:
         self._tree: _Tree | None = None               # cache of _tree_for
         # Cache of _cached_submap (not part of the state: it only saves work).
         self._submaps: OrderedDict[tuple, list] = OrderedDict()
+        self._edge_cov_reversed: dict[int, np.ndarray] = {}   # cache of _reversed_edge_cov
         self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
                         "accepted": 0, "events": 0, "optimizations": 0,
                         "keyframe_registrations": 0, "keyframe_registrations_failed": 0}
@@ -640,8 +641,7 @@ class LoopCloser:
                     continue
                 cov_edge = self._edge_cov[edge]
                 if self.graph.edge_i[edge] != node:  # stored as neighbour -> node: invert
-                    jac = inverse_jacobian(self.graph.edge_z[edge])
-                    cov_edge = jac @ cov_edge @ jac.T
+                    cov_edge = self._reversed_edge_cov(edge)
                 step = relative(poses[node], poses[neighbour])
                 jac_frame, jac_step = compose_jacobians(frame_pose[node], step)
                 cov = _spd(jac_frame @ covariance[node] @ jac_frame.T
@@ -656,6 +656,15 @@ class LoopCloser:
         return _Tree(source=source, nodes=nodes,
                      poses=np.array([settled[n][0] for n in nodes]).reshape(-1, 3),
                      covariances=np.array([settled[n][1] for n in nodes]).reshape(-1, 3, 3))
+
+    def _reversed_edge_cov(self, edge: int) -> np.ndarray:
+        """``(3, 3)`` covariance of edge ``edge``'s inverted measurement (edges never
+        change, so it is computed once)."""
+        cov = self._edge_cov_reversed.get(edge)
+        if cov is None:
+            jac = inverse_jacobian(self.graph.edge_z[edge])
+            cov = self._edge_cov_reversed[edge] = jac @ self._edge_cov[edge] @ jac.T
+        return cov
 
     def _tree_for(self, current: int) -> _Tree:
         """The propagation tree from ``current``: extended from the previous keyframe's by
