@@ -161,3 +161,29 @@ def test_compose_with_covariance_matches_monte_carlo() -> None:
     samples = g.compose(rng.multivariate_normal(a, cov_a, 20000),
                       rng.multivariate_normal(b, cov_b, 20000))
     np.testing.assert_allclose(np.cov(samples.T), cov, rtol=0.05, atol=1e-7)
+
+
+def test_single_pose_paths_are_the_stacked_arithmetic_bit_for_bit() -> None:
+    """The scalar fast paths for one pose (compose, relative, inverse and the Jacobians)
+    give exactly what the array code gives for the same pose in a stack of one (bytes
+    compared: signed zeros too)."""
+
+    def same(x: np.ndarray, y: np.ndarray) -> None:
+        assert x.shape == y.shape
+        assert np.ascontiguousarray(x).tobytes() == np.ascontiguousarray(y).tobytes(), (x, y)
+
+    rng = np.random.default_rng(12)
+    poses = rng.uniform([-60.0, -60.0, -4.0], [60.0, 60.0, 4.0], (400, 3))
+    poses[:8, 2] = [np.pi, -np.pi, 0.0, -0.0, np.pi / 2, 1e-300, 3.0e3, -np.pi + 1e-15]
+    poses[8, :2] = 0.0
+    others = rng.uniform([-60.0, -60.0, -4.0], [60.0, 60.0, 4.0], (400, 3))
+    for a, b in zip(poses, others, strict=True):
+        same(g.inverse(a), g.inverse(a[None])[0])
+        same(g.inverse_jacobian(a), g.inverse_jacobian(a[None])[0])
+        for fn in (g.compose_jacobians, g.relative_jacobians):
+            single, stacked = fn(a, b), fn(a[None], b[None])
+            for s_part, t_part in zip(single, stacked, strict=True):
+                same(s_part, t_part[0])
+                assert s_part.shape == (3, 3)
+        same(g.compose(a, b), g.compose(a[None], b[None])[0])
+        same(g.relative(a, b), g.relative(a[None], b[None])[0])

@@ -47,6 +47,15 @@ def compose_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Jacobians ``(J1, J2)`` of ``a ⊕ b`` with respect to ``a`` and ``b``, each ``(..., 3, 3)``."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == b.shape == (3,):
+        # Single poses (~10⁵ calls per 1000 scans in the loop closer's propagation): the
+        # array code's arithmetic on scalars (tested bit-identical).
+        _, _, ath = a.tolist()
+        bx, by, _ = b.tolist()
+        c, s = float(np.cos(ath)), float(np.sin(ath))
+        return (np.array([[1.0, 0.0, -s * bx - c * by], [0.0, 1.0, c * bx - s * by],
+                          [0.0, 0.0, 1.0]]),
+                np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
     shape = np.broadcast_shapes(a.shape, b.shape)[:-1]
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     j1 = np.zeros(shape + (3, 3))
@@ -75,6 +84,17 @@ def compose_with_covariance(a: np.ndarray, cov_a: np.ndarray, b: np.ndarray,
 def inverse(a: np.ndarray) -> np.ndarray:
     """``⊖a``: the inverse pose, so that ``a ⊕ ⊖a = 0``."""
     a = np.asarray(a, dtype=float)
+    if a.shape == (3,):  # a single pose: the same arithmetic on scalars, as in compose
+        ax, ay, ath = a.tolist()
+        c, s = float(np.cos(ath)), float(np.sin(ath))
+        # The heading wrapped as wrap_angle wraps arrays (np.ceil keeps the sign of a zero,
+        # math.ceil does not: wrap_angle(-0.0) is -0.0 on a float, 0.0 on an array).
+        th = -ath
+        if math.isfinite(th):
+            th = float(th - TWO_PI * np.ceil((th - np.pi) / TWO_PI))
+        else:
+            th = float(wrap_angle(np.asarray(th)))
+        return np.array([-c * ax - s * ay, s * ax - c * ay, th])
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = -c * a[..., 0] - s * a[..., 1]
     y = s * a[..., 0] - c * a[..., 1]
@@ -85,6 +105,11 @@ def inverse(a: np.ndarray) -> np.ndarray:
 def inverse_jacobian(a: np.ndarray) -> np.ndarray:
     """Jacobian of ``⊖a`` with respect to ``a``, ``(..., 3, 3)``."""
     a = np.asarray(a, dtype=float)
+    if a.shape == (3,):  # a single pose: the array code's arithmetic on scalars
+        ax, ay, ath = a.tolist()
+        c, s = float(np.cos(ath)), float(np.sin(ath))
+        return np.array([[-c, -s, s * ax - c * ay], [s, -c, c * ax + s * ay],
+                         [0.0, 0.0, -1.0]])
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     j = np.zeros(a.shape[:-1] + (3, 3))
     j[..., 0, 0] = -c
@@ -121,6 +146,14 @@ def relative_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.nda
     """Jacobians ``(Ja, Jb)`` of ``⊖a ⊕ b`` w.r.t. ``a`` and ``b``, each ``(..., 3, 3)``."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == b.shape == (3,):  # single poses: the array code's arithmetic on scalars
+        ax, ay, ath = a.tolist()
+        bx, by, _ = b.tolist()
+        c, s = float(np.cos(ath)), float(np.sin(ath))
+        dx, dy = bx - ax, by - ay
+        return (np.array([[-c, -s, -s * dx + c * dy], [s, -c, -c * dx - s * dy],
+                          [0.0, 0.0, -1.0]]),
+                np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]))
     shape = np.broadcast_shapes(a.shape, b.shape)[:-1]
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     dx = b[..., 0] - a[..., 0]
