@@ -258,6 +258,9 @@ def branch_and_bound(grids: np.ndarray, shape0: int, width: int, base_x: np.ndar
     num_peaks = 0
     expanded = 0
     nodes = np.empty((batch, 4), dtype=np.int64)
+    child_x = np.empty(factor * factor, dtype=np.int64)
+    child_y = np.empty(factor * factor, dtype=np.int64)
+    children = np.empty((factor * factor, n_points))
     floor = min_score
     distinct = False
     while True:
@@ -306,6 +309,10 @@ def branch_and_bound(grids: np.ndarray, shape0: int, width: int, base_x: np.ndar
                 span = size[level - 1]
                 grid = grids[level - 1]
                 k = nodes[t, 1]
+                # The children inside the window, then their cells point by point: the
+                # children of one point lie within a few blocks (cache-friendly in a large
+                # field); each child's sum in the pairwise order over its row.
+                n_children = 0
                 for cx in range(factor):
                     ox = nodes[t, 2] + span * cx
                     if not (ox <= n_x and ox + span - 1 >= -n_x):
@@ -314,19 +321,32 @@ def branch_and_bound(grids: np.ndarray, shape0: int, width: int, base_x: np.ndar
                         oy = nodes[t, 3] + span * cy
                         if not (oy <= n_y and oy + span - 1 >= -n_y):
                             continue
-                        value = _node_value(grid, base_x, base_y, k, ox, oy, clip, shape0,
-                                            width, scratch, inverse_n)
-                        if value >= keep_at:
-                            if count == capacity:
-                                capacity *= 2
-                                hv, hi = _grow(hv, hi, count, capacity)
-                            hv[count] = -value
-                            hi[count, 0] = level - 1
-                            hi[count, 1] = k
-                            hi[count, 2] = ox
-                            hi[count, 3] = oy
-                            count += 1
-                            _sift_up(hv, hi, count - 1)
+                        child_x[n_children] = ox
+                        child_y[n_children] = oy
+                        n_children += 1
+                for i in range(n_points):
+                    bx = base_x[k, i]
+                    by = base_y[k, i]
+                    for c in range(n_children):
+                        ix = bx + child_x[c]
+                        iy = by + child_y[c]
+                        if clip:
+                            ix = min(max(ix, 0), shape0 - 1)
+                            iy = min(max(iy, 0), width - 1)
+                        children[c, i] = grid[ix * width + iy]
+                for c in range(n_children):
+                    value = pairwise_sum(children[c], 0, n_points) * inverse_n
+                    if value >= keep_at:
+                        if count == capacity:
+                            capacity *= 2
+                            hv, hi = _grow(hv, hi, count, capacity)
+                        hv[count] = -value
+                        hi[count, 0] = level - 1
+                        hi[count, 1] = k
+                        hi[count, 2] = child_x[c]
+                        hi[count, 3] = child_y[c]
+                        count += 1
+                        _sift_up(hv, hi, count - 1)
         if not found:
             break
         num_peaks += 1
