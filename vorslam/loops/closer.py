@@ -77,7 +77,7 @@ FAILURE_REASONS = ("low_score", "ambiguous", "too_few_points", "low_overlap", "h
 """Why a registration attempt was not accepted (``stats["failures"]`` keys; ICP failures
 other than degenerate and too few points count as ``registration_failed``)."""
 
-_SUBMAP_CACHE = 4
+_SUBMAP_CACHE = 2
 """Submaps (and their ICP targets) the closer keeps for repeated attempts."""
 
 
@@ -838,7 +838,7 @@ class LoopCloser:
         """``[submap points (M, 2), its ICP Target or None]`` of :meth:`_submap`, from the
         cache when the same keyframes sit at bit-identical poses (the submap and the
         target's lines are then the same; on the Intel 910-scan log half the attempts
-        repeat a submap, 690 of 703 within four attempts). Least recently used first out,
+        repeat a submap, 668 of 703 within two attempts). Least recently used first out,
         at most ``_SUBMAP_CACHE`` entries (a target of ~1600 points is ~0.5 MB)."""
         members = self._submap_members(candidate, current)
         poses = self.graph.poses
