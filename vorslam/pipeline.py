@@ -9,15 +9,12 @@ above this module (``vorslam.runner``, ``vorslam.cli``).
 from __future__ import annotations
 
 import json
-import time
 from collections import Counter, defaultdict
-from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-import segmentation
 from vorslam.association import (
     Gating,
     JointCompatibility,
@@ -29,11 +26,25 @@ from vorslam.association import (
 )
 from vorslam.association.check import FAIL, PASS, UNKNOWN, PairScore, ShapeChecker
 from vorslam.backend import GraphBackend
-from vorslam.ekf import EKF, motion_noise
+from vorslam.ekf import EKF
 from vorslam.errors import ConfigError
 from vorslam.fixes import Fixes
+from vorslam.frontend import (  # noqa: F401 - re-exported: the pipeline's public types
+    DEFERRED,
+    MATCHED,
+    NEW,
+    REJECTED,
+    RETRACTED,
+    AssociationRow,
+    FeatureInfo,
+    Oracle,
+    StageTimer,
+    StepRecord,
+    extract_observations,
+    take_pending_motion,
+)
 from vorslam.geometry import (
-    compose,
+    compose_jacobians,
     compose_with_covariance,
     inverse,
     inverse_jacobian,
@@ -51,14 +62,9 @@ from vorslam.scan import Scan
 from vorslam.tracking import TrackingMonitor
 from vorslam.voronoi import LocalMaps, partition_scan
 
-# Per-observation decisions (docs/method.md section 5, associations.csv).
-MATCHED = "matched"
-NEW = "new"
-REJECTED = "rejected"
-# A corner whose gate holds two or more features that pass every check and that the joint
-# test cannot tell apart: neither matched nor made a feature (decided by a later scan).
-DEFERRED = "deferred"
-RETRACTED = "retracted"  # set at the end of a run, by the final solve (associations.csv)
+# The robot moves less than this between two processed scans at indoor speeds: a feature
+# this far beyond the scan's farthest return may be seen by the next one.
+REANCHOR_MARGIN = 1.0  # m
 
 
 @dataclass(frozen=True)
@@ -86,130 +92,11 @@ class PipelineConfig:
              "min_translation": 0.0, "min_rotation": 0.0}
 
 
-@dataclass
-class FeatureInfo:
-    """What the map knows of a feature besides its EKF estimate."""
-
-    kind: str
-    angle: float
-    angle_var: float
-    created: int
-    last_seen: int
-    observations: int = 1
-    label: int = -1  # oracle association only: the true corner it was made from
-
-    # The fused angle's std never drops below this: the walls seen from different places
-    # are not independent measurements of one angle (partial views, different wall parts).
-    ANGLE_STD_FLOOR = float(np.deg2rad(2.0))
-
-    def fuse_angle(self, angle: float, angle_var: float) -> None:
-        """Fold one observed opening angle into the descriptor (inverse-variance mean)."""
-        floor = self.ANGLE_STD_FLOOR**2
-        var_obs = max(angle_var, floor)
-        gain = self.angle_var / (self.angle_var + var_obs)
-        self.angle += gain * (angle - self.angle)
-        self.angle_var = max((1.0 - gain) * self.angle_var, floor)
-
-
-@dataclass
-class AssociationRow:
-    """The final decision on one observed corner (one row of ``associations.csv``)."""
-
-    obs: int
-    z: np.ndarray  # (3,) robot frame
-    kind: str
-    angle: float
-    nn: int = -1
-    chosen: int = -1
-    decision: str = REJECTED
-    d2: float = float("nan")
-    vs: float = float("nan")
-    vb: float = float("nan")
-    check: str = ""
-    reason: str = ""
-    extra: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass
-class StepRecord:
-    """What one step did (robot pose after the step, world frame)."""
-
-    index: int
-    timestamp: float
-    stamp: str
-    pose: np.ndarray
-    pose_covariance: np.ndarray
-    skipped: bool
-    associations: list[AssociationRow] = field(default_factory=list)
-    features: int = 0
-
-
-class StageTimer:
-    """Durations per named stage (s), for the summary's median and p95: wall clock by
-    default, or any other ``clock`` (``time.process_time``: the process's CPU time, which
-    a shared machine's load does not inflate)."""
-
-    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
-        self.durations: dict[str, list[float]] = defaultdict(list)
-        self.clock = clock
-
-    @contextmanager
-    def __call__(self, stage: str) -> Iterator[None]:
-        start = self.clock()
-        try:
-            yield
-        finally:
-            self.durations[stage].append(self.clock() - start)
-
-    def summary(self) -> dict[str, dict[str, float]]:
-        """Per stage: calls, median and p95 in ms, total in s."""
-        out = {}
-        for stage, values in self.durations.items():
-            arr = np.asarray(values)
-            out[stage] = {"calls": int(arr.size), "median_ms": float(np.median(arr) * 1e3),
-                          "p95_ms": float(np.percentile(arr, 95) * 1e3),
-                          "total_s": float(arr.sum())}
-        return out
-
-
-def extract_observations(scan: Scan, config) -> tuple[np.ndarray, Observations]:
-    """docs/method.md step 2 (package segmentation): the scan's usable points ``(N, 2)`` and its
-    corners as :class:`Observations`, both in the robot frame; ``config`` is the
-    segmentation section."""
-    extraction = segmentation.extract(scan, config)
-    corners = extraction.corners
-    if len(corners) == 0:
-        return extraction.points, Observations.empty()
-    # The opening angle is the difference of the two walls' directions: its variance is
-    # the sum of theirs (disjoint points, independent fits).
-    alpha_var = extraction.segments.cov[:, 1, 1]
-    angle_var = alpha_var[corners.segments[:, 0]] + alpha_var[corners.segments[:, 1]]
-    return extraction.points, Observations(corners.features, corners.cov,
-                                           corners.kind.astype("<U7"), corners.angle,
-                                           angle_var)
-
-
-def take_pending_motion(pending: np.ndarray, pending_cov: np.ndarray, increment: np.ndarray,
-                        covariance: np.ndarray | None, config, simulated: bool,
-                        laser_odometry: bool) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Add one scan's motion ``increment`` ``(3,)`` (and, from laser odometry, its
-    covariance) to the motion pending since the last processed scan (that scan's robot
-    frame); returns the pending motion, its covariance and whether the robot moved enough
-    (``pipeline.min_translation`` / ``min_rotation``) for the scan to be processed. When it
-    did, the covariance is the prediction's noise: the chained laser-odometry covariance,
-    or the motion model's (:func:`vorslam.ekf.motion_noise`)."""
-    if covariance is None:
-        pending = compose(pending, increment)
-    else:
-        pending, pending_cov = compose_with_covariance(pending, pending_cov, increment,
-                                                       covariance)
-    cfg = config.pipeline
-    if (np.hypot(pending[0], pending[1]) < cfg.min_translation
-            and abs(pending[2]) < cfg.min_rotation):
-        return pending, pending_cov, False
-    if not laser_odometry:
-        pending_cov = motion_noise(config.ekf, pending, simulated)
-    return pending, pending_cov, True
+def _reach(points_robot: np.ndarray) -> float:
+    """The farthest of the ``(N, 2)`` points from the robot, m (0 with none)."""
+    if len(points_robot) == 0:
+        return 0.0
+    return float(np.sqrt((points_robot * points_robot).sum(axis=1).max()))
 
 
 def _fitness(score: PairScore) -> float:
@@ -217,9 +104,6 @@ def _fitness(score: PairScore) -> float:
     return score.icp_outlier if np.isfinite(score.icp_outlier) else score.vs
 
 
-Oracle = Callable[[int, np.ndarray], np.ndarray]
-"""Simulator truth for tests: ``oracle(scan_index, corners_robot (m, 2)) -> labels (m,)``,
-the true corner id of every observed corner or -1."""
 
 
 class SLAM:
@@ -276,6 +160,7 @@ class SLAM:
         # them into its odometry edges.
         self._last_increment = np.zeros(3)
         self._last_increment_cov = np.zeros((3, 3))
+        self._scan_reach = 0.0  # m: the farthest return of the step's scan (robot frame)
         self._graph_pose: np.ndarray | None = None  # the robot in the loop closer's frame
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
@@ -343,6 +228,7 @@ class SLAM:
         self._join_local_map()
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
+        self._scan_reach = _reach(points_robot)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -361,7 +247,7 @@ class SLAM:
         with self.timer("augment"):
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
-            self._grow_local_maps(rows, parts)
+            self._grow_local_maps(rows, parts, scan.index)
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, refined, rows)
@@ -401,6 +287,7 @@ class SLAM:
         self._motion(scan)
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
+        self._scan_reach = _reach(points_robot)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -410,7 +297,7 @@ class SLAM:
             self._add_features(scan.index, observations, rows, np.arange(len(observations)),
                                labels)
         with self.timer("local_maps"):
-            self._grow_local_maps(rows, parts)
+            self._grow_local_maps(rows, parts, scan.index)
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, observations, rows, first=True)
@@ -476,7 +363,7 @@ class SLAM:
         if moved and self.config.backend.reanchor != "never":
             self._reanchor()  # a segment moved as a whole: the filter's map follows it
         elif self.config.backend.reanchor == "step":
-            self._reanchor(np.asarray(seen, dtype=int))
+            self._reanchor(self._features_in_reach(seen))
 
     def _drop_back_end(self, error: RuntimeError) -> None:
         """GTSAM gave up on the graph (an indeterminate system): the run goes on with the
@@ -487,6 +374,20 @@ class SLAM:
         self.back_end = None
         if self.loops is not None:
             self.loops.back_end = None
+
+    def _features_in_reach(self, seen: list[int]) -> np.ndarray:
+        """``(k,)`` ids of the features to re-anchor after a step: those observed and,
+        with ``backend.reanchor_nearby``, every feature within the scan's reach of the
+        graph's robot (the ones the next scans may see)."""
+        ekf = self.ekf
+        seen_ids = np.asarray(seen, dtype=int)
+        if not self.config.backend.reanchor_nearby or ekf.num_features == 0:
+            return seen_ids
+        robot = self.back_end.pose(self.back_end.num_nodes - 1)
+        offsets = ekf.features()[:, :2] - robot[:2]
+        reach = self._scan_reach + REANCHOR_MARGIN
+        near = (offsets * offsets).sum(axis=1) <= reach * reach
+        return np.union1d(seen_ids, ekf.ids[near])
 
     def _reanchor(self, feature_ids: np.ndarray | None = None) -> None:
         """Set the EKF's robot (and the features ``feature_ids``, all when None) to the
@@ -776,7 +677,8 @@ class SLAM:
         return [points_robot[labels == j] for j in range(len(observations))]
 
     # ------------------------------------------------------------------ 9. local maps
-    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
+    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray],
+                         index: int) -> None:
         """Grow the local maps from this step's matched and new corners (docs/method.md step 9).
 
         New features first take over the points of their neighbours that now lie in their
@@ -788,9 +690,14 @@ class SLAM:
         feature without the robot's world pose, but the posterior fuses every observation
         of the feature, while one corner's bisector is off by about 1.5° (2.5 cm at 1 m),
         which would smear the map around its vertex.
+
+        When the final solve may retract associations (``backend.retract_chi2``), the
+        points each association added are kept under ``(index, feature id)``, so that a
+        retraction can take them out again (:meth:`_retract_local_map_points`).
         """
         if self.localize:
             return
+        keep = self._smoothing and self.config.backend.retract_chi2 > 0
         ids = self.ekf.ids
         features_world = self.ekf.features()
         robot = self.ekf.robot
@@ -801,7 +708,8 @@ class SLAM:
             if row.decision in (MATCHED, NEW):
                 frame = relative(robot, features_world[self.ekf.slot(row.chosen)])
                 points_feature = inverse_transform_points(frame, parts[row.obs])
-                self.local_maps.integrate(row.chosen, points_feature, features_world, ids)
+                self.local_maps.integrate(row.chosen, points_feature, features_world, ids,
+                                          keep_as=(index, row.chosen) if keep else None)
         if self.steps_done > 0 and self.steps_done % self.config.local_maps.repartition_every == 0:
             self.local_maps.repartition(features_world, ids)
 
@@ -956,6 +864,8 @@ class SLAM:
                 self._reanchor()
             except RuntimeError as exc:
                 self._drop_back_end(exc)
+            else:
+                self._retract_local_map_points()
         if self.joiner is not None:  # a chain of bounded joined maps stays after the end
             table = self.feature_table()
             if len(table["ids"]):
@@ -971,6 +881,15 @@ class SLAM:
                 "optimizations": stats["optimizations"],
                 "applied_to_filter": self.counters.get("loops_applied", 0),
                 "inconsistent_with_filter": self.counters.get("loops_ekf_inconsistent", 0)}
+
+    def _retract_local_map_points(self) -> None:
+        """Take the points every association the final solve retracted added out of the
+        local maps (``local_maps.retracted``; ``retracted_not_found`` counts those a
+        transfer had merged into another voxel)."""
+        features_world, ids = self.ekf.features(), self.ekf.ids
+        for scan_index, feature_id in self.retracted_associations():
+            self.local_maps.take_out((int(scan_index), int(feature_id)), features_world, ids)
+        self.local_maps.forget_kept()
 
     # ------------------------------------------------------------------ 4. propose
     def _descriptor_arrays(self, ids: np.ndarray | None = None
@@ -1000,6 +919,54 @@ class SLAM:
         m = len(observations)
         if m == 0:
             return {}, np.zeros(0, dtype=int)
+        with self._gate_covariance(observations):
+            return self._associate_with(observations, rows, labels, points_robot, step)
+
+    @contextmanager
+    def _gate_covariance(self, observations: Observations):
+        """With ``association.gate_covariance = "graph"``, the filter's covariance of the
+        robot and of the features the scan may see is, during association only, the
+        graph's joint marginal (the last pose propagated by this step's motion), with no
+        correlation to the other features; the filter's own is put back afterwards."""
+        ekf, back_end = self.ekf, self.back_end
+        if (self.config.association.gate_covariance != "graph" or not self._smoothing
+                or back_end.num_nodes == 0 or ekf.num_features == 0
+                or self._loss_pending is not None):
+            yield
+            return
+        reach = (float(np.hypot(observations.z[:, 0], observations.z[:, 1]).max())
+                 + self.config.association.candidate_range + 3.0)
+        offsets = ekf.features()[:, :2] - ekf.robot[:2]
+        slots = np.flatnonzero((offsets * offsets).sum(axis=1) <= reach * reach)
+        ids = ekf.ids[slots]
+        if len(slots) == 0 or not all(int(f) in back_end.landmarks for f in ids):
+            yield
+            return
+        node = back_end.num_nodes - 1
+        joint = back_end.joint_marginal(node, ids)
+        jac_pose, jac_motion = compose_jacobians(back_end.pose(node), self._last_increment)
+        k = len(slots)
+        lift = np.eye(3 + 3 * k)
+        lift[0:3, 0:3] = jac_pose
+        graph = lift @ joint @ lift.T
+        graph[0:3, 0:3] += jac_motion @ self._last_increment_cov @ jac_motion.T
+        rows = np.r_[0:3, (3 + 3 * slots[:, None] + np.arange(3)).ravel()]
+        P = ekf.P
+        saved = P[rows, :].copy()
+        P[rows, :] = 0.0
+        P[:, rows] = 0.0
+        P[np.ix_(rows, rows)] = 0.5 * (graph + graph.T)
+        try:
+            yield
+        finally:
+            P[rows, :] = saved
+            P[:, rows] = saved.T
+
+    def _associate_with(
+        self, observations: Observations, rows: list[AssociationRow],
+        labels: np.ndarray | None, points_robot: np.ndarray, step: int,
+    ) -> tuple[dict[int, int], np.ndarray]:
+        m = len(observations)
         kinds, angles, angle_var = self._descriptor_arrays()
         cfg = self.config.association
         gating: Gating = individual_compatibility(self.ekf, observations, kinds, angles, cfg,
