@@ -57,3 +57,26 @@ def test_bench_speed_compares_a_tree_with_itself(tmp_path, capsys) -> None:
     out = capsys.readouterr().out
     assert "#### log.clf: 10 scans" in out
     assert "| **real-time factor (CPU)** |" in out and "| segmentation |" in out
+
+
+def test_bench_speed_loop_split_times_the_parts_of_the_loop_stage(tmp_path, capsys) -> None:
+    """--loop-split adds the loop stage's parts as rows; being inside it, they sum to no
+    more than the loop stage (ms per scan, both trees)."""
+    import importlib.util
+
+    repo = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("bench_speed",
+                                                  repo / "examples" / "bench_speed.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--before", str(repo), "--after", str(repo), "--log", str(SAMPLE),
+                        "--stop-after", "10", "--repeat", "1", "--loop-split"]) == 0
+    rows = {}
+    for line in capsys.readouterr().out.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 4 and cells[0].startswith("loops"):
+            rows[cells[0]] = (float(cells[1]), float(cells[2]))
+    parts = {"loops.candidates", "loops.submap", "loops.field", "loops.search", "loops.icp"}
+    assert parts <= set(rows)
+    for column in (0, 1):
+        assert sum(rows[p][column] for p in parts) <= rows["loops"][column] + 0.01
