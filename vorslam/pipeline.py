@@ -554,17 +554,33 @@ class SLAM:
     def _relocalise(self, scan: Scan, points_robot: np.ndarray) -> None:
         """The first ``backend.relocalise_scans`` scans of a segment not yet joined are
         registered against the dense map of the features the segments apart from it made
-        (:func:`vorslam.relocalise.relocalise`); a scan found there becomes a loop factor
-        from the nearest pose of those segments, through the back end's loop stages."""
-        from vorslam.relocalise import Relocalisation, relative_covariance_in, relocalise
+        (:func:`vorslam.relocalise.relocalise` within a window around the dead-reckoned
+        pose, or with ``backend.relocalise_search = "global"`` every
+        ``relocalise_global_stride``-th of them by place recognition without a prior,
+        :func:`vorslam.relocalise.relocalise_global`; a continued map's new session searches
+        globally over its first ``relocalise_session_scans``); a scan found there becomes a
+        loop factor from the nearest pose of those segments, through the back end's loop
+        stages."""
+        from vorslam.relocalise import (
+            Relocalisation,
+            relative_covariance_in,
+            relocalise,
+            relocalise_global,
+        )
 
         cfg = self.config.backend
         segments, back_end = self.segments, self.back_end
         current = segments.current
         record = segments.segments[current]
         node = back_end.num_nodes - 1
-        if (not cfg.relocalise_scans or node - record.first_node >= cfg.relocalise_scans
+        scans, search = cfg.relocalise_scans, cfg.relocalise_search
+        if cfg.relocalise_session_scans and segments.segments[current - 1].ended == \
+                "end_of_session":
+            scans, search = cfg.relocalise_session_scans, "global"
+        if (not scans or node - record.first_node >= scans
                 or min(segments.members(current)) < current):
+            return
+        if search == "global" and (node - record.first_node) % cfg.relocalise_global_stride:
             return
         apart = set(segments.members(current))
         ids = np.array(sorted(f for f, n in self._landmark_node.items()
@@ -573,9 +589,20 @@ class SLAM:
         if len(ids) == 0:
             return
         map_points, _ = self.local_maps.all_world_points(back_end.landmark_estimates(ids), ids)
-        half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
-        found = relocalise(points_robot, map_points, back_end.pose(node), half,
-                           self.config.loops, scan.laser_pose[:2], cfg.relocalise_max_range)
+        if search == "global":
+            self.counters["relocalise_global_attempts"] += 1
+            poses = back_end.poses()
+            older = np.array([n for n in range(node)
+                              if segments.segment_of_node(n) not in apart], dtype=int)
+            found = relocalise_global(points_robot, map_points, poses[older, :2],
+                                      self.config.loops, self._global_search(),
+                                      scan.laser_pose[:2], cfg.relocalise_max_range,
+                                      self._segment_context(apart, node))
+        else:
+            half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
+            found = relocalise(points_robot, map_points, back_end.pose(node), half,
+                               self.config.loops, scan.laser_pose[:2],
+                               cfg.relocalise_max_range)
         if not isinstance(found, Relocalisation):
             self.counters[f"relocalise_{found}"] += 1
             return
@@ -612,6 +639,34 @@ class SLAM:
                              scan.index)
         if cfg.reanchor != "never":
             self._reanchor()
+
+    def _segment_context(self, segments: set[int], node: int) -> np.ndarray | None:
+        """The dense map ``(C, 2)`` of the features the ``segments`` made, within
+        ``backend.relocalise_global_context`` of the pose ``node``, in that pose's frame
+        (None when off or empty)."""
+        radius = self.config.backend.relocalise_global_context
+        ids = np.array(sorted(f for f, n in self._landmark_node.items()
+                              if self.segments.segment_of_node(n) in segments
+                              and self.ekf.has(f)), dtype=int)
+        if radius <= 0.0 or len(ids) == 0:
+            return None
+        points, _ = self.local_maps.all_world_points(self.back_end.landmark_estimates(ids), ids)
+        pose = self.back_end.pose(node)
+        points = points[np.hypot(*(points - pose[:2]).T) <= radius]
+        return inverse_transform_points(pose, points) if len(points) else None
+
+    def _global_search(self):
+        """The global search's settings (``backend.relocalise_global_*``)."""
+        from vorslam.relocalise import GlobalSearch
+
+        cfg = self.config.backend
+        return GlobalSearch(resolution=cfg.relocalise_global_resolution,
+                            sigma=cfg.relocalise_global_resolution,
+                            angle_step=cfg.relocalise_global_angle_step,
+                            margin=cfg.relocalise_global_margin,
+                            candidates=cfg.relocalise_global_candidates,
+                            min_score=cfg.relocalise_global_min_score,
+                            max_cells=cfg.relocalise_global_max_cells)
 
     def _link_fixes(self, node: int, index: int) -> bool:
         """The fix of this scan, if any (:class:`vorslam.recovery.FixPairing`), and the

@@ -129,6 +129,45 @@ class BackendConfig:
         doc="only the scan's points within this range are registered (the search's field "
             "covers what they reach: on the Freiburg campus an attempt with every point "
             "took 1.2 s of CPU; 0 = all)")
+    relocalise_search: str = param(
+        "window", unit="", choices=("window", "global"),
+        doc="'window': each scan is searched within relocalise_xy / relocalise_theta of the "
+            "dead-reckoned pose; 'global': place recognition without a prior — every "
+            "relocalise_global_stride-th scan is searched over the bounding box of the older "
+            "segments' poses at every heading (vorslam.relocalise.relocalise_global)")
+    relocalise_global_stride: int = param(
+        5, unit="scans", min=1,
+        doc="a global search is attempted on every this-many-th pose of the segment (two "
+            "finds that agree, this many scans apart, join it)")
+    relocalise_global_resolution: float = param(
+        0.1, unit="m", min=0.01,
+        doc="cell (and likelihood width) of the global search's coarse field")
+    relocalise_global_angle_step: float = param(
+        0.035, unit="rad", min=0.001, doc="heading step of its coarse search (2°)")
+    relocalise_global_margin: float = param(
+        1.0, unit="m", min=0.0,
+        doc="the coarse window is the bounding box of the older segments' poses grown by this")
+    relocalise_global_context: float = param(
+        6.0, unit="m", min=0.0,
+        doc="the global search places the scan together with the new segment's own map "
+            "within this distance of the robot (a wider view is less often alike "
+            "elsewhere; ICP registers the scan alone); 0 = the scan alone")
+    relocalise_global_candidates: int = param(
+        4, unit="peaks", min=2,
+        doc="coarse peaks refined by the fine search: the best and its distinct rivals, the "
+            "ambiguity test's competitors")
+    relocalise_global_min_score: float = param(
+        0.4, unit="", min=0.0, max=1.0,
+        doc="coarse peaks scoring below this (mean likelihood) are not sought")
+    relocalise_global_max_cells: int = param(
+        20_000_000, unit="cells × headings", min=1,
+        doc="a coarse window of more cells × headings is searched at a coarser cell, so that "
+            "an attempt's cost stays bounded on a large map")
+    relocalise_session_scans: int = param(
+        50, unit="scans", min=0,
+        doc="a continued map's new session (vorslam run LOG --map STATE) searches the saved "
+            "map globally over its first this many scans, whatever relocalise_scans and "
+            "relocalise_search say (0: as a segment after any loss)")
 
     # The paper's method is the EKF alone.
     PAPER: ClassVar[dict] = {"kind": "ekf"}
