@@ -85,15 +85,15 @@ def _within_range(scan_points: np.ndarray, max_range: float) -> np.ndarray:
 
 
 def _window_search(scan_points: np.ndarray, map_points: np.ndarray, predicted: np.ndarray,
-                   half_width: np.ndarray, cfg: LoopConfig, min_score: float | None = None
-                   ) -> tuple[SearchResult, np.ndarray] | str:
+                   half_width: np.ndarray, cfg: LoopConfig, min_score: float | None = None,
+                   max_points: int | None = None) -> tuple[SearchResult, np.ndarray] | str:
     """The loop closer's correlative search of the scan (robot frame) over the window
     ``predicted ± half_width`` of the (voxelled) map, and which map points the scan can
     reach from it (ICP's target); ``too_few_points`` when the window sees too little."""
     predicted = predicted.reshape(3)
     half = np.maximum(np.asarray(half_width, dtype=float).reshape(3),
                       [cfg.search_resolution, cfg.search_resolution, 0.0])
-    source = _subsample(scan_points, cfg.search_max_points)
+    source = _subsample(scan_points, max_points or cfg.search_max_points)
     at_center = transform_points(predicted, source)
     reach = half[:2] + float(np.max(np.hypot(source[:, 0], source[:, 1]))) * 2.0 * math.sin(
         0.5 * min(float(half[2]), math.pi))
@@ -148,6 +148,9 @@ class GlobalSearch:
         margin: the coarse window is the bounding box of the older poses grown by this, m.
         candidates: coarse peaks refined (the best and its distinct competitors).
         min_score: coarse peaks below this mean likelihood are not sought.
+        max_points: the scan (and context) is scored by an even subsample of this many
+            points (more than the loop closer's: a place is told from its look-alikes by
+            a door recess's few points).
         max_cells: the coarse window holds at most this many cells × headings; a larger
             one is searched at a coarser cell (the cost stays bounded; a huge map is
             searched less finely, and then more often refused than wrongly joined).
@@ -159,6 +162,7 @@ class GlobalSearch:
     margin: float = 1.0
     candidates: int = 4
     min_score: float = 0.4
+    max_points: int = 400
     max_cells: int = 20_000_000
 
 
@@ -207,7 +211,7 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
     if cells > search.max_cells:
         resolution *= math.sqrt(cells / search.max_cells)
     sigma = max(float(search.sigma), resolution)
-    source = _subsample(searched_points, cfg.search_max_points)
+    source = _subsample(searched_points, search.max_points)
     reach = float(np.max(np.hypot(source[:, 0], source[:, 1])))
     region = (low - reach, high + reach)
     span = 2.0 * float(np.max(half_xy)) / resolution + 1.0
@@ -233,7 +237,8 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
     floor = cfg.max_ambiguity * cfg.min_score
     refined: list[tuple[float, int, SearchResult, np.ndarray]] = []
     for k, pose in enumerate(coarse.poses):
-        searched = _window_search(searched_points, map_points, pose, half, cfg, floor)
+        searched = _window_search(searched_points, map_points, pose, half, cfg, floor,
+                                  search.max_points)
         if isinstance(searched, str) or searched[0].pose is None:
             continue
         refined.append((searched[0].score, k, searched[0], searched[1]))

@@ -1,0 +1,187 @@
+"""Relocalisation by place recognition without a prior (vorslam.relocalise.relocalise_global):
+a scan found in a map from 10 m and 46° away where the window search cannot reach, the same
+answer twice, a kidnapped run joined again at the true place, the arched corridor's arches
+refused rather than joined one bay off, and a second session that starts far from where
+its odometry says. Truth from the simulator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vorslam.config import Config, with_overrides
+from vorslam.io.results import read_csv_columns
+from vorslam.io.tum import read_tum
+from vorslam.recovery import NOT_JOINED, RELOCALISED
+from vorslam.runner import run_log
+
+KIDNAP_BACK = (-10.0, 0.0, 0.8)  # 10 m back along the corridor, turned 46°: beyond 3 m / 1 rad
+
+
+def _simulate(worlds_dir, name, seed, steps, kidnap_step, offset, out=None):
+    from vorslam.sim.simulate import Kidnap, simulate, write_simulation
+    from vorslam.sim.world import load_world
+
+    run = simulate(load_world(worlds_dir / f"{name}.geojson"), seed, steps=steps,
+                   kidnaps=[Kidnap(kidnap_step, offset)])
+    if out is not None:
+        write_simulation(run, out)
+    return run
+
+
+def _errors(run_dir, sim_dir) -> np.ndarray:
+    run = read_tum(run_dir / "trajectory.tum")
+    truth = read_tum(sim_dir / "groundtruth.tum")
+    at = dict(zip(truth.stamps, truth.poses, strict=True))
+    return np.array([np.hypot(*(p[:2] - at[s][:2])) for s, p in
+                     zip(run.stamps, run.poses, strict=True)])
+
+
+def _config(search: str | None, **more):
+    overrides = {"pipeline.predict_source": "scanmatch", "loops.enabled": False, **more}
+    if search is not None:
+        overrides.update({"backend.relocalise_scans": 50, "backend.relocalise_search": search})
+    return with_overrides(Config(), overrides)
+
+
+def test_a_scan_is_found_in_a_map_without_a_prior(worlds_dir):
+    """Loop world: the map from the true poses of the first 75 scans; the robot carried 10 m
+    back and turned 46°. From the dead-reckoned pose the window search finds nothing; the
+    global search puts scan 96 (a door in view) at its true pose, and does so again."""
+    from vorslam.geometry import compose, transform_points
+    from vorslam.loops.config import LoopConfig
+    from vorslam.relocalise import GlobalSearch, Relocalisation, relocalise, relocalise_global
+
+    run = _simulate(worlds_dir, "loop", 1, 110, 75, KIDNAP_BACK)
+    map_points = np.concatenate([transform_points(run.poses_true[k],
+                                                  run.scans[k].points_robot())
+                                 for k in range(75)])
+    truth = run.poses_true[96]
+    scan = run.scans[96].points_robot()
+    dead_reckoned = compose(truth, np.array([10.0, 0.0, -0.8]))
+    windowed = relocalise(scan, map_points, dead_reckoned, np.array([3.0, 3.0, 1.0]),
+                          LoopConfig())
+    assert not isinstance(windowed, Relocalisation) or np.hypot(
+        *(windowed.pose[:2] - truth[:2])) > 1.0
+    found = relocalise_global(scan, map_points, run.poses_true[:75, :2], LoopConfig(),
+                              GlobalSearch())
+    assert isinstance(found, Relocalisation), found
+    assert np.hypot(*(found.pose[:2] - truth[:2])) < 0.05
+    assert abs(found.pose[2] - truth[2]) < math.radians(1.0)
+    assert found.ambiguity < LoopConfig().max_ambiguity
+    assert np.all(np.linalg.eigvalsh(found.covariance) > 0)
+    again = relocalise_global(scan, map_points, run.poses_true[:75, :2], LoopConfig(),
+                              GlobalSearch())
+    assert np.array_equal(again.pose, found.pose) and again.score == found.score
+    # the same scan against a map of nothing like it: refused, not placed somewhere
+    elsewhere = relocalise_global(scan, map_points[::40] * 3.0, run.poses_true[:75, :2] * 3.0,
+                                  LoopConfig(), GlobalSearch())
+    assert not isinstance(elsewhere, Relocalisation)
+
+
+@pytest.mark.slow
+def test_a_kidnap_beyond_the_window_is_joined_at_the_true_place(worlds_dir, tmp_path):
+    """Office floor, seed 2: at step 100 the robot is carried 10 m back along the corridor it
+    mapped and turned 46°. With the global search the new segment is relocalised and the
+    final trajectory is within 0.3 m of the truth everywhere; with the window search (or
+    none) it stays where dead reckoning put it, metres off."""
+    sim = tmp_path / "sim"
+    _simulate(worlds_dir, "office_loop", 2, 180, 100, KIDNAP_BACK, out=sim)
+    errors, joined = {}, {}
+    for search in ("global", "window", None):
+        out = tmp_path / str(search)
+        result = run_log(sim / "log.clf", out, _config(search), handle_sigterm=False)
+        assert [x["reason"] for x in result.summary["tracking_losses"]] == ["kidnap"]
+        joined[search] = read_csv_columns(out / "segments.csv")["joined_by"][1]
+        errors[search] = _errors(out, sim)
+    assert joined["global"] == RELOCALISED
+    assert errors["global"].max() < 0.3
+    assert joined["window"] == joined[None] == NOT_JOINED
+    assert errors["window"].max() > 5.0 and errors[None].max() > 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("seed", "step", "offset"), [
+    (0, 75, (2.0, 0.0, math.radians(45.0))),  # into unmapped corridor: arches look alike
+    (1, 150, (-12.0, 0.0, 0.8)),  # 12 m back into mapped arches
+])
+def test_the_arched_corridor_makes_no_wrong_join(worlds_dir, tmp_path, seed, step, offset):
+    """Arched corridor (pilasters every 2.4 m): every global find is refused as ambiguous
+    or joined at the true place (the final trajectory of the new segment within 0.5 m of
+    the truth) — never one bay off. (The window search joins seed 0's kidnap two bays back:
+    final ATE 3.8 m, README.)"""
+    sim = tmp_path / "sim"
+    _simulate(worlds_dir, "arched_corridor", seed, step + 80, step, offset, out=sim)
+    result = run_log(sim / "log.clf", tmp_path / "run", _config("global"),
+                     handle_sigterm=False)
+    assert result.summary["segments"]["count"] == 2
+    counters = result.summary["counts"]
+    assert counters.get("relocalise_global_attempts", 0) >= 5
+    rows = read_csv_columns(tmp_path / "run" / "segments.csv")
+    if rows["joined_by"][1] == RELOCALISED:
+        first = int(rows["first_scan"][1])
+        assert _errors(tmp_path / "run", sim)[first:].max() < 0.5
+    else:
+        assert counters.get("relocalised", 0) == 0
+
+
+def _second_half(log, first: int, out):
+    head, body, scans = [], [], 0
+    for line in log.read_text().splitlines(True):
+        if line.startswith(("#", "PARAM")):
+            head.append(line)
+            continue
+        scans += line.startswith("ROBOTLASER1")
+        if scans > first:
+            body.append(line)
+    out.write_text("".join(head + body))
+    return out
+
+
+def _two_sessions(worlds_dir, tmp_path, session_scans: int):
+    """The office floor's first 100 scans make a map; the second session's log starts with
+    the robot 10 m back and turned 46° from where its odometry (and the first session's
+    end) says. Returns the session segment's join, its largest error against the truth
+    (m) and the global attempts made."""
+    sim = tmp_path / "sim"
+    if not sim.exists():
+        _simulate(worlds_dir, "office_loop", 2, 180, 100, KIDNAP_BACK, out=sim)
+    second_log = _second_half(sim / "log.clf", 100, tmp_path / "second.clf")
+    truth = read_tum(sim / "groundtruth.tum")
+    at = dict(zip(truth.stamps, truth.poses, strict=True))
+    config = _config(None, **{"backend.relocalise_session_scans": session_scans})
+    state = tmp_path / f"first_{session_scans}.npz"
+    run_log(sim / "log.clf", tmp_path / f"first_{session_scans}", config, stop_after=100,
+            save=state, handle_sigterm=False)
+    out = tmp_path / f"second_{session_scans}"
+    result = run_log(second_log, out, config, map_state=state, handle_sigterm=False)
+    run = read_tum(out / "trajectory.tum")
+    assert run.stamps == truth.stamps[100:]
+    errors = [np.hypot(*(p[:2] - at[s][:2])) for s, p in zip(run.stamps, run.poses,
+                                                             strict=True)]
+    return (read_csv_columns(out / "segments.csv")["joined_by"][1], max(errors),
+            result.summary["counts"].get("relocalise_global_attempts", 0))
+
+
+@pytest.mark.slow
+def test_a_second_session_searches_the_saved_map_and_joins_no_wrong_place(worlds_dir,
+                                                                          tmp_path):
+    """The session start searches the saved map globally on every 5th of its first 50
+    scans (none with the session search off); whatever it finds is at the true place."""
+    joined, error, attempts = _two_sessions(worlds_dir, tmp_path, 50)
+    assert attempts == 10
+    assert joined == NOT_JOINED or (joined == RELOCALISED and error < 0.3)
+    joined, error, attempts = _two_sessions(worlds_dir, tmp_path, 0)
+    assert attempts == 0 and joined == NOT_JOINED and error > 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured: all 10 session attempts refused (8 as "
+                   "ambiguous: the corridor's door recesses, one seen reversed, rank within "
+                   "0.92-0.99 of the best), while the same place is found within a run")
+def test_a_second_session_that_starts_far_off_is_relocalised(worlds_dir, tmp_path):
+    """The same two sessions: the new segment is relocalised, within 0.3 m of the truth."""
+    joined, error, _ = _two_sessions(worlds_dir, tmp_path, 50)
+    assert joined == RELOCALISED and error < 0.3
