@@ -140,25 +140,26 @@ def _second_half(log, first: int, out):
     return out
 
 
-def _two_sessions(worlds_dir, tmp_path, session_scans: int):
-    """The office floor's first 100 scans make a map; the second session's log starts with
-    the robot 10 m back and turned 46° from where its odometry (and the first session's
+def _two_sessions(worlds_dir, tmp_path, session_scans: int, split: int = 100,
+                  offset=KIDNAP_BACK):
+    """The office floor's first ``split`` scans make a map; the second session's log starts
+    with the robot carried by ``offset`` from where its odometry (and the first session's
     end) says. Returns the session segment's join, its largest error against the truth
     (m) and the global attempts made."""
     sim = tmp_path / "sim"
     if not sim.exists():
-        _simulate(worlds_dir, "office_loop", 2, 180, 100, KIDNAP_BACK, out=sim)
-    second_log = _second_half(sim / "log.clf", 100, tmp_path / "second.clf")
+        _simulate(worlds_dir, "office_loop", 2, split + 80, split, offset, out=sim)
+    second_log = _second_half(sim / "log.clf", split, tmp_path / "second.clf")
     truth = read_tum(sim / "groundtruth.tum")
     at = dict(zip(truth.stamps, truth.poses, strict=True))
     config = _config(None, **{"backend.relocalise_session_scans": session_scans})
     state = tmp_path / f"first_{session_scans}.npz"
-    run_log(sim / "log.clf", tmp_path / f"first_{session_scans}", config, stop_after=100,
+    run_log(sim / "log.clf", tmp_path / f"first_{session_scans}", config, stop_after=split,
             save=state, handle_sigterm=False)
     out = tmp_path / f"second_{session_scans}"
     result = run_log(second_log, out, config, map_state=state, handle_sigterm=False)
     run = read_tum(out / "trajectory.tum")
-    assert run.stamps == truth.stamps[100:]
+    assert run.stamps == truth.stamps[split:]
     errors = [np.hypot(*(p[:2] - at[s][:2])) for s, p in zip(run.stamps, run.poses,
                                                              strict=True)]
     return (read_csv_columns(out / "segments.csv")["joined_by"][1], max(errors),
@@ -175,6 +176,20 @@ def test_a_second_session_searches_the_saved_map_and_joins_no_wrong_place(worlds
     assert joined == NOT_JOINED or (joined == RELOCALISED and error < 0.3)
     joined, error, attempts = _two_sessions(worlds_dir, tmp_path, 0)
     assert attempts == 0 and joined == NOT_JOINED and error > 5.0
+
+
+@pytest.mark.slow
+def test_a_session_at_the_old_maps_frontier_is_not_joined_to_a_look_alike(worlds_dir,
+                                                                        tmp_path):
+    """The first 250 scans map the floor's south and east corridors and half the north one;
+    the second session starts 6 m back along the north corridor, turned 46°. Its first
+    finds are the true place (ICP refuses them: the dense map there is sparse); when the
+    robot drives past the old map's end, the south corridor seen reversed fits better
+    (unambiguous, ICP accepts it: before the places' consistency test it was joined 13.6 m
+    off, turned 180°). It must contradict the earlier places and be refused."""
+    joined, error, attempts = _two_sessions(worlds_dir, tmp_path, 50, 250, (-6.0, 0.0, 0.8))
+    assert attempts == 10
+    assert joined == NOT_JOINED or (joined == RELOCALISED and error < 0.6)
 
 
 @pytest.mark.slow

@@ -306,6 +306,8 @@ class SLAM:
         self.steps_before_session = 0
         self._session_pending = False
         self._relocalised: tuple[int, np.ndarray] | None = None  # the last find, unconfirmed
+        # The places global searches gave the open segment: (segment, [(node, pose (3,))]).
+        self._places: tuple[int, list[tuple[int, np.ndarray]]] = (-1, [])
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -603,8 +605,11 @@ class SLAM:
             found = relocalise(points_robot, map_points, back_end.pose(node), half,
                                self.config.loops, scan.laser_pose[:2],
                                cfg.relocalise_max_range)
+        if search == "global" and not self._places_agree(current, node, found):
+            self.counters["relocalise_places_inconsistent"] += 1
+            return
         if not isinstance(found, Relocalisation):
-            self.counters[f"relocalise_{found}"] += 1
+            self.counters[f"relocalise_{getattr(found, 'reason', found)}"] += 1
             return
         # Two finds must agree with the segment's own motion between them: in a repetitive
         # place (a corridor's arches) a scan at the old map's frontier fits one bay back,
@@ -639,6 +644,32 @@ class SLAM:
                              scan.index)
         if cfg.reanchor != "never":
             self._reanchor()
+
+    def _places_agree(self, segment: int, node: int, found) -> bool:
+        """Whether the place a global search gave pose ``node`` (a find, or a refusal's
+        unambiguous place) agrees with every earlier place this segment was given, moved by
+        the segment's own motion (``backend.relocalise_global_consistency_*``); the place is
+        kept either way. True when the search gave no place."""
+        place = getattr(found, "pose", None)
+        if place is None:
+            place = getattr(found, "place", None)
+        if place is None:
+            return True
+        cfg = self.config.backend
+        if self._places[0] != segment:
+            self._places = (segment, [])
+        places = self._places[1]
+        agree = True
+        for earlier, earlier_place in places:
+            moved = relative(self.back_end.pose(earlier), self.back_end.pose(node))
+            found_moved = relative(earlier_place, place)
+            if (np.hypot(*(moved[:2] - found_moved[:2])) > cfg.relocalise_global_consistency_xy
+                    or abs(wrap_angle(moved[2] - found_moved[2]))
+                    > cfg.relocalise_global_consistency_theta):
+                agree = False
+                break
+        places.append((node, np.asarray(place, dtype=float).copy()))
+        return agree
 
     def _segment_context(self, segments: set[int], node: int) -> np.ndarray | None:
         """The dense map ``(C, 2)`` of the features the ``segments`` made, within
@@ -1505,6 +1536,7 @@ class SLAM:
             "loss_wheel": self._loss_wheel,
             "relocalised": (None if self._relocalised is None else
                             [self._relocalised[0], *self._relocalised[1].tolist()]),
+            "places": [self._places[0], [[n, *p.tolist()] for n, p in self._places[1]]],
             "inflate_pending": self._inflate_pending}))
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
@@ -1596,6 +1628,9 @@ class SLAM:
             found = recovery.get("relocalised")
             self._relocalised = (None if found is None
                                  else (int(found[0]), np.array(found[1:], dtype=float)))
+            segment, places = recovery.get("places", [-1, []])
+            self._places = (int(segment), [(int(p[0]), np.array(p[1:], dtype=float))
+                                           for p in places])
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]

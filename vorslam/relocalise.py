@@ -39,6 +39,16 @@ class Relocalisation:
     inlier_ratio: float
 
 
+@dataclass(frozen=True)
+class Refusal:
+    """A global search that joined nothing: ``reason`` (as :func:`relocalise`'s strings),
+    and ``place`` ``(3,)`` the search's unambiguous best pose (map frame) when it got past
+    the score and ambiguity tests (ICP then refused it), else None."""
+
+    reason: str
+    place: np.ndarray | None = None
+
+
 def _subsample(points: np.ndarray, count: int) -> np.ndarray:
     if len(points) <= count:
         return points
@@ -170,7 +180,7 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
                       poses_xy: np.ndarray, config: LoopConfig, search: GlobalSearch,
                       sensor_origin: np.ndarray | None = None,
                       max_range: float = 0.0,
-                      context: np.ndarray | None = None) -> Relocalisation | str:
+                      context: np.ndarray | None = None) -> Relocalisation | Refusal:
     """Where the scan ``scan_points`` ``(N, 2)`` (robot frame, m) lies in the map
     ``map_points`` ``(M, 2)`` (map frame, m), with no prior: the place recognition of a
     kidnapped robot. A coarse correlative search (``search``'s cell and heading step, every
@@ -181,8 +191,8 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
     score test, be unambiguous against every other refined peak (a look-alike place, a
     corridor's arches one bay on, ranks within ``max_ambiguity`` of it: refused) and
     within its own window, then ICP's overlap and residual tests. Returns a
-    :class:`Relocalisation` (``ambiguity``: the global one) or why not (as
-    :func:`relocalise`, and ``no_candidate`` when no coarse peak reached
+    :class:`Relocalisation` (``ambiguity``: the global one) or a :class:`Refusal` saying
+    why not (as :func:`relocalise`, and ``no_candidate`` when no coarse peak reached
     ``search.min_score``). ``context`` ``(C, 2)`` (robot frame, m): more points of the
     same place, e.g. the new segment's own map around the robot, searched with the scan
     (a wider view is less often alike elsewhere) but not registered by ICP.
@@ -194,9 +204,9 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
                                  cfg.submap_voxel)
     poses_xy = np.asarray(poses_xy, dtype=float).reshape(-1, 2)
     if len(scan_points) < cfg.min_points or len(map_points) < cfg.min_points:
-        return "too_few_points"
+        return Refusal("too_few_points")
     if len(poses_xy) == 0:
-        return "no_candidate"
+        return Refusal("no_candidate")
     searched_points = scan_points
     if context is not None and len(context):
         searched_points = np.concatenate([scan_points,
@@ -221,7 +231,7 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
         field = LikelihoodField(map_points, resolution, sigma, cfg.search_coarse_factor,
                                 levels, region=region)
     except ValueError:
-        return "too_few_points"
+        return Refusal("too_few_points")
     window = SearchWindow(center=np.array([center[0], center[1], 0.0]),
                           half_width=np.array([half_xy[0], half_xy[1], math.pi]))
     coarse = correlative_search(source, field, window, search.angle_step,
@@ -230,7 +240,7 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
                                 min_score=search.min_score,
                                 max_peaks=max(int(search.candidates), 1))
     if len(coarse.scores) == 0:
-        return "no_candidate"
+        return Refusal("no_candidate")
     # Refine every coarse peak: a peak's coarse cell and heading step hold its fine pose.
     # A rival below max_ambiguity × min_score can make no best (>= min_score) ambiguous.
     half = np.array([resolution, resolution, search.angle_step])
@@ -243,12 +253,12 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
             continue
         refined.append((searched[0].score, k, searched[0], searched[1]))
     if not refined:
-        return "low_score"
+        return Refusal("low_score")
     # Best first; ties by the coarse rank (deterministic).
     refined.sort(key=lambda r: (-r[0], r[1]))
     best_score, _, best, inside = refined[0]
     if best_score < cfg.min_score:
-        return "low_score"
+        return Refusal("low_score")
     rival = 0.0
     for score, _, other, _ in refined[1:]:
         # Two coarse peaks refined onto the same place are one candidate.
@@ -256,12 +266,13 @@ def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
         if (math.hypot(delta[0], delta[1]) <= cfg.ambiguity_distance
                 and abs(wrap_angle(delta[2])) <= cfg.ambiguity_angle):
             continue
-        rival = max(rival, score)
-    ambiguity = max(rival / best_score, best.ambiguity)
+        rival = max(rival, score / best_score)
+    ambiguity = max(rival, best.ambiguity)
     if ambiguity >= cfg.max_ambiguity:
-        return "ambiguous"
-    return _register(scan_points, map_points[inside], best.pose, best_score, ambiguity, cfg,
-                     sensor_origin)
+        return Refusal("ambiguous")
+    found = _register(scan_points, map_points[inside], best.pose, best_score, ambiguity, cfg,
+                      sensor_origin)
+    return Refusal(found, best.pose.copy()) if isinstance(found, str) else found
 
 
 def relative_covariance_in(frame_pose: np.ndarray, covariance_world: np.ndarray) -> np.ndarray:

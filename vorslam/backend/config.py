@@ -163,6 +163,15 @@ class BackendConfig:
         20_000_000, unit="cells × headings", min=1,
         doc="a coarse window of more cells × headings is searched at a coarser cell, so that "
             "an attempt's cost stays bounded on a large map")
+    relocalise_global_consistency_xy: float = param(
+        1.0, unit="m", min=0.0,
+        doc="every unambiguous place a global search gave the segment (also those ICP then "
+            "refused) must agree with the segment's own motion to this ...: a find that "
+            "contradicts an earlier one is refused (office floor: a second session, its first "
+            "finds true but refused by ICP on a sparse map, later joined 13.6 m off, turned "
+            "180°, at a look-alike corridor)")
+    relocalise_global_consistency_theta: float = param(
+        0.2, unit="rad", min=0.0, doc="... and this")
     relocalise_session_scans: int = param(
         50, unit="scans", min=0,
         doc="a continued map's new session (vorslam run LOG --map STATE) searches the saved "
