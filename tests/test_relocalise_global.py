@@ -200,3 +200,26 @@ def test_a_second_session_that_starts_far_off_is_relocalised(worlds_dir, tmp_pat
     """The same two sessions: the new segment is relocalised, within 0.3 m of the truth."""
     joined, error, _ = _two_sessions(worlds_dir, tmp_path, 50)
     assert joined == RELOCALISED and error < 0.3
+
+
+@pytest.mark.slow
+def test_after_a_blackout_the_global_setting_searches_the_window(worlds_dir, tmp_path):
+    """Loop world, no scans for 10 s from t = 15 s: the robot reappears at the first corner,
+    4 m past the end of the old map. Searched globally, the start corner (turned 90°) fits
+    it: joined 21 m off. After a scan gap the dead reckoning still holds, so the global
+    setting searches the window around it: no global attempt, and no join far off."""
+    from vorslam.sim.simulate import TimeWindow, simulate, write_simulation
+    from vorslam.sim.world import load_world
+
+    sim = tmp_path / "sim"
+    write_simulation(simulate(load_world(worlds_dir / "loop.geojson"), 0, steps=150,
+                              blackouts=[TimeWindow(15.0, 10.0)]), sim)
+    result = run_log(sim / "log.clf", tmp_path / "run", _config("global"),
+                     handle_sigterm=False)
+    assert [x["reason"] for x in result.summary["tracking_losses"]] == ["scan_gap"]
+    counts = result.summary["counts"]
+    assert counts.get("relocalise_global_attempts", 0) == 0
+    assert sum(v for k, v in counts.items() if k.startswith("relocalise_")) > 0
+    rows = read_csv_columns(tmp_path / "run" / "segments.csv")
+    if rows["joined_by"][1] == RELOCALISED:
+        assert _errors(tmp_path / "run", sim)[int(rows["first_scan"][1]):].max() < 0.6

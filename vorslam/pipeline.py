@@ -222,6 +222,10 @@ Oracle = Callable[[int, np.ndarray], np.ndarray]
 the true corner id of every observed corner or -1."""
 
 
+# The losses after which the dead-reckoned pose says nothing (backend.relocalise_search =
+# "global" searches without a prior only then; a continued map's session always does).
+GLOBAL_LOSSES = ("kidnap", "end_of_session")
+
 class SLAM:
     """The VorSLAM filter: feed it scans with :meth:`step`.
 
@@ -576,9 +580,15 @@ class SLAM:
         record = segments.segments[current]
         node = back_end.num_nodes - 1
         scans, search = cfg.relocalise_scans, cfg.relocalise_search
-        if cfg.relocalise_session_scans and segments.segments[current - 1].ended == \
-                "end_of_session":
+        ended = segments.segments[current - 1].ended  # the loss that started this segment
+        if cfg.relocalise_session_scans and ended == "end_of_session":
             scans, search = cfg.relocalise_session_scans, "global"
+        elif search == "global" and ended not in GLOBAL_LOSSES:
+            # After a scan gap or an odometry failure the wheels' dead reckoning still says
+            # where the robot is: a window around it. Searched globally, the loop world's
+            # first corner (its old map ends 4 m before it) was found in the start corner,
+            # turned 90° — on all three 10 s blackouts, 21 m off.
+            search = "window"
         if (not scans or node - record.first_node >= scans
                 or min(segments.members(current)) < current):
             return

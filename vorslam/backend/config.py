@@ -130,11 +130,16 @@ class BackendConfig:
             "covers what they reach: on the Freiburg campus an attempt with every point "
             "took 1.2 s of CPU; 0 = all)")
     relocalise_search: str = param(
-        "window", unit="", choices=("window", "global"),
+        "global", unit="", choices=("window", "global"),
         doc="'window': each scan is searched within relocalise_xy / relocalise_theta of the "
-            "dead-reckoned pose; 'global': place recognition without a prior — every "
-            "relocalise_global_stride-th scan is searched over the bounding box of the older "
-            "segments' poses at every heading (vorslam.relocalise.relocalise_global)")
+            "dead-reckoned pose; 'global': after a kidnap (where dead reckoning says nothing) "
+            "place recognition without a prior — every relocalise_global_stride-th scan is "
+            "searched over the bounding box of the older segments' poses at every heading "
+            "(vorslam.relocalise.relocalise_global) — and the window after other losses "
+            "(searched globally, all three loop-world blackouts joined 21 m off: the first "
+            "corner, unmapped, found in the start corner). The default: in the simulated "
+            "kidnaps (3 seeds × 3 worlds × 2 kidnaps) global joined 2 right and none wrong, "
+            "the window 1 wrong (arched corridor); on only when relocalise_scans > 0")
     relocalise_global_stride: int = param(
         5, unit="scans", min=1,
         doc="a global search is attempted on every this-many-th pose of the segment (two "
