@@ -14,8 +14,9 @@ new one, with no motion factor across the loss and a weak prior of its own
     EKF's inflated robot covariance lets the association find the old map again);
 ``relocalised``
     a scan of the new segment registered against the older segments' dense map
-    (:mod:`vorslam.relocalise`, within a window around the dead-reckoned pose), added as a
-    loop factor;
+    (:mod:`vorslam.relocalise`: within a window around the dead-reckoned pose, or after a
+    kidnap and in a continued map's session by a global search without a prior), added as
+    a loop factor;
 ``odometry``
     with ``backend.bridge_gaps``, a scan gap the wheel odometry went on through keeps its
     motion as a factor with an inflated covariance;

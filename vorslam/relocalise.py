@@ -2,14 +2,16 @@
 
 A new map segment (:mod:`vorslam.recovery`) starts where dead reckoning put it; when the
 robot still sees the place the older segment mapped, its scan can say where it is in that
-map. The search is the loop closer's (:mod:`vorslam.loops.search`: a multi-resolution
-correlative search over a window of poses, then ICP), over a window set by
-``backend.relocalise_xy`` / ``relocalise_theta`` around the dead-reckoned pose rather than
-by the filter's covariance (which knows nothing of a kidnap), and with the loop closer's
+map. :func:`relocalise` searches as the loop closer does (:mod:`vorslam.loops.search`: a
+multi-resolution correlative search over a window of poses, then ICP), over a window set
+by ``backend.relocalise_xy`` / ``relocalise_theta`` around the dead-reckoned pose rather
+than by the filter's covariance (which knows nothing of a kidnap), with the loop closer's
 acceptance tests (score, ambiguity between the two best peaks, overlap, residual). A
 repetitive place (a corridor's arches) gives two peaks of similar score: refused as
-ambiguous. Not a global search: a robot carried farther than the window is not found.
-Pure: numpy, no I/O.
+ambiguous. :func:`relocalise_global` is place recognition without a prior, for a robot
+carried farther than any window: a coarse search over the whole older map at every
+heading, its best distinct peaks refined, the best accepted only if no other place ranks
+within ``max_ambiguity`` of it and ICP agrees. Pure: numpy, no I/O.
 """
 
 from __future__ import annotations
