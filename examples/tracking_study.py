@@ -101,6 +101,8 @@ def main() -> None:
                   {"blackouts": [TimeWindow(15.0, args.blackout)]},
                   "kidnap 2 m / 45°": {"kidnaps": [kidnap]},
                   "kidnap 10 m back / 46°": {"kidnaps": [Kidnap(100, (-10.0, 0.0, 0.8))]}}
+    if args.steps <= 120:  # the far kidnap needs a run that goes on after step 100
+        del conditions["kidnap 10 m back / 46°"]
     if args.conditions:
         conditions = {k: v for k, v in conditions.items()
                       if k in args.conditions or k.startswith("blackout")
