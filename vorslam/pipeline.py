@@ -59,6 +59,9 @@ REJECTED = "rejected"
 # test cannot tell apart: neither matched nor made a feature (decided by a later scan).
 DEFERRED = "deferred"
 RETRACTED = "retracted"  # set at the end of a run, by the final solve (associations.csv)
+# The robot moves less than this between two processed scans at indoor speeds: a feature
+# this far beyond the scan's farthest return may be seen by the next one.
+REANCHOR_MARGIN = 1.0  # m
 
 
 @dataclass(frozen=True)
@@ -212,6 +215,13 @@ def take_pending_motion(pending: np.ndarray, pending_cov: np.ndarray, increment:
     return pending, pending_cov, True
 
 
+def _reach(points_robot: np.ndarray) -> float:
+    """The farthest of the ``(N, 2)`` points from the robot, m (0 with none)."""
+    if len(points_robot) == 0:
+        return 0.0
+    return float(np.sqrt((points_robot * points_robot).sum(axis=1).max()))
+
+
 def _fitness(score: PairScore) -> float:
     """How well a passing pair fits: the ICP outlier fraction, else VS (smaller is better)."""
     return score.icp_outlier if np.isfinite(score.icp_outlier) else score.vs
@@ -280,6 +290,7 @@ class SLAM:
         # them into its odometry edges.
         self._last_increment = np.zeros(3)
         self._last_increment_cov = np.zeros((3, 3))
+        self._scan_reach = 0.0  # m: the farthest return of the step's scan (robot frame)
         self._graph_pose: np.ndarray | None = None  # the robot in the loop closer's frame
         # Per keyframe: the covariance (3, 3) of its pose in its anchor feature's frame.
         self._anchor_covs: dict[int, np.ndarray] = {}
@@ -349,6 +360,7 @@ class SLAM:
         self._join_local_map()
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
+        self._scan_reach = _reach(points_robot)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -367,7 +379,7 @@ class SLAM:
         with self.timer("augment"):
             self._add_features(scan.index, observations, rows, unmatched, labels)
         with self.timer("local_maps"):
-            self._grow_local_maps(rows, parts)
+            self._grow_local_maps(rows, parts, scan.index)
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, refined, rows)
@@ -407,6 +419,7 @@ class SLAM:
         self._motion(scan)
         with self.timer("segmentation"):
             points_robot, observations = self.extract_corners(scan)
+        self._scan_reach = _reach(points_robot)
         with self.timer("partition"):
             parts = self._partition(points_robot, observations)
         rows = [AssociationRow(j, observations.z[j].copy(), str(observations.kind[j]),
@@ -416,7 +429,7 @@ class SLAM:
             self._add_features(scan.index, observations, rows, np.arange(len(observations)),
                                labels)
         with self.timer("local_maps"):
-            self._grow_local_maps(rows, parts)
+            self._grow_local_maps(rows, parts, scan.index)
         if self._smoothing:
             with self.timer("backend"):
                 self._smooth(scan.index, observations, observations, rows, first=True)
@@ -482,7 +495,7 @@ class SLAM:
         if moved and self.config.backend.reanchor != "never":
             self._reanchor()  # a segment moved as a whole: the filter's map follows it
         elif self.config.backend.reanchor == "step":
-            self._reanchor(np.asarray(seen, dtype=int))
+            self._reanchor(self._features_in_reach(seen))
 
     def _drop_back_end(self, error: RuntimeError) -> None:
         """GTSAM gave up on the graph (an indeterminate system): the run goes on with the
@@ -493,6 +506,20 @@ class SLAM:
         self.back_end = None
         if self.loops is not None:
             self.loops.back_end = None
+
+    def _features_in_reach(self, seen: list[int]) -> np.ndarray:
+        """``(k,)`` ids of the features to re-anchor after a step: those observed and,
+        with ``backend.reanchor_nearby``, every feature within the scan's reach of the
+        graph's robot (the ones the next scans may see)."""
+        ekf = self.ekf
+        seen_ids = np.asarray(seen, dtype=int)
+        if not self.config.backend.reanchor_nearby or ekf.num_features == 0:
+            return seen_ids
+        robot = self.back_end.pose(self.back_end.num_nodes - 1)
+        offsets = ekf.features()[:, :2] - robot[:2]
+        reach = self._scan_reach + REANCHOR_MARGIN
+        near = (offsets * offsets).sum(axis=1) <= reach * reach
+        return np.union1d(seen_ids, ekf.ids[near])
 
     def _reanchor(self, feature_ids: np.ndarray | None = None) -> None:
         """Set the EKF's robot (and the features ``feature_ids``, all when None) to the
@@ -872,7 +899,8 @@ class SLAM:
         return [points_robot[labels == j] for j in range(len(observations))]
 
     # ------------------------------------------------------------------ 9. local maps
-    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray]) -> None:
+    def _grow_local_maps(self, rows: list[AssociationRow], parts: list[np.ndarray],
+                         index: int) -> None:
         """Grow the local maps from this step's matched and new corners (docs/method.md step 9).
 
         New features first take over the points of their neighbours that now lie in their
@@ -884,9 +912,14 @@ class SLAM:
         feature without the robot's world pose, but the posterior fuses every observation
         of the feature, while one corner's bisector is off by about 1.5° (2.5 cm at 1 m),
         which would smear the map around its vertex.
+
+        When the final solve may retract associations (``backend.retract_chi2``), the
+        points each association added are kept under ``(index, feature id)``, so that a
+        retraction can take them out again (:meth:`_retract_local_map_points`).
         """
         if self.localize:
             return
+        keep = self._smoothing and self.config.backend.retract_chi2 > 0
         ids = self.ekf.ids
         features_world = self.ekf.features()
         robot = self.ekf.robot
@@ -897,7 +930,8 @@ class SLAM:
             if row.decision in (MATCHED, NEW):
                 frame = relative(robot, features_world[self.ekf.slot(row.chosen)])
                 points_feature = inverse_transform_points(frame, parts[row.obs])
-                self.local_maps.integrate(row.chosen, points_feature, features_world, ids)
+                self.local_maps.integrate(row.chosen, points_feature, features_world, ids,
+                                          keep_as=(index, row.chosen) if keep else None)
         if self.steps_done > 0 and self.steps_done % self.config.local_maps.repartition_every == 0:
             self.local_maps.repartition(features_world, ids)
 
@@ -1052,6 +1086,8 @@ class SLAM:
                 self._reanchor()
             except RuntimeError as exc:
                 self._drop_back_end(exc)
+            else:
+                self._retract_local_map_points()
         if self.joiner is not None:  # a chain of bounded joined maps stays after the end
             table = self.feature_table()
             if len(table["ids"]):
@@ -1067,6 +1103,15 @@ class SLAM:
                 "optimizations": stats["optimizations"],
                 "applied_to_filter": self.counters.get("loops_applied", 0),
                 "inconsistent_with_filter": self.counters.get("loops_ekf_inconsistent", 0)}
+
+    def _retract_local_map_points(self) -> None:
+        """Take the points every association the final solve retracted added out of the
+        local maps (``local_maps.retracted``; ``retracted_not_found`` counts those a
+        transfer had merged into another voxel)."""
+        features_world, ids = self.ekf.features(), self.ekf.ids
+        for scan_index, feature_id in self.retracted_associations():
+            self.local_maps.take_out((int(scan_index), int(feature_id)), features_world, ids)
+        self.local_maps.forget_kept()
 
     # ------------------------------------------------------------------ 4. propose
     def _descriptor_arrays(self, ids: np.ndarray | None = None
