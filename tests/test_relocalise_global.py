@@ -170,9 +170,10 @@ def _two_sessions(worlds_dir, tmp_path, session_scans: int, split: int = 100,
 def test_a_second_session_searches_the_saved_map_and_joins_no_wrong_place(worlds_dir,
                                                                           tmp_path):
     """The session start searches the saved map globally on every 5th of its first 50
-    scans (none with the session search off); whatever it finds is at the true place."""
+    scans until it is joined (none with the session search off); whatever it finds is at
+    the true place."""
     joined, error, attempts = _two_sessions(worlds_dir, tmp_path, 50)
-    assert attempts == 10
+    assert 2 <= attempts <= 10
     assert joined == NOT_JOINED or (joined == RELOCALISED and error < 0.3)
     joined, error, attempts = _two_sessions(worlds_dir, tmp_path, 0)
     assert attempts == 0 and joined == NOT_JOINED and error > 5.0
@@ -193,11 +194,10 @@ def test_a_session_at_the_old_maps_frontier_is_not_joined_to_a_look_alike(worlds
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: all 10 session attempts refused (8 as "
-                   "ambiguous: the corridor's door recesses, one seen reversed, rank within "
-                   "0.92-0.99 of the best), while the same place is found within a run")
 def test_a_second_session_that_starts_far_off_is_relocalised(worlds_dir, tmp_path):
-    """The same two sessions: the new segment is relocalised, within 0.3 m of the truth."""
+    """The same two sessions: the new segment is relocalised, within 0.3 m of the truth
+    (before the context was the segment's scans rather than its features' dense map, all
+    ten attempts were refused: 8 as ambiguous)."""
     joined, error, _ = _two_sessions(worlds_dir, tmp_path, 50)
     assert joined == RELOCALISED and error < 0.3
 
@@ -223,3 +223,27 @@ def test_after_a_blackout_the_global_setting_searches_the_window(worlds_dir, tmp
     rows = read_csv_columns(tmp_path / "run" / "segments.csv")
     if rows["joined_by"][1] == RELOCALISED:
         assert _errors(tmp_path / "run", sim)[int(rows["first_scan"][1]):].max() < 0.6
+
+
+@pytest.mark.slow
+def test_the_global_search_state_is_saved_and_restored(worlds_dir):
+    """Stopped at scan 107, between the global attempts of the kidnapped segment: its kept
+    scans and places go into the state and come back equal. (A kidnapped run resumed there
+    does not end exactly as the whole one, with relocalisation off as well, on main too:
+    not this state's doing.)"""
+    from vorslam.pipeline import SLAM
+
+    run = _simulate(worlds_dir, "office_loop", 2, 140, 100, KIDNAP_BACK)
+    config = _config("global")
+    slam = SLAM(config, simulated=True)
+    for scan in run.scans[:108]:
+        slam.step(scan)
+    assert slam._context[0] == 1 and len(slam._context[1]) >= 5
+    assert slam._places[0] == 1 and slam._places[1]
+    state = {k: np.array(v) for k, v in slam.state_dict().items()}
+    again = SLAM(config, simulated=True)
+    again.load_state_dict(state)
+    for mine, theirs in ((slam._context, again._context), (slam._places, again._places)):
+        assert mine[0] == theirs[0] and len(mine[1]) == len(theirs[1])
+        for (n, p), (m, q) in zip(mine[1], theirs[1], strict=True):
+            assert n == m and np.array_equal(p, q)

@@ -39,6 +39,7 @@ from vorslam.geometry import (
     inverse_jacobian,
     inverse_transform_points,
     relative,
+    transform_points,
     wrap_angle,
 )
 from vorslam.loops.measurement import loop_as_feature_observation
@@ -323,6 +324,9 @@ class SLAM:
         self._relocalised: tuple[int, np.ndarray] | None = None  # the last find, unconfirmed
         # The places global searches gave the open segment: (segment, [(node, pose (3,))]).
         self._places: tuple[int, list[tuple[int, np.ndarray]]] = (-1, [])
+        # The open segment's scans kept as the global search's context: (segment, [(node,
+        # points (N, 2) robot frame)]).
+        self._context: tuple[int, list[tuple[int, np.ndarray]]] = (-1, [])
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -619,8 +623,10 @@ class SLAM:
         if (not scans or node - record.first_node >= scans
                 or min(segments.members(current)) < current):
             return
-        if search == "global" and (node - record.first_node) % cfg.relocalise_global_stride:
-            return
+        if search == "global":
+            self._keep_context(current, node, points_robot)
+            if (node - record.first_node) % cfg.relocalise_global_stride:
+                return
         apart = set(segments.members(current))
         ids = np.array(sorted(f for f, n in self._landmark_node.items()
                               if segments.segment_of_node(n) not in apart and self.ekf.has(f)),
@@ -636,7 +642,7 @@ class SLAM:
             found = relocalise_global(points_robot, map_points, poses[older, :2],
                                       self.config.loops, self._global_search(),
                                       scan.laser_pose[:2], cfg.relocalise_max_range,
-                                      self._segment_context(apart, node))
+                                      self._segment_context(node))
         else:
             half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
             found = relocalise(points_robot, map_points, back_end.pose(node), half,
@@ -708,18 +714,33 @@ class SLAM:
         places.append((node, np.asarray(place, dtype=float).copy()))
         return agree
 
-    def _segment_context(self, segments: set[int], node: int) -> np.ndarray | None:
-        """The dense map ``(C, 2)`` of the features the ``segments`` made, within
-        ``backend.relocalise_global_context`` of the pose ``node``, in that pose's frame
-        (None when off or empty)."""
+    def _keep_context(self, segment: int, node: int, points_robot: np.ndarray) -> None:
+        """Keep this scan's points ``(N, 2)`` (robot frame; within
+        ``backend.relocalise_max_range``, one per 0.1 m voxel) for the global search's
+        context while ``segment`` is searched."""
+        from vorslam.loops.closer import voxel_subsample
+
+        if self._context[0] != segment:
+            self._context = (segment, [])
+        reach = self.config.backend.relocalise_max_range
+        points = np.asarray(points_robot, dtype=float).reshape(-1, 2)
+        if reach > 0.0:
+            points = points[np.hypot(points[:, 0], points[:, 1]) <= reach]
+        self._context[1].append((node, voxel_subsample(points, 0.1)))
+
+    def _segment_context(self, node: int) -> np.ndarray | None:
+        """The segment's earlier scans (:meth:`_keep_context`) placed by the graph's poses,
+        their points within ``backend.relocalise_global_context`` of pose ``node``, in that
+        pose's frame ``(C, 2)`` (None when off or empty). The scans, not the features'
+        dense map: on the office floor that map scored 0.61–0.77 at the true pose against
+        0.82–0.92 for the scan (its voxel means ride on features the segment has barely
+        placed), and the search's best scores fell as the segment grew."""
         radius = self.config.backend.relocalise_global_context
-        ids = np.array(sorted(f for f, n in self._landmark_node.items()
-                              if self.segments.segment_of_node(n) in segments
-                              and self.ekf.has(f)), dtype=int)
-        if radius <= 0.0 or len(ids) == 0:
+        kept = [(n, p) for n, p in self._context[1] if n != node and len(p)]
+        if radius <= 0.0 or not kept:
             return None
-        points, _ = self.local_maps.all_world_points(self.back_end.landmark_estimates(ids), ids)
         pose = self.back_end.pose(node)
+        points = np.concatenate([transform_points(self.back_end.pose(n), p) for n, p in kept])
         points = points[np.hypot(*(points - pose[:2]).T) <= radius]
         return inverse_transform_points(pose, points) if len(points) else None
 
@@ -1592,7 +1613,13 @@ class SLAM:
             "relocalised": (None if self._relocalised is None else
                             [self._relocalised[0], *self._relocalised[1].tolist()]),
             "places": [self._places[0], [[n, *p.tolist()] for n, p in self._places[1]]],
+            "context_segment": self._context[0],
             "inflate_pending": self._inflate_pending}))
+        kept = self._context[1]
+        state["pipeline/relocalise_context"] = (
+            np.concatenate([np.column_stack([np.full(len(p), n, dtype=float), p])
+                            for n, p in kept]) if kept else np.zeros((0, 3)))
+        state["pipeline/relocalise_context_nodes"] = np.array([n for n, _ in kept], dtype=int)
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
         return state
@@ -1686,6 +1713,11 @@ class SLAM:
             segment, places = recovery.get("places", [-1, []])
             self._places = (int(segment), [(int(p[0]), np.array(p[1:], dtype=float))
                                            for p in places])
+            rows = state.get("pipeline/relocalise_context", np.zeros((0, 3)))
+            nodes = state.get("pipeline/relocalise_context_nodes", np.zeros(0, dtype=int))
+            self._context = (int(recovery.get("context_segment", -1)),
+                             [(int(n), np.asarray(rows[rows[:, 0] == n, 1:], dtype=float))
+                              for n in np.asarray(nodes).tolist()])
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]
