@@ -146,8 +146,9 @@ class BackendConfig:
             "(vorslam.relocalise.relocalise_global) — and the window after other losses "
             "(searched globally, all three loop-world blackouts joined 21 m off: the first "
             "corner, unmapped, found in the start corner). The default: in the simulated "
-            "kidnaps (3 seeds × 3 worlds × 2 kidnaps) global joined 2 right and none wrong, "
-            "the window 1 wrong (arched corridor); on only when relocalise_scans > 0")
+            "kidnaps (3 seeds × 3 worlds × 2 kidnaps) global relocalised 2 at the true place "
+            "and no other, the window made 1 wrong join (arched corridor); used only when "
+            "relocalise_scans > 0")
     relocalise_global_stride: int = param(
         5, unit="scans", min=1,
         doc="a global search is attempted on every this-many-th pose of the segment (two "
