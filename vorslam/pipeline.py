@@ -50,6 +50,7 @@ from vorslam.geometry import (
     inverse_jacobian,
     inverse_transform_points,
     relative,
+    transform_points,
     wrap_angle,
 )
 from vorslam.loops.measurement import loop_as_feature_observation
@@ -105,6 +106,10 @@ def _fitness(score: PairScore) -> float:
 
 
 
+
+# The losses after which the dead-reckoned pose says nothing (backend.relocalise_search =
+# "global" searches without a prior only then; a continued map's session always does).
+GLOBAL_LOSSES = ("kidnap", "end_of_session")
 
 class SLAM:
     """The VorSLAM filter: feed it scans with :meth:`step`.
@@ -191,6 +196,11 @@ class SLAM:
         self.steps_before_session = 0
         self._session_pending = False
         self._relocalised: tuple[int, np.ndarray] | None = None  # the last find, unconfirmed
+        # The places global searches gave the open segment: (segment, [(node, pose (3,))]).
+        self._places: tuple[int, list[tuple[int, np.ndarray]]] = (-1, [])
+        # The open segment's scans kept as the global search's context: (segment, [(node,
+        # points (N, 2) robot frame)]).
+        self._context: tuple[int, list[tuple[int, np.ndarray]]] = (-1, [])
         # Map joining (ekf.local_map_features / local_map_distance): self.ekf and
         # self.local_maps are the open local map's; the closed ones are in the joiner.
         self.joiner: MapJoiner | None = None
@@ -455,18 +465,42 @@ class SLAM:
     def _relocalise(self, scan: Scan, points_robot: np.ndarray) -> None:
         """The first ``backend.relocalise_scans`` scans of a segment not yet joined are
         registered against the dense map of the features the segments apart from it made
-        (:func:`vorslam.relocalise.relocalise`); a scan found there becomes a loop factor
-        from the nearest pose of those segments, through the back end's loop stages."""
-        from vorslam.relocalise import Relocalisation, relative_covariance_in, relocalise
+        (:func:`vorslam.relocalise.relocalise` within a window around the dead-reckoned
+        pose, or with ``backend.relocalise_search = "global"`` every
+        ``relocalise_global_stride``-th of them by place recognition without a prior,
+        :func:`vorslam.relocalise.relocalise_global`; a continued map's new session searches
+        globally over its first ``relocalise_session_scans``); a scan found there becomes a
+        loop factor from the nearest pose of those segments, through the back end's loop
+        stages."""
+        from vorslam.relocalise import (
+            Relocalisation,
+            relative_covariance_in,
+            relocalise,
+            relocalise_global,
+        )
 
         cfg = self.config.backend
         segments, back_end = self.segments, self.back_end
         current = segments.current
         record = segments.segments[current]
         node = back_end.num_nodes - 1
-        if (not cfg.relocalise_scans or node - record.first_node >= cfg.relocalise_scans
+        scans, search = cfg.relocalise_scans, cfg.relocalise_search
+        ended = segments.segments[current - 1].ended  # the loss that started this segment
+        if cfg.relocalise_session_scans and ended == "end_of_session":
+            scans, search = cfg.relocalise_session_scans, "global"
+        elif search == "global" and ended not in GLOBAL_LOSSES:
+            # After a scan gap or an odometry failure the wheels' dead reckoning still says
+            # where the robot is: a window around it. Searched globally, the loop world's
+            # first corner (its old map ends 4 m before it) was found in the start corner,
+            # turned 90° — on all three 10 s blackouts, 21 m off.
+            search = "window"
+        if (not scans or node - record.first_node >= scans
                 or min(segments.members(current)) < current):
             return
+        if search == "global":
+            self._keep_context(current, node, points_robot)
+            if (node - record.first_node) % cfg.relocalise_global_stride:
+                return
         apart = set(segments.members(current))
         ids = np.array(sorted(f for f, n in self._landmark_node.items()
                               if segments.segment_of_node(n) not in apart and self.ekf.has(f)),
@@ -474,11 +508,25 @@ class SLAM:
         if len(ids) == 0:
             return
         map_points, _ = self.local_maps.all_world_points(back_end.landmark_estimates(ids), ids)
-        half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
-        found = relocalise(points_robot, map_points, back_end.pose(node), half,
-                           self.config.loops, scan.laser_pose[:2], cfg.relocalise_max_range)
+        if search == "global":
+            self.counters["relocalise_global_attempts"] += 1
+            poses = back_end.poses()
+            older = np.array([n for n in range(node)
+                              if segments.segment_of_node(n) not in apart], dtype=int)
+            found = relocalise_global(points_robot, map_points, poses[older, :2],
+                                      self.config.loops, self._global_search(),
+                                      scan.laser_pose[:2], cfg.relocalise_max_range,
+                                      self._segment_context(node))
+        else:
+            half = np.array([cfg.relocalise_xy, cfg.relocalise_xy, cfg.relocalise_theta])
+            found = relocalise(points_robot, map_points, back_end.pose(node), half,
+                               self.config.loops, scan.laser_pose[:2],
+                               cfg.relocalise_max_range)
+        if search == "global" and not self._places_agree(current, node, found):
+            self.counters["relocalise_places_inconsistent"] += 1
+            return
         if not isinstance(found, Relocalisation):
-            self.counters[f"relocalise_{found}"] += 1
+            self.counters[f"relocalise_{getattr(found, 'reason', found)}"] += 1
             return
         # Two finds must agree with the segment's own motion between them: in a repetitive
         # place (a corridor's arches) a scan at the old map's frontier fits one bay back,
@@ -513,6 +561,75 @@ class SLAM:
                              scan.index)
         if cfg.reanchor != "never":
             self._reanchor()
+
+    def _places_agree(self, segment: int, node: int, found) -> bool:
+        """Whether the place a global search gave pose ``node`` (a find, or a refusal's
+        unambiguous place) agrees with every earlier place this segment was given, moved by
+        the segment's own motion (``backend.relocalise_global_consistency_*``); the place is
+        kept either way. True when the search gave no place."""
+        place = getattr(found, "pose", None)
+        if place is None:
+            place = getattr(found, "place", None)
+        if place is None:
+            return True
+        cfg = self.config.backend
+        if self._places[0] != segment:
+            self._places = (segment, [])
+        places = self._places[1]
+        agree = True
+        for earlier, earlier_place in places:
+            moved = relative(self.back_end.pose(earlier), self.back_end.pose(node))
+            found_moved = relative(earlier_place, place)
+            if (np.hypot(*(moved[:2] - found_moved[:2])) > cfg.relocalise_global_consistency_xy
+                    or abs(wrap_angle(moved[2] - found_moved[2]))
+                    > cfg.relocalise_global_consistency_theta):
+                agree = False
+                break
+        places.append((node, np.asarray(place, dtype=float).copy()))
+        return agree
+
+    def _keep_context(self, segment: int, node: int, points_robot: np.ndarray) -> None:
+        """Keep this scan's points ``(N, 2)`` (robot frame; within
+        ``backend.relocalise_max_range``, one per 0.1 m voxel) for the global search's
+        context while ``segment`` is searched."""
+        from vorslam.loops.closer import voxel_subsample
+
+        if self._context[0] != segment:
+            self._context = (segment, [])
+        reach = self.config.backend.relocalise_max_range
+        points = np.asarray(points_robot, dtype=float).reshape(-1, 2)
+        if reach > 0.0:
+            points = points[np.hypot(points[:, 0], points[:, 1]) <= reach]
+        self._context[1].append((node, voxel_subsample(points, 0.1)))
+
+    def _segment_context(self, node: int) -> np.ndarray | None:
+        """The segment's earlier scans (:meth:`_keep_context`) placed by the graph's poses,
+        their points within ``backend.relocalise_global_context`` of pose ``node``, in that
+        pose's frame ``(C, 2)`` (None when off or empty). The scans, not the features'
+        dense map: on the office floor that map scored 0.61–0.77 at the true pose against
+        0.82–0.92 for the scan (its voxel means ride on features the segment has barely
+        placed), and the search's best scores fell as the segment grew."""
+        radius = self.config.backend.relocalise_global_context
+        kept = [(n, p) for n, p in self._context[1] if n != node and len(p)]
+        if radius <= 0.0 or not kept:
+            return None
+        pose = self.back_end.pose(node)
+        points = np.concatenate([transform_points(self.back_end.pose(n), p) for n, p in kept])
+        points = points[np.hypot(*(points - pose[:2]).T) <= radius]
+        return inverse_transform_points(pose, points) if len(points) else None
+
+    def _global_search(self):
+        """The global search's settings (``backend.relocalise_global_*``)."""
+        from vorslam.relocalise import GlobalSearch
+
+        cfg = self.config.backend
+        return GlobalSearch(resolution=cfg.relocalise_global_resolution,
+                            sigma=cfg.relocalise_global_resolution,
+                            angle_step=cfg.relocalise_global_angle_step,
+                            margin=cfg.relocalise_global_margin,
+                            candidates=cfg.relocalise_global_candidates,
+                            min_score=cfg.relocalise_global_min_score,
+                            max_cells=cfg.relocalise_global_max_cells)
 
     def _link_fixes(self, node: int, index: int) -> bool:
         """The fix of this scan, if any (:class:`vorslam.recovery.FixPairing`), and the
@@ -1417,7 +1534,14 @@ class SLAM:
             "loss_wheel": self._loss_wheel,
             "relocalised": (None if self._relocalised is None else
                             [self._relocalised[0], *self._relocalised[1].tolist()]),
+            "places": [self._places[0], [[n, *p.tolist()] for n, p in self._places[1]]],
+            "context_segment": self._context[0],
             "inflate_pending": self._inflate_pending}))
+        kept = self._context[1]
+        state["pipeline/relocalise_context"] = (
+            np.concatenate([np.column_stack([np.full(len(p), n, dtype=float), p])
+                            for n, p in kept]) if kept else np.zeros((0, 3)))
+        state["pipeline/relocalise_context_nodes"] = np.array([n for n, _ in kept], dtype=int)
         state["pipeline/counts_json"] = np.array(json.dumps(
             {"counters": dict(self.counters), "registrations": self.registrations}))
         return state
@@ -1508,6 +1632,14 @@ class SLAM:
             found = recovery.get("relocalised")
             self._relocalised = (None if found is None
                                  else (int(found[0]), np.array(found[1:], dtype=float)))
+            segment, places = recovery.get("places", [-1, []])
+            self._places = (int(segment), [(int(p[0]), np.array(p[1:], dtype=float))
+                                           for p in places])
+            rows = state.get("pipeline/relocalise_context", np.zeros((0, 3)))
+            nodes = state.get("pipeline/relocalise_context_nodes", np.zeros(0, dtype=int))
+            self._context = (int(recovery.get("context_segment", -1)),
+                             [(int(n), np.asarray(rows[rows[:, 0] == n, 1:], dtype=float))
+                              for n in np.asarray(nodes).tolist()])
         counts = json.loads(str(state["pipeline/counts_json"]))
         self.counters = defaultdict(int, counts["counters"])
         self.registrations = counts["registrations"]
