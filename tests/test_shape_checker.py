@@ -563,6 +563,21 @@ def test_accuracy_counts_deferred_corners_and_what_became_of_nn_wrong_proposals(
     assert acc["nn_wrong_caught_steps"] == [1]
 
 
+def test_retracted_rows_are_counted_and_judged_against_the_truth() -> None:
+    """A match the final solve took back is neither accepted nor caught: it is counted as
+    retracted, as a retracted wrong match when its feature is another true corner's, and
+    NN's wrong proposal it carried is marked retracted."""
+    steps = np.array([0, 0, 1, 1, 2])
+    labels = np.array([10, 11, 10, 11, 10])
+    nn = np.array([-1, -1, 1, 1, 0])
+    chosen = np.array([0, 1, 1, 1, 0])
+    decision = np.array(["new", "new", "retracted", "retracted", "matched"])
+    acc = association_accuracy(steps, labels, nn, chosen, decision).as_dict()
+    assert acc["retracted"] == 2 and acc["retracted_wrong"] == 1
+    assert acc["accepted"] == 1 and acc["correct"] == 1 and acc["wrong_accepted"] == 0
+    assert acc["nn_wrong_retracted_steps"] == [1] and acc["nn_wrong_caught_steps"] == []
+
+
 def test_jcbb_breaks_ties_in_size_by_cost_then_by_nis() -> None:
     """One corner between two look-alike features, both in the gate: the cheaper shape
     wins over the smaller NIS; within ``cost_margin`` the costs tie and NIS decides."""

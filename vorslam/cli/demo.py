@@ -88,6 +88,7 @@ def evaluate_stage(run: DemoRun) -> list[str]:
             f"NN proposed {a['nn_wrong']} wrong pairs: "
             f"{len(a['nn_wrong_accepted_steps'])} steps with one accepted, "
             f"{len(a['nn_wrong_deferred_steps'])} deferred, "
+            f"{len(a['nn_wrong_retracted_steps'])} retracted by the final solve, "
             f"{len(a['nn_wrong_caught_steps'])} caught by the checks"]
 
 

@@ -66,7 +66,7 @@ def vsvb(run_dir: Path, truth_dir: str | None):
         association = result.as_dict() if result is not None else {}
         wrong = association.get("nn_wrong_steps", [])
         outcomes = {name: association.get(f"nn_wrong_{name}_steps", [])
-                    for name in ("accepted", "deferred", "caught")}
+                    for name in ("accepted", "deferred", "retracted", "caught")}
     icp = floats(cols["icp_outlier"]) if "icp_outlier" in cols else np.full(len(cols["step"]),
                                                                              np.nan)
     return vsvb_figure(ints(cols["step"]), floats(cols["vs"]), floats(cols["vb"]), icp,

@@ -61,6 +61,10 @@ class AssociationAccuracy:
     right_but_rejected: int = 0
     deferred: int = 0
     right_but_deferred: int = 0
+    # matched, then taken back by the final solve (associations.csv "retracted"); of
+    # those, how many were matches to a feature of another true corner
+    retracted: int = 0
+    retracted_wrong: int = 0
     unknown_checks: int = 0
     duplicate_features: int = 0
     features: int = 0
@@ -69,10 +73,12 @@ class AssociationAccuracy:
     nn_wrong: int = 0
     wrong_steps: list[int] = field(default_factory=list)
     nn_wrong_steps: list[int] = field(default_factory=list)
-    # What the run did with NN's wrong proposals: still a wrong match, deferred, or
-    # caught (rejected, re-paired right, or left unmatched), by step.
+    # What the run did with NN's wrong proposals: still a wrong match, deferred, taken
+    # back by the final solve, or caught (rejected, re-paired right, or left unmatched),
+    # by step.
     nn_wrong_accepted_steps: list[int] = field(default_factory=list)
     nn_wrong_deferred_steps: list[int] = field(default_factory=list)
+    nn_wrong_retracted_steps: list[int] = field(default_factory=list)
     nn_wrong_caught_steps: list[int] = field(default_factory=list)
 
     @property
@@ -95,6 +101,7 @@ class AssociationAccuracy:
             "unlabelled_accepted": self.unlabelled, "new": self.new,
             "rejected": self.rejected, "right_but_rejected": self.right_but_rejected,
             "deferred": self.deferred, "right_but_deferred": self.right_but_deferred,
+            "retracted": self.retracted, "retracted_wrong": self.retracted_wrong,
             "unknown_checks": self.unknown_checks, "features": self.features,
             "duplicate_features": self.duplicate_features, "precision": self.precision,
             "recall": self.recall, "recall_base": self.recall_base,
@@ -103,6 +110,7 @@ class AssociationAccuracy:
             "nn_wrong_steps": sorted(set(self.nn_wrong_steps)),
             "nn_wrong_accepted_steps": sorted(set(self.nn_wrong_accepted_steps)),
             "nn_wrong_deferred_steps": sorted(set(self.nn_wrong_deferred_steps)),
+            "nn_wrong_retracted_steps": sorted(set(self.nn_wrong_retracted_steps)),
             "nn_wrong_caught_steps": sorted(set(self.nn_wrong_caught_steps)),
         }
 
@@ -118,7 +126,8 @@ def association_accuracy(
     """Accuracy of one run's association rows (all ``(M,)``, in step order).
 
     ``labels`` are the observations' true corners (:func:`label_observations`),
-    ``decision`` is ``matched``/``new``/``rejected``/``deferred``, ``check`` (optional) the
+    ``decision`` is ``matched``/``new``/``rejected``/``deferred``/``retracted``,
+    ``check`` (optional) the
     shape check outcome ``pass``/``fail``/``unknown``/empty.
     """
     steps = np.asarray(steps, dtype=int)
@@ -168,6 +177,11 @@ def association_accuracy(
                 acc.rejected += 1
                 if label >= 0 and label in labels_with_feature:
                     acc.right_but_rejected += 1
+            elif decision[r] == "retracted":
+                acc.retracted += 1
+                feat_label = feature_label.get(int(chosen[r]), -1)
+                if not (label < 0 and feat_label < 0) and label != feat_label:
+                    acc.retracted_wrong += 1
             elif decision[r] == "deferred":
                 acc.deferred += 1
                 if label >= 0 and label in labels_with_feature:
@@ -175,6 +189,7 @@ def association_accuracy(
             if nn_wrong:
                 outcome = (acc.nn_wrong_accepted_steps if matched_wrong
                            else acc.nn_wrong_deferred_steps if decision[r] == "deferred"
+                           else acc.nn_wrong_retracted_steps if decision[r] == "retracted"
                            else acc.nn_wrong_caught_steps)
                 outcome.append(int(step))
         for r in rows:

@@ -26,6 +26,7 @@ def per_step_maximum(steps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray,
 OUTCOMES = {
     "accepted": ("tab:red", "v", "NN wrong, accepted (a wrong match)"),
     "deferred": ("tab:orange", "D", "NN wrong, deferred"),
+    "retracted": ("tab:brown", "s", "NN wrong, accepted then retracted by the final solve"),
     "caught": ("tab:purple", "o", "NN wrong, caught (rejected or re-paired right)"),
 }
 
@@ -37,7 +38,8 @@ def vsvb_figure(steps: np.ndarray, vs: np.ndarray, vb: np.ndarray, icp_outlier: 
     """Fig. 7 of the paper from association rows (all ``(M,)``): per step the largest VS
     (m²) and 0.5·VB (rad) with their thresholds; the ICP outlier fraction on a second
     (right) axis; steps where NN's proposal was wrong shaded, and, with ``outcomes``
-    (``accepted``/``deferred``/``caught`` -> steps), marked by what the run did with it."""
+    (``accepted``/``deferred``/``retracted``/``caught`` -> steps), marked by what the run
+    did with it."""
     fig = Figure(figsize=(10, 4.8), dpi=100)
     ax = fig.add_subplot()
     s_vs, m_vs = per_step_maximum(steps, vs)
