@@ -110,12 +110,7 @@ class Target:
         itself and only the KD-tree and the lines are built here. The map's voxels must be
         at least ``config.kiss_distance`` (the 27-voxel pitfall), else ``ValueError``.
         """
-        points = np.asarray(voxel_map.points(), dtype=np.float64).reshape(-1, 2)
-        # The map's own order follows its hash table's history; a map refilled from the
-        # same points (a resumed run) lists them in another order, and the line fits'
-        # sums would differ in their last bits. Sorted, the target is the same either way.
-        points = points[np.lexsort((points[:, 1], points[:, 0]))]
-        return cls(points, config, voxel_map=voxel_map)
+        return cls(voxel_map.points(), config, voxel_map=voxel_map)
 
     def __len__(self) -> int:
         return len(self.points)

@@ -358,28 +358,3 @@ def test_target_nearest_of_an_empty_target_and_a_huge_spread() -> None:
     np.testing.assert_array_equal(far.nearest(np.array([[0.0, 0.0005], [5.0, 5.0],
                                                         [1000.0, 999.9995]]), 0.001),
                                   [0, -1, 1])
-
-
-def test_a_target_over_a_voxel_map_does_not_depend_on_the_maps_history() -> None:
-    """The same points added to a voxel map in another order (a map refilled from a saved
-    state) give the same target, and a registration against it the same result to the
-    last bit: resumed runs equal uninterrupted ones."""
-    rng = np.random.default_rng(11)
-    wall = np.c_[np.linspace(0.0, 6.0, 400), 0.02 * rng.standard_normal(400)]
-    side = np.c_[0.02 * rng.standard_normal(300), np.linspace(0.1, 4.0, 300)]
-    points = np.r_[wall, side]
-    config = ICPConfig()
-    grown = KissVoxelMap(config.voxel_size, config.max_points_per_voxel)
-    for chunk in np.array_split(points, 7):  # grown scan by scan
-        grown.add_points(chunk)
-    kept = np.asarray(grown.points())
-    refilled = KissVoxelMap(config.voxel_size, config.max_points_per_voxel)
-    refilled.add_points(kept[rng.permutation(len(kept))])  # the saved points, reloaded
-    first, second = Target.from_voxel_map(grown, config), Target.from_voxel_map(refilled,
-                                                                                config)
-    np.testing.assert_array_equal(first.points, second.points)
-    source = points[::3] + np.array([0.05, -0.03])
-    a = match_target(source, first, np.zeros(3), config)
-    b = match_target(source, second, np.zeros(3), config)
-    np.testing.assert_array_equal(a.pose, b.pose)
-    np.testing.assert_array_equal(a.covariance, b.covariance)
