@@ -387,11 +387,14 @@ class SLAM:
 
     def _features_in_reach(self, seen: list[int]) -> np.ndarray:
         """``(k,)`` ids of the features to re-anchor after a step: those observed and,
-        with ``backend.reanchor_nearby``, every feature within the scan's reach of the
-        graph's robot (the ones the next scans may see)."""
+        with ``backend.reanchor_nearby`` (by default when wheel odometry predicts), every
+        feature within the scan's reach of the graph's robot (the ones the next scans may
+        see)."""
         ekf = self.ekf
         seen_ids = np.asarray(seen, dtype=int)
-        if not self.config.backend.reanchor_nearby or ekf.num_features == 0:
+        setting = self.config.backend.reanchor_nearby
+        nearby = setting == "on" or (setting == "auto" and self.predict_source == "odometry")
+        if not nearby or ekf.num_features == 0:
             return seen_ids
         robot = self.back_end.pose(self.back_end.num_nodes - 1)
         offsets = ekf.features()[:, :2] - robot[:2]

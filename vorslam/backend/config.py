@@ -25,14 +25,16 @@ class BackendConfig:
         "step", unit="", choices=REANCHOR,
         doc="when the EKF's means are set from the graph: after every 'step' (the robot and "
             "the features observed), only after 'loops' (every feature), or 'never'")
-    reanchor_nearby: bool = param(
-        True, unit="",
+    reanchor_nearby: str = param(
+        "auto", unit="", choices=("auto", "on", "off"),
         doc="with reanchor = 'step', also set every feature within reach of the scan (its "
-            "farthest return plus 1 m) from the graph: moving the robot but not its unseen "
-            "neighbours puts them where the next scans do not find them, and they are "
-            "mapped twice (arched corridor, 5 seeds, nn, loops off: 66 duplicate features "
-            "per run and recall 0.951 with the observed features only, 6.8 and 0.982 with "
-            "these)")
+            "farthest return plus 1 m) from the graph; 'auto': when the prediction is "
+            "wheel odometry. Moving the robot but not its unseen neighbours puts them where "
+            "the next scans do not find them (arched corridor, 5 seeds, nn, loops off: 66 "
+            "duplicate features per run and recall 0.951 with the observed features only, "
+            "6.8 and 0.982 with these); with laser odometry it was not better (Intel 910 "
+            "0.0174 against 0.0167 m) and the loop world's laser-odometry test ended at "
+            "0.44 m instead of below 0.2 m")
     landmark_kernel: str = param(
         "none", unit="", choices=LANDMARK_KERNELS,
         doc="robust kernel of the corner-association factors; none by default: at a "
