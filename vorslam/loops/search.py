@@ -258,25 +258,10 @@ def correlative_search_reference(source: np.ndarray, field: LikelihoodField,
     if len(source) == 0:
         raise ValueError("correlative search of an empty source")
     center = np.asarray(window.center, dtype=float)
-    half = np.asarray(window.half_width, dtype=float)
     res = field.resolution
     f = field.factor
-    n_theta = int(math.floor(half[2] / angle_step + 1e-9))
-    thetas = center[2] + angle_step * np.arange(-n_theta, n_theta + 1)
-    n_x = int(math.ceil(half[0] / res))
-    n_y = int(math.ceil(half[1] / res))
-    # The top level: the lowest whose blocks span the window in a few per axis.
-    top = 0
-    while top < field.levels and f**top * 4 < 2 * max(n_x, n_y) + 1:
-        top += 1
-    size = np.array([f**level for level in range(top + 1)])
-    base = np.array([field.cells(source @ rotation(theta).T + center[:2]) for theta in thetas])
-    base_x, base_y = base[:, :, 0], base[:, :, 1]          # (T, N)
-    # Offsets run over [-n, n + top block) on each axis: clip only if that leaves the grid.
-    block = int(size[top])
-    clip = (base_x.min() - n_x < 0 or base_y.min() - n_y < 0
-            or base_x.max() + n_x + block >= field.shape[0]
-            or base_y.max() + n_y + block >= field.shape[1])
+    thetas, base_x, base_y, clip, top, size, n_x, n_y = _plan(source, field, window,
+                                                              angle_step)
     width = field.shape[1]
     base_flat = base_x * width + base_y                     # (T, N) flat cell indices
     inverse_n = 1.0 / base_x.shape[1]
