@@ -177,6 +177,7 @@ class SLAM:
                                          config.loops.kernel_scale, config.loops.outlier_chi2)
             if self.loops is not None:
                 self.loops.back_end = self.back_end
+                self.loops.component_of = self._component_of_scan
         self.tracking = TrackingMonitor(config.tracking, config.odometry)
         # Map recovery (vorslam.recovery): segments on tracking losses, absolute fixes.
         if fixes is not None and self.back_end is None:
@@ -384,6 +385,7 @@ class SLAM:
         self.back_end = None
         if self.loops is not None:
             self.loops.back_end = None
+            self.loops.component_of = None
 
     def _features_in_reach(self, seen: list[int]) -> np.ndarray:
         """``(k,)`` ids of the features to re-anchor after a step: those observed and,
@@ -455,6 +457,12 @@ class SLAM:
         :meth:`_link_fixes`."""
         if self.segments.join(segment, other, how, scan):
             self.counters[f"segment_joins_{how}"] += 1
+
+    def _component_of_scan(self, scan: int) -> int:
+        """The map component (the smallest segment tied to it) of processed scan ``scan``:
+        the loop closer holds a loop between two components until others confirm it."""
+        segments = self.segments
+        return segments.component(segments.segment_of_node(self.back_end.node_of(scan)))
 
     def _loop_joins(self, scan: int) -> None:
         """Every loop factor between two segments ties them."""
@@ -999,6 +1007,9 @@ class SLAM:
                 "failures": stats["failures"], "keyframes": stats["keyframes"],
                 "candidates": stats["candidates"], "events": stats["events"],
                 "optimizations": stats["optimizations"],
+                "joins": {k.removeprefix("joins_"): stats[k] for k in
+                          ("joins_pending", "joins_confirmed", "joins_conflicting",
+                           "joins_unconfirmed", "joins_ambiguous")},
                 "applied_to_filter": self.counters.get("loops_applied", 0),
                 "inconsistent_with_filter": self.counters.get("loops_ekf_inconsistent", 0)}
 
@@ -1589,6 +1600,8 @@ class SLAM:
             self.back_end = None
         if self.loops is not None:
             self.loops.back_end = self.back_end
+            self.loops.component_of = (None if self.back_end is None
+                                       else self._component_of_scan)
         joiner = {k.split("/", 1)[1]: v for k, v in state.items() if k.startswith("joiner/")}
         self.joiner, self._joined_dense, self._local_travel = None, None, 0.0
         if joiner:

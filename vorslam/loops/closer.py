@@ -49,7 +49,7 @@ import heapq
 import math
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -155,6 +155,8 @@ class _Attempt:
     score: float
     ambiguity: float
     innovation_chi2: float
+    current: int = -1               # the current keyframe the scan was matched from
+    score_ambiguity: float = 0.0    # the best distinct competitor's score over the chosen's
 
 
 @dataclass(frozen=True)
@@ -251,7 +253,9 @@ class LoopCloser:
         self._edge_cov_reversed: dict[int, np.ndarray] = {}   # cache of _reversed_edge_cov
         self._counts = {"scans": 0, "keyframes": 0, "candidates": 0, "attempted": 0,
                         "accepted": 0, "events": 0, "optimizations": 0,
-                        "keyframe_registrations": 0, "keyframe_registrations_failed": 0}
+                        "keyframe_registrations": 0, "keyframe_registrations_failed": 0,
+                        "joins_pending": 0, "joins_confirmed": 0, "joins_conflicting": 0,
+                        "joins_unconfirmed": 0, "joins_ambiguous": 0}
         self._failures = {reason: 0 for reason in FAILURE_REASONS}
         # The run's factor graph (vorslam.backend.GraphBackend) when it has one: it then
         # solves the loops and the keyframes take its poses; not part of the state.
@@ -259,6 +263,11 @@ class LoopCloser:
         # Whether a new keyframe is registered against the previous one for the back end
         # (set by the caller: only when its motion does not come from the laser already).
         self.register_keyframes = False
+        # Which map component (vorslam.recovery: segments tied by joins) a scan index belongs
+        # to, set by a caller whose map has segments; loops between two components wait in
+        # _pending_joins until confirmed (join_confirmations).
+        self.component_of: Callable[[int], int] | None = None
+        self._pending_joins: list[_Attempt] = []
 
     # ------------------------------------------------------------------ public API
 
@@ -447,6 +456,17 @@ class LoopCloser:
             "failure_names": np.array(list(self._failures)),
             "failure_values": np.array(list(self._failures.values()), dtype=np.int64),
         })
+        held = self._pending_joins
+        state.update({
+            "pending_keyframe": np.array([a.keyframe for a in held], dtype=np.int64),
+            "pending_current": np.array([a.current for a in held], dtype=np.int64),
+            "pending_relative": np.array([a.relative for a in held]).reshape(-1, 3),
+            "pending_relative_cov": np.array([a.relative_cov for a in held]).reshape(-1, 3, 3),
+            "pending_registration_cov": np.array([a.registration_cov for a in held]
+                                                 ).reshape(-1, 3, 3),
+            "pending_numbers": np.array([[a.inliers, a.inlier_ratio, a.rms, a.score,
+                                          a.ambiguity, a.innovation_chi2, a.score_ambiguity]
+                                         for a in held]).reshape(-1, 7)})
         if self._tree is not None:  # the cache, so that a resumed run decides identically
             state.update({"tree_source": np.array(self._tree.source),
                           "tree_nodes": self._tree.nodes, "tree_poses": self._tree.poses,
@@ -490,6 +510,17 @@ class LoopCloser:
         closer._failures = {str(k): int(v) for k, v in zip(state["failure_names"],
                                                            state["failure_values"],
                                                            strict=True)}
+        for k in range(len(state.get("pending_keyframe", ()))):
+            numbers = state["pending_numbers"][k]
+            closer._pending_joins.append(_Attempt(
+                keyframe=int(state["pending_keyframe"][k]),
+                relative=np.array(state["pending_relative"][k], dtype=float),
+                relative_cov=np.array(state["pending_relative_cov"][k], dtype=float),
+                registration_cov=np.array(state["pending_registration_cov"][k], dtype=float),
+                inliers=int(numbers[0]), inlier_ratio=float(numbers[1]), rms=float(numbers[2]),
+                score=float(numbers[3]), ambiguity=float(numbers[4]),
+                innovation_chi2=float(numbers[5]), current=int(state["pending_current"][k]),
+                score_ambiguity=float(numbers[6])))
         if "tree_source" in state:
             closer._tree = _Tree(source=int(state["tree_source"]),
                                  nodes=np.array(state["tree_nodes"], dtype=np.intp),
@@ -951,7 +982,9 @@ class LoopCloser:
                         inliers=int(result.correspondences),
                         inlier_ratio=float(result.inlier_ratio), rms=float(result.rms),
                         score=float(found.scores[chosen]), ambiguity=ambiguity,
-                        innovation_chi2=chi2_value)
+                        innovation_chi2=chi2_value, current=current,
+                        score_ambiguity=float(np.max(np.delete(found.scores, chosen),
+                                                     initial=0.0) / found.scores[chosen]))
 
     def _flatness(self, field: LikelihoodField, source: np.ndarray, pose: np.ndarray,
                   score: float) -> float:
@@ -976,17 +1009,18 @@ class LoopCloser:
                 self._failures[outcome] += 1
                 continue
             accepted.append(outcome)
+        accepted = self._confirm_joins(accepted)
         if not accepted:
             return None
         self._tree = None  # new paths (and new poses after the back end)
-        edges = [self._add_edge(a.keyframe, current, a.relative, a.relative_cov, LOOP)
+        edges = [self._add_edge(a.keyframe, a.current, a.relative, a.relative_cov, LOOP)
                  for a in accepted]
         corrections = optimized_pose = optimization = None
         if cfg.optimize_on_loop:
             before = self.graph.poses.copy()
             if self.back_end is not None:
                 kept = self.back_end.close_loops(
-                    [(self._keyframes[a.keyframe].index, self._keyframes[current].index,
+                    [(self._keyframes[a.keyframe].index, self._keyframes[a.current].index,
                       a.relative, a.relative_cov) for a in accepted])
                 self._counts["optimizations"] += 1
                 self._reject_edges(edges, kept)
@@ -1004,8 +1038,16 @@ class LoopCloser:
             optimized_pose = after[current].copy()
         self._counts["accepted"] += len(accepted)
         self._counts["events"] += 1
-        best = max(accepted, key=lambda a: (a.inliers, a.score))
+        # The event is the current scan's: from its own matches when one was kept, else
+        # from a confirmed earlier one carried to it along the segment's chain.
+        own = [a for a in accepted if a.current == current] or accepted
+        best = max(own, key=lambda a: (a.inliers, a.score))
         poses = self.graph.poses
+        if best.current != current:
+            best = replace(best, relative=compose(best.relative,
+                                                  relative(poses[best.current],
+                                                           poses[current])),
+                           current=current)
         measured = compose(poses[best.keyframe], best.relative)
         jac_keyframe, jac = compose_jacobians(poses[best.keyframe], best.relative)
         covariance = _spd(jac @ best.relative_cov @ jac.T)
@@ -1020,6 +1062,84 @@ class LoopCloser:
             score=best.score, ambiguity=best.ambiguity, innovation_chi2=best.innovation_chi2,
             accepted_keyframes=tuple(a.keyframe for a in accepted), corrections=corrections,
             optimized_pose=optimized_pose, optimization=optimization)
+
+    def _confirm_joins(self, attempts: list[_Attempt]) -> list[_Attempt]:
+        """The attempts that may go into the graph now: loops within one map component,
+        and a loop tying two components once ``join_confirmations`` loops from current
+        keyframes ``join_confirm_distance`` apart agree with it (:meth:`_joins_agree`); it
+        then goes in with every held loop that agrees, and the held ones that do not are
+        dropped (``joins_conflicting``). Unconfirmed joining loops are held."""
+        cfg = self.config
+        if self.component_of is None or cfg.join_confirmations <= 1:
+            return attempts
+        component_of = self.component_of
+
+        def pair(attempt: _Attempt) -> tuple[int, int]:
+            return (component_of(self._keyframes[attempt.current].index),
+                    component_of(self._keyframes[attempt.keyframe].index))
+
+        held = []
+        for attempt in self._pending_joins:
+            here, there = pair(attempt)
+            if here == there:  # tied meanwhile by fixes, relocalisation or the map
+                self._counts["joins_unconfirmed"] += 1
+            else:
+                held.append(attempt)
+        self._pending_joins = held
+        out: list[_Attempt] = []
+        confirmed: dict[tuple[int, int], _Attempt] = {}
+        for attempt in attempts:
+            key = pair(attempt)
+            if key[0] == key[1]:
+                out.append(attempt)
+                continue
+            if key in confirmed:  # a second match of a scan whose pair was just confirmed
+                if self._joins_agree(confirmed[key], attempt):
+                    out.append(attempt)
+                else:
+                    self._counts["joins_conflicting"] += 1
+                continue
+            if attempt.score_ambiguity >= cfg.join_max_ambiguity:
+                self._failures["ambiguous"] += 1
+                self._counts["joins_ambiguous"] += 1
+                continue
+            rivals = [p for p in self._pending_joins if pair(p) == key]
+            agreeing = [p for p in rivals if self._joins_agree(p, attempt)]
+            support = [attempt]
+            for p in agreeing:
+                if all(abs(self._keyframes[p.current].path_length
+                           - self._keyframes[q.current].path_length)
+                       >= cfg.join_confirm_distance for q in support):
+                    support.append(p)
+            if len(support) < cfg.join_confirmations:
+                self._pending_joins.append(attempt)
+                self._counts["joins_pending"] += 1
+                continue
+            confirmed[key] = attempt
+            self._counts["joins_confirmed"] += 1
+            self._counts["joins_conflicting"] += len(rivals) - len(agreeing)
+            self._pending_joins = [p for p in self._pending_joins if pair(p) != key]
+            out.extend(agreeing)
+            out.append(attempt)
+        return out
+
+    def _joins_agree(self, first: _Attempt, second: _Attempt) -> bool:
+        """Whether two loops between the same two map components put the second's current
+        keyframe where the first's does: the pose of the second current keyframe in the
+        first's frame through the segment's chain against through the two loops, within
+        ``join_agree_xy`` / ``join_agree_theta`` plus the chains' drift over their span."""
+        cfg = self.config
+        poses = self.graph.poses
+        own = relative(poses[first.current], poses[second.current])
+        through = relative(compose(poses[first.keyframe], first.relative),
+                           compose(poses[second.keyframe], second.relative))
+        difference = relative(own, through)
+        span = (math.hypot(own[0], own[1])
+                + math.hypot(*(poses[second.keyframe, :2] - poses[first.keyframe, :2])))
+        return (math.hypot(difference[0], difference[1])
+                <= cfg.join_agree_xy + cfg.join_agree_per_metre * span
+                and abs(math.remainder(float(difference[2]), math.tau))
+                <= cfg.join_agree_theta + cfg.join_agree_theta_per_metre * span)
 
     def _reject_edges(self, edges: list[int], kept: list[bool]) -> None:
         """Take the loop edges not ``kept`` out of the graph (``rejected_by_graph``)."""

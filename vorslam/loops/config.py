@@ -169,6 +169,39 @@ class LoopConfig:
                                        doc="std added to a loop's x and y")
     covariance_floor_theta: float = param(math.radians(0.3), unit="rad", min=0.0,
                                           doc="std added to a loop's heading")
+    # ---- joins of map segments (tracking losses, vorslam.recovery)
+    join_confirmations: int = param(
+        1, unit="loops", min=1,
+        doc="a loop that would tie two map components not yet tied (a segment after a "
+            "tracking loss and the older map) waits until this many loops, from current "
+            "keyframes at least join_confirm_distance apart along the path, agree on where "
+            "the segment lies; 1 = the first loop joins (the default: on MIT CSAIL and "
+            "three perturbed copies 2 made the mean error worse, 0.27 -> 0.38 m, "
+            "README 'Loops that join segments')")
+    join_max_ambiguity: float = param(
+        1.0, unit="", min=0.0, max=1.0,
+        doc="a loop that would tie two map components is refused as 'ambiguous' when a "
+            "distinct peak scores at least this fraction of the chosen one, by score alone "
+            "(the prior that ranks peaks within one component says nothing across a "
+            "tracking loss, where the new segment lies where dead reckoning left it); 1 = "
+            "no test (MIT CSAIL's right joins score 0.75-0.99 of a competitor)")
+    join_confirm_distance: float = param(
+        3.0, unit="m", min=0.0,
+        doc="... path between the current keyframes of two confirming loops (consecutive "
+            "keyframes see the same walls: their loops are one piece of evidence)")
+    join_agree_xy: float = param(
+        0.3, unit="m", min=0.0,
+        doc="two joining loops agree when the relative pose of their current keyframes "
+            "through the segment's own chain and through the loops differ by at most this "
+            "plus join_agree_per_metre times the distance between them ...")
+    join_agree_theta: float = param(math.radians(3.0), unit="rad", min=0.0,
+                                    doc="... and by at most this in heading ...")
+    join_agree_per_metre: float = param(
+        0.02, unit="m/m", min=0.0,
+        doc="... (the drift of the chains between the two loops: per metre of their "
+            "separation, each side) ...")
+    join_agree_theta_per_metre: float = param(
+        0.005, unit="rad/m", min=0.0, doc="... and in heading this per metre of it")
     # ---- back end
     optimize_on_loop: bool = param(
         True, unit="", doc="adjust the keyframe poses as a pose graph after every loop")
