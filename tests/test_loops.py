@@ -420,3 +420,46 @@ def test_paper_preset_turns_loops_off_and_ranges_are_checked():
         with_overrides(preset("default"), {"loops.robust_kernel": "tukey"})
     with pytest.raises(ConfigError, match="loops.min_inlier_ratio"):
         with_overrides(preset("default"), {"loops.min_inlier_ratio": 1.5})
+
+
+def outline(corners: np.ndarray, spacing: float = 0.02) -> np.ndarray:
+    """Points ``(N, 2)`` every ``spacing`` m along the closed polygon ``corners``."""
+    points = []
+    for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
+        count = max(int(np.hypot(*(b - a)) / spacing), 1)
+        points.append(a + np.linspace(0.0, 1.0, count, endpoint=False)[:, None] * (b - a))
+    return np.concatenate(points)
+
+
+def test_a_higher_scoring_competitor_overturned_by_the_prior_refuses_the_loop():
+    # One irregular room outline twice in the keyframe: whole at the origin, and 2.6 m
+    # along x with a third of its walls missing. The prediction is at the partial copy, so
+    # the prior ranks it first though the whole copy explains the scan better.
+    shape = np.array([[-0.8, -0.6], [0.9, -0.7], [1.0, 0.2], [0.3, 0.25], [0.2, 0.8],
+                      [-0.7, 0.7]])
+    scan = outline(shape)
+    walls = [a + np.linspace(0.0, 1.0, int(np.hypot(*(b - a)) / 0.02))[:, None] * (b - a)
+             for a, b in zip(shape, np.roll(shape, -1, axis=0), strict=True)]
+    partial = np.concatenate([w for k, w in enumerate(walls) if k % 3 != 1])
+    keyframe_points = np.vstack((scan, partial + [2.6, 0.0]))
+
+    def attempt(config: LoopConfig):
+        closer = LoopCloser(config)
+        closer.add_scan(0, np.zeros(3), np.eye(3) * 1e-6, keyframe_points, np.zeros(3),
+                        np.eye(3) * 1e-6)
+        closer.add_scan(1, np.array([2.6, 0.0, 0.0]), np.eye(3) * 1e-6, scan,
+                        np.array([2.6, 0.0, 0.0]), np.eye(3) * 1e-6)
+        assert closer.num_keyframes == 2
+        return closer._register(0, 1, np.array([2.55, 0.05, 0.0]),
+                                np.diag([0.5**2, 0.5**2, 0.05**2]), None)
+
+    base = dataclasses.replace(LoopConfig(enabled=False), min_separation_steps=1,
+                               min_separation_distance=0.0, keyframe_voxel=0.0,
+                               max_score_overturn=0.0)
+    accepted = attempt(base)
+    assert not isinstance(accepted, str), accepted
+    # The prior chose the partial copy; the whole one outscores it.
+    assert abs(accepted.relative[0] - 2.6) < 0.1, accepted.relative
+    assert accepted.score_ambiguity > 1.0
+    assert attempt(dataclasses.replace(base, max_score_overturn=1.0)) == "overturned"
+    assert LoopConfig().max_score_overturn == 1.0  # the default refuses it

@@ -71,8 +71,8 @@ from vorslam.loops.graph import LOOP, ODOMETRY, OptimizationResult, PoseGraph
 from vorslam.loops.search import LikelihoodField, SearchWindow, correlative_search
 from vorslam.odometry import UNCONSTRAINED_VARIANCE
 
-FAILURE_REASONS = ("low_score", "ambiguous", "too_few_points", "low_overlap", "high_rms",
-                   "degenerate", "unstable", "registration_failed", "inconsistent",
+FAILURE_REASONS = ("low_score", "ambiguous", "overturned", "too_few_points", "low_overlap",
+                   "high_rms", "degenerate", "unstable", "registration_failed", "inconsistent",
                    "rejected_by_graph")
 """Why a registration attempt was not accepted (``stats["failures"]`` keys; ICP failures
 other than degenerate and too few points count as ``registration_failed``)."""
@@ -507,9 +507,10 @@ class LoopCloser:
         # States saved before a count existed start it at zero.
         closer._counts.update({str(k): int(v) for k, v in zip(
             state["count_names"], state["count_values"], strict=True)})
-        closer._failures = {str(k): int(v) for k, v in zip(state["failure_names"],
-                                                           state["failure_values"],
-                                                           strict=True)}
+        # States saved before a failure reason existed start it at zero.
+        closer._failures.update({str(k): int(v) for k, v in zip(state["failure_names"],
+                                                                state["failure_values"],
+                                                                strict=True)})
         for k in range(len(state.get("pending_keyframe", ()))):
             numbers = state["pending_numbers"][k]
             closer._pending_joins.append(_Attempt(
@@ -948,6 +949,10 @@ class LoopCloser:
             return "low_score"
         if ambiguity >= cfg.max_ambiguity:
             return "ambiguous"
+        score_ambiguity = float(np.max(np.delete(found.scores, chosen), initial=0.0)
+                                / found.scores[chosen])
+        if cfg.max_score_overturn > 0.0 and score_ambiguity > cfg.max_score_overturn:
+            return "overturned"
         if cfg.max_flatness < 1.0 and self._flatness(field, source, found.poses[chosen],
                                                      found.scores[chosen]) >= cfg.max_flatness:
             return "degenerate"
@@ -983,8 +988,7 @@ class LoopCloser:
                         inlier_ratio=float(result.inlier_ratio), rms=float(result.rms),
                         score=float(found.scores[chosen]), ambiguity=ambiguity,
                         innovation_chi2=chi2_value, current=current,
-                        score_ambiguity=float(np.max(np.delete(found.scores, chosen),
-                                                     initial=0.0) / found.scores[chosen]))
+                        score_ambiguity=score_ambiguity)
 
     def _flatness(self, field: LikelihoodField, source: np.ndarray, pose: np.ndarray,
                   score: float) -> float:

@@ -123,6 +123,13 @@ class LoopConfig:
         0.9, unit="", min=0.0, max=1.0,
         doc="reject 'ambiguous': a distinct peak of the window ranks at least this fraction "
             "of the best (equal pilasters, a featureless corridor)")
+    max_score_overturn: float = param(
+        1.0, unit="", min=0.0,
+        doc="reject 'overturned': a distinct peak scores more than this times the chosen "
+            "one by score alone, the prior having ranked the chosen first (0 = no test; "
+            "1 = a higher-scoring competitor refuses the loop: on a perturbed copy of MIT "
+            "CSAIL such loops were 2.9 m and 0.9 m off along corridors, and the run went "
+            "0.79 -> 0.037 m; no simulated run changed)")
     ambiguity_distance: float = param(
         0.5, unit="m", min=0.0, doc="a competitor is distinct when farther than this ...")
     ambiguity_angle: float = param(math.radians(10.0), unit="rad", min=0.0,
