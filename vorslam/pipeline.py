@@ -191,6 +191,12 @@ class SLAM:
         self._loss_wheel = False
         self._failed_since: int | None = None  # first scan of the current odometry failures
         self._landmark_node: dict[int, int] = {}  # feature id -> the node that made it
+        # Feature fusion across joined segments (vorslam.backend.fusion): duplicate id ->
+        # the id it was fused into; an attempt is due after a join, and every
+        # backend.fuse_interval scans while a component holds several segments.
+        self.fused: dict[int, int] = {}
+        self._fuse_pending = False
+        self._fuse_last = -1
         self._step_timestamp = 0.0
         self.index_offset = 0  # added to a continued map's new scans (start_session)
         self.steps_before_session = 0
@@ -374,6 +380,11 @@ class SLAM:
             self._reanchor()  # a segment moved as a whole: the filter's map follows it
         elif self.config.backend.reanchor == "step":
             self._reanchor(self._features_in_reach(seen))
+        if self._fusing:
+            try:
+                self._fuse_segments(index)
+            except RuntimeError as exc:
+                self._drop_back_end(exc)
 
     def _drop_back_end(self, error: RuntimeError) -> None:
         """GTSAM gave up on the graph (an indeterminate system): the run goes on with the
@@ -455,6 +466,7 @@ class SLAM:
         :meth:`_link_fixes`."""
         if self.segments.join(segment, other, how, scan):
             self.counters[f"segment_joins_{how}"] += 1
+            self._fuse_pending = True
 
     def _loop_joins(self, scan: int) -> None:
         """Every loop factor between two segments ties them."""
@@ -679,6 +691,156 @@ class SLAM:
         target = np.array([[p[2], p[3]] for p in pending])
         sigma = np.array([p[4] for p in pending])
         return align_se2(source, target, sigma, self.config.alignment).transform
+
+    # ------------------------------------------------------------------ fusion
+    @property
+    def _fusing(self) -> bool:
+        """Whether joined segments' duplicate features are fused (``backend.fuse_segments``)."""
+        return self._segmenting and self.config.backend.fuse_segments
+
+    def _fuse_segments(self, index: int, final: bool = False) -> int:
+        """Fuse the features mapped twice (:mod:`vorslam.backend.fusion`): two features of
+        one component of joined segments, from different segments (and, with
+        ``backend.fuse_within_segment``, from the same one) that are one corner. Tried after
+        a join, every ``backend.fuse_interval`` scans and (``final``) before the final
+        solve, on the pairs with a feature observed since the last try (all after a join
+        and at the end). Returns the pairs fused."""
+        cfg = self.config.backend
+        segments = self.segments
+        joined = any(len(segments.members(s.id)) > 1 for s in segments.segments)
+        if not (joined or cfg.fuse_within_segment):
+            return 0
+        everything = final or self._fuse_pending
+        if not (everything or index - self._fuse_last >= cfg.fuse_interval):
+            return 0
+        since = -1 if everything else self._fuse_last
+        self._fuse_pending = False
+        self._fuse_last = index
+        ids = [int(f) for f in self.ekf.ids.tolist()
+               if int(f) in self._landmark_node and int(f) in self.back_end.landmarks]
+        if len(ids) < 2:
+            return 0
+        self.counters["fusion_attempts"] += 1
+        pairs = self._fusion_pairs(np.asarray(ids), since)
+        if pairs:
+            self._apply_fusion(pairs)
+        return len(pairs)
+
+    def _may_fuse(self, a: int, b: int) -> bool:
+        """Whether features ``a`` (older) and ``b`` may be fused at all: ``a`` older, both
+        in one component of joined segments, from two segments unless
+        ``backend.fuse_within_segment``, the same kind and opening angle, and never
+        observed in one scan."""
+        if a >= b:
+            return False
+        segments = self.segments
+        sa = segments.segment_of_node(self._landmark_node[a])
+        sb = segments.segment_of_node(self._landmark_node[b])
+        if sa == sb:
+            if not self.config.backend.fuse_within_segment:
+                return False
+        elif segments.component(sa) != segments.component(sb):
+            return False
+        # two corners of one scan are two corners
+        return self._descriptors_compatible(a, b) and not self.back_end.seen_together(a, b)
+
+    def _fusion_pairs(self, ids: np.ndarray, since: int) -> list[tuple[int, int]]:
+        """``[(duplicate, survivor)]`` among the features ``ids`` ``(n,)``: the pairs
+        :meth:`_may_fuse` allows, within ``backend.fuse_max_distance`` of each other in the
+        graph's estimate, one of them seen after scan ``since``, go (at most
+        ``fuse_max_landmarks`` features, the nearest pairs first) into one joint marginal
+        and :func:`vorslam.backend.fusion.pair_landmarks` (a feature may be the duplicate of
+        one and the survivor of another: chains are followed to the oldest)."""
+        from scipy.spatial import cKDTree
+
+        from vorslam.backend.fusion import dense_maps_agree, pair_landmarks, resolve
+
+        cfg = self.config.backend
+        back_end = self.back_end
+        estimates = back_end.landmark_estimates(ids)
+        near = cKDTree(estimates[:, :2]).query_pairs(cfg.fuse_max_distance,
+                                                     output_type="ndarray")
+        rows = []
+        for i, j in near.tolist():
+            a, b = sorted((int(ids[i]), int(ids[j])))
+            if since >= 0 and max(self.features[a].last_seen,
+                                  self.features[b].last_seen) <= since:
+                continue
+            if self._may_fuse(a, b):
+                gap = float(np.hypot(*(estimates[i, :2] - estimates[j, :2])))
+                rows.append((gap, a, b))
+        if not rows:
+            return []
+        chosen: list[int] = []
+        for _, a, b in sorted(rows):
+            grow = [f for f in (a, b) if f not in chosen]
+            if len(chosen) + len(grow) > cfg.fuse_max_landmarks:
+                break
+            chosen.extend(grow)
+        chosen.sort()
+        allowed = {(a, b) for _, a, b in rows}
+        selected = np.asarray(chosen)
+        joint = back_end.joint_marginal(back_end.num_nodes - 1, selected)[3:, 3:]
+        est = back_end.landmark_estimates(selected)
+        shape = self.config.shape
+
+        def compatible(a: int, b: int) -> bool:
+            if (a, b) not in allowed:
+                return False
+            agree = dense_maps_agree(self.local_maps.points(a), self.local_maps.points(b),
+                                     shape)
+            return agree is not False
+
+        pairs, _ = pair_landmarks(est, joint, selected, compatible, cfg.fuse_gate_probability,
+                                  cfg.fuse_max_distance, self.config.association.jcbb_max_nodes)
+        merged = resolve({dup: survivor for dup, survivor in pairs})
+        return sorted(merged.items())
+
+    def _apply_fusion(self, pairs: list[tuple[int, int]]) -> None:
+        """Each ``(duplicate, survivor)``: an identity factor in the graph, solved as after
+        a loop (removed again when it strains the map: ``fusion_rejected``); for those
+        kept the filter is re-anchored, then the identity imposed on it too and the
+        duplicate removed (its descriptor and observations go to the survivor, its dense
+        local map is merged into the survivor's)."""
+        from vorslam.mapjoin import impose_identities
+
+        back_end, ekf = self.back_end, self.ekf
+        kept = back_end.fuse(pairs, self.config.backend.fuse_reject_chi2)
+        self.counters["fusion_rejected"] += len(kept) - sum(kept)
+        pairs = [p for p, ok in zip(pairs, kept, strict=True) if ok]
+        self._reanchor()
+        if not pairs:
+            return
+        slots = [(ekf.slot(s), ekf.slot(d)) for d, s in pairs]
+        g_idx = np.concatenate([3 + 3 * s + np.arange(3) for s, _ in slots])
+        l_idx = np.concatenate([3 + 3 * d + np.arange(3) for _, d in slots])
+        try:
+            impose_identities(ekf.x, ekf.P, g_idx, l_idx)
+        except np.linalg.LinAlgError:  # already one to the filter's precision
+            self.counters["fusion_filter_update_skipped"] += 1
+        for dup, survivor in pairs:
+            ekf.remove(dup)
+            info = self.features.pop(dup, None)
+            keep = self.features.get(survivor)
+            if info is not None and keep is not None:
+                keep.fuse_angle(info.angle, info.angle_var)
+                keep.observations += info.observations
+                keep.created = min(keep.created, info.created)
+                keep.last_seen = max(keep.last_seen, info.last_seen)
+            self._landmark_node.pop(dup, None)
+            for label, fid in list(self._label_to_feature.items()):
+                if fid == dup:
+                    self._label_to_feature[label] = survivor
+            self.fused[int(dup)] = int(survivor)
+        self.local_maps.absorb(None, dict(pairs))
+        self._reanchor()
+        self.counters["fused"] += len(pairs)
+
+    def fused_features(self) -> dict[int, int]:
+        """Every fused feature's id -> the feature it is now part of."""
+        from vorslam.backend.fusion import resolve
+
+        return resolve(self.fused)
 
     def segment_rows(self) -> list[dict] | None:
         """The map segments for ``segments.csv`` (:meth:`SegmentTracker.rows`), or None
@@ -980,6 +1142,8 @@ class SLAM:
         self._join_local_map(final=True)
         if self._smoothing and self.ekf is not None:
             try:
+                if self._fusing:
+                    self._fuse_segments(self.last_index, final=True)
                 self.back_end.finish()
                 self._reanchor()
             except RuntimeError as exc:
@@ -1539,6 +1703,8 @@ class SLAM:
                             [self._relocalised[0], *self._relocalised[1].tolist()]),
             "places": [self._places[0], [[n, *p.tolist()] for n, p in self._places[1]]],
             "context_segment": self._context[0],
+            "fused": [[k, v] for k, v in self.fused.items()],
+            "fuse_pending": self._fuse_pending, "fuse_last": self._fuse_last,
             "inflate_pending": self._inflate_pending}))
         kept = self._context[1]
         state["pipeline/relocalise_context"] = (
@@ -1623,6 +1789,9 @@ class SLAM:
             recovery = json.loads(str(state["pipeline/recovery_json"]))
             self.segments = SegmentTracker.from_json(recovery["segments"])
             self._landmark_node = {int(k): int(v) for k, v in recovery["landmark_node"]}
+            self.fused = {int(k): int(v) for k, v in recovery.get("fused", [])}
+            self._fuse_pending = bool(recovery.get("fuse_pending", False))
+            self._fuse_last = int(recovery.get("fuse_last", -1))
             if self.fix_pairing is not None:
                 self.fix_pairing.used = {int(v) for v in recovery["fixes_used"]}
             pending = recovery["loss_pending"]

@@ -35,6 +35,7 @@ from vorslam.io.results import (
     StepFiles,
     atomic_write_json,
     atomic_write_text,
+    mark_fused,
     mark_retracted,
     write_features_csv,
     write_pose_covariance_csv,
@@ -378,6 +379,9 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
     retracted = slam.retracted_associations()
     if retracted:
         mark_retracted(out / "associations.csv", retracted, slam.last_index)
+    fused = getattr(slam, "fused_features", dict)()
+    if fused:
+        mark_fused(out / "associations.csv", fused)
     final = slam.final_trajectory()
     map_source = "online"
     grid_indices: list[int] = []

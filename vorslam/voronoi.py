@@ -695,6 +695,10 @@ class LocalMaps:
             grid = self._grids.pop(int(dup), None)
             if grid is not None:
                 self._grid(int(survivor)).accumulate(grid.keys, grid.sums, grid.counts, None)
+            # points kept for a later take_out now lie in the survivor's map (same frame)
+            for key, (fid, points) in list(self._kept.items()):
+                if fid == int(dup):
+                    self._kept[key] = (int(survivor), points)
         self._cache = None
 
     # -- reading ------------------------------------------------------------------------

@@ -194,6 +194,51 @@ class BackendConfig:
             "map globally over its first this many scans, whatever relocalise_scans and "
             "relocalise_search say (0: as a segment after any loss)")
 
+    fuse_segments: bool = param(
+        True, unit="",
+        doc="once map segments are joined, the features a newer segment mapped again that "
+            "an older one of its component has are fused (vorslam.backend.fusion): paired "
+            "by the joint-compatibility test on the graph's joint marginal, same kind and "
+            "opening angle, dense maps passing the shape check; an identity factor ties the "
+            "two landmarks, the newer leaves the filter, its local map goes to the older "
+            "(summary.json counts.fused, associations.csv reason fused_into:ID)")
+    fuse_within_segment: bool = param(
+        True, unit="",
+        doc="also fuse two features of one segment that are one corner (a corner mapped "
+            "again a few scans after it was first mapped; with fuse_segments)")
+    fuse_gate_probability: float = param(
+        0.99, unit="", min=0.5, max=0.999999,
+        doc="χ² probability of the fusion's individual and joint gates")
+    fuse_max_distance: float = param(
+        3.0, unit="m", min=0.0,
+        doc="landmarks farther apart than this in the graph's estimate are never fused "
+            "(and not brought into the joint marginal)")
+    fuse_max_landmarks: int = param(
+        80, unit="landmarks", min=2,
+        doc="at most this many landmarks (the nearest pairs first) go into one attempt's "
+            "joint marginal, which grows as its square")
+    fuse_interval: int = param(
+        10, unit="scans", min=1,
+        doc="while a joined component has segments, fusion is tried again every this many "
+            "scans (the join's estimate improves as fixes come in); also at the join and "
+            "before the final solve")
+    fuse_sigma_xy: float = param(
+        0.01, unit="m", min=1e-6, doc="standard deviation of a fusion factor's x and y")
+    fuse_sigma_phi: float = param(
+        0.01, unit="rad", min=1e-6, doc="... and of its bisector direction")
+    fuse_reject_chi2: float = param(
+        16.27, unit="chi2(3)", min=0.0,
+        doc="a fusion factor left with a squared Mahalanobis residual above this after its "
+            "solve is removed and the two features stay apart (χ²(3) at 0.999)")
+    fuse_kernel: str = param(
+        "none", unit="", choices=LANDMARK_KERNELS,
+        doc="robust kernel of the fusion factors; none by default: a fusion is added while "
+            "its two landmarks are still apart (a join's error), and a kernel of the tight "
+            "factor turned the right ones down (every fusion of a corridor run was left "
+            "above the χ² gate with Cauchy 3σ); fuse_reject_chi2 removes wrong ones")
+    fuse_kernel_scale: float = param(
+        3.0, unit="sigma", min=0.1, doc="its threshold on the factor's Mahalanobis residual")
+
     # The paper's method is the EKF alone.
     PAPER: ClassVar[dict] = {"kind": "ekf"}
 

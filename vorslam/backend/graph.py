@@ -20,7 +20,10 @@ Factors, each with its own covariance:
   frame's pose in the fixes' own frame (a GPS east-north plane), one Pose2 variable the fixes
   determine together (:func:`vorslam.factors.fix_factor`);
 - a weak prior on the first pose of every map segment after the first (a tracking loss ends a
-  segment: the next one has no motion factor from the last, see :meth:`split_at`).
+  segment: the next one has no motion factor from the last, see :meth:`split_at`);
+- a fusion factor ``L(dup) → L(survivor)`` measuring the identity, robust
+  (``backend.fuse_kernel``), per pair of landmarks two joined segments made of one corner
+  (:mod:`vorslam.backend.fusion`, :meth:`add_identity`).
 
 GTSAM's residual of a between factor is ``Local(z, ⊖x_a ⊕ x_b)``, in the tangent space at
 the measurement, i.e. rotated by ``-z_theta`` with respect to the plain difference in which
@@ -61,9 +64,10 @@ LOOP = 4
 FIX = 5  # measured (x, y, 0), covariance [[fix (2, 2), 0], [0, 1]]
 SEGMENT_PRIOR = 6
 REGISTRATION = 7
+FUSION = 8  # L(dup) -> L(survivor), identity: two copies of one corner (backend.fusion)
 FACTOR_NAMES = {PRIOR: "prior", MOTION: "motion", LANDMARK: "landmark",
                 LOOP_GAUSSIAN: "loop", LOOP: "loop", FIX: "fix", SEGMENT_PRIOR: "segment_prior",
-                REGISTRATION: "registration"}
+                REGISTRATION: "registration", FUSION: "fusion"}
 
 FIX_FRAME = gtsam.symbol("F", 0)
 """The key of the fixes' frame variable (the map frame's pose in the fixes' frame)."""
@@ -126,6 +130,9 @@ class GraphBackend:
         self.retracted: list[tuple[int, int]] = []
         self._final_graph_error: float | None = None
         self.has_fix_frame = False
+        # Per landmark, the pose nodes that observed it (every corner factor ever added:
+        # two landmarks seen from one node are two corners, never one).
+        self._observed_from: dict[int, set[int]] = {}
 
     def _new_isam(self) -> None:
         self.isam = _isam(self.config.relinearize_threshold, self.config.relinearize_skip)
@@ -200,6 +207,9 @@ class GraphBackend:
         self._push_factor(_Factor(kind, key1, key2, measured, covariance))
 
     def _push_factor(self, factor: _Factor) -> None:
+        if factor.kind == LANDMARK:
+            self._observed_from.setdefault(int(gtsam.Symbol(factor.key2).index()),
+                                           set()).add(int(gtsam.Symbol(factor.key1).index()))
         self._graph.add(self._gtsam_factor(factor))
         self._pending.append(factor)
 
@@ -214,6 +224,9 @@ class GraphBackend:
             kernel = robust_kernel(self.config.landmark_kernel,
                                    self.config.landmark_kernel_scale)
             noise = gtsam.noiseModel.Robust.Create(kernel, noise)
+        elif factor.kind == FUSION and self.config.fuse_kernel != "none":
+            noise = gtsam.noiseModel.Robust.Create(
+                robust_kernel(self.config.fuse_kernel, self.config.fuse_kernel_scale), noise)
         elif factor.kind == LOOP and self.loop_kernel != "none":
             noise = gtsam.noiseModel.Robust.Create(
                 robust_kernel(self.loop_kernel, self.loop_kernel_scale, squared=True), noise)
@@ -326,6 +339,53 @@ class GraphBackend:
         self._add_factor(SEGMENT_PRIOR, X(node), X(node), np.asarray(pose, dtype=float),
                          np.diag(sigmas**2))
 
+    def add_identity(self, duplicate: int, survivor: int) -> None:
+        """A fusion factor: landmarks ``duplicate`` and ``survivor`` are one corner (the
+        identity pose between them, σ ``backend.fuse_sigma_xy`` / ``fuse_sigma_phi``,
+        robust ``backend.fuse_kernel``: a wrong fusion is turned down, not forced)."""
+        cfg = self.config
+        cov = np.diag([cfg.fuse_sigma_xy**2, cfg.fuse_sigma_xy**2, cfg.fuse_sigma_phi**2])
+        self._add_factor(FUSION, L(int(duplicate)), L(int(survivor)), np.zeros(3), cov)
+
+    def seen_together(self, a: int, b: int) -> bool:
+        """Whether landmarks ``a`` and ``b`` were both observed from one pose node."""
+        return not self._observed_from.get(int(a), set()).isdisjoint(
+            self._observed_from.get(int(b), set()))
+
+    def fuse(self, pairs: list[tuple[int, int]], reject_chi2: float) -> list[bool]:
+        """A fusion factor per ``(duplicate, survivor)`` pair, solved as after a loop (with
+        ``loop_iterations`` relinearized steps); a factor then left with a squared
+        Mahalanobis residual above ``reject_chi2`` (the two would strain the map apart) is
+        removed again. Returns, per pair, whether it was kept."""
+        if not pairs:
+            return []
+        iterations = self.config.loop_iterations
+        first = self._next_factor_index()
+        for duplicate, survivor in pairs:
+            self.add_identity(duplicate, survivor)
+        self.update(iterations, relinearize=True)
+        kept = []
+        for index in range(first, first + len(pairs)):
+            ok = self.factor_chi2(index) <= reject_chi2
+            kept.append(ok)
+            if not ok:
+                self._remove_factor(index)
+        if not all(kept):
+            self.update(iterations, relinearize=True)
+        return kept
+
+    def fusion_chi2(self) -> list[tuple[int, int, float]]:
+        """``(duplicate, survivor, squared Mahalanobis residual)`` of every fusion factor at
+        the current estimate (after the final solve: at its answer)."""
+        out = []
+        estimate = self._as_values(self.final) if self.final is not None else None
+        for index, factor in self._factors.items():
+            if factor.kind == FUSION:
+                out.append((int(gtsam.Symbol(factor.key1).index()),
+                            int(gtsam.Symbol(factor.key2).index()),
+                            self.factor_chi2(index, estimate)))
+        return sorted(out)
+
     def loop_scans(self) -> list[tuple[int, int]]:
         """``(scan a, scan b)`` of every active loop factor."""
         out = []
@@ -392,7 +452,7 @@ class GraphBackend:
 
     def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
         """A factor's residual ``(3,)`` in the tangent space (robust kernels play no part)."""
-        if factor.kind in (LANDMARK, LOOP, LOOP_GAUSSIAN):  # as a plain between factor
+        if factor.kind in (LANDMARK, LOOP, LOOP_GAUSSIAN, FUSION):  # as a plain between factor
             factor = _Factor(MOTION, factor.key1, factor.key2, factor.measured,
                              factor.covariance)
         return np.asarray(self._gtsam_factor(factor).unwhitenedError(values), dtype=float)
@@ -604,7 +664,17 @@ class GraphBackend:
                 "final_solve_iterations": self.counts["final_solve_iterations"],
                 "final_error": self._final_graph_error,
                 "retracted": len(self.retracted),
+                **self._fusion_stats(),
                 **({"fix_frame": self.fix_frame().tolist()} if self.has_fix_frame else {})}
+
+    def _fusion_stats(self) -> dict:
+        """``fusion_inconsistent``: fusion factors whose squared Mahalanobis residual
+        exceeds ``outlier_chi2`` at the answer (a fusion the robust kernel turned down);
+        nothing without fusion factors."""
+        if not any(f.kind == FUSION for f in self._factors.values()):
+            return {}
+        return {"fusion_inconsistent": sum(c > self.outlier_chi2
+                                           for _, _, c in self.fusion_chi2())}
 
     # ------------------------------------------------------------------ state
 

@@ -196,6 +196,35 @@ def mark_retracted(path: str | Path, pairs: Iterable[tuple[int, int]], at_step: 
     return changed
 
 
+def mark_fused(path: str | Path, fused: dict[int, int]) -> int:
+    """Mark the ``associations.csv`` rows of every fused feature ``dup -> survivor``
+    (decisions unchanged: the observations were made and used), rewriting the file
+    atomically: ``fused_into:SURVIVOR`` is added to their reason (after a ``;`` when it
+    has one). Returns how many rows changed."""
+    import io
+
+    if not fused:
+        return 0
+    with open(path, encoding="utf-8", newline="") as handle:
+        rows = list(csv.reader(handle))
+    header = rows[0]
+    chosen, reason = header.index("chosen"), header.index("reason")
+    changed = 0
+    for row in rows[1:]:
+        try:
+            fid = int(row[chosen])
+        except ValueError:
+            continue
+        if fid in fused:
+            note = f"fused_into:{fused[fid]}"
+            row[reason] = f"{row[reason]};{note}" if row[reason] else note
+            changed += 1
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    atomic_write_text(path, buffer.getvalue())
+    return changed
+
+
 def write_features_csv(path: str | Path, table: dict[str, np.ndarray]) -> None:
     """``features.csv``: ``id,x,y,phi,kind,angle,sx,sy,sphi`` (world frame, marginal stds)."""
     lines = [",".join(FEATURE_COLUMNS)]
