@@ -204,3 +204,40 @@ def test_a_run_resumed_after_fusions_equals_the_whole_run(blackout, tmp_path):
     fb = read_csv_columns(tmp_path / "resumed" / "features.csv")
     assert list(fa["id"]) == list(fb["id"])
     assert np.allclose(fa["x"].astype(float), fb["x"].astype(float), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_a_far_kidnap_joined_by_fixes_is_fused_onto_the_old_map(worlds_dir, tmp_path):
+    """The tracking study's far kidnap (step 100, 10 m back into the mapped part, turned
+    46°), σ = 0.5 m fixes in the first and last 20 % only: the fixes join the new segment
+    to a metre, the fusion of the corners it mapped again ties it to the old map."""
+    from vorslam.io.fixes import write_fixes
+    from vorslam.runner import run_log
+    from vorslam.sim.simulate import FixModel, Kidnap, TimeWindow, simulate, write_simulation
+    from vorslam.sim.world import load_world
+
+    world = load_world(worlds_dir / "arched_corridor.geojson")
+    sim = simulate(world, 1, steps=200, kidnaps=[Kidnap(100, (-10.0, 0.0, 0.8))],
+                   fixes=FixModel(1.0, 0.5, outages=(TimeWindow(8.0, 24.0),)))
+    write_simulation(sim, tmp_path / "sim")
+    write_fixes(tmp_path / "sim" / "fx.txt", sim.fixes)
+    truth = read_tum(tmp_path / "sim" / "groundtruth.tum")
+    true_by_stamp = dict(zip(truth.stamps, truth.poses, strict=True))
+    ate, duplicates = {}, {}
+    for fuse in (False, True):
+        out = tmp_path / f"fuse_{fuse}"
+        result = run_log(tmp_path / "sim" / "log.clf", out, _config(fuse),
+                         fixes=tmp_path / "sim" / "fx.txt", handle_sigterm=False)
+        assert result.summary["segments"]["by"] == {"fixes": 1}
+        run = read_tum(out / "trajectory.tum")
+        errors = [np.hypot(*(p[:2] - true_by_stamp[s][:2]))
+                  for s, p in zip(run.stamps, run.poses, strict=True)]
+        ate[fuse] = float(np.sqrt(np.mean(np.square(errors))))
+        labels = _feature_labels(out, tmp_path / "sim", world)
+        duplicates[fuse] = _map_duplicates(out, labels)
+        if fuse:
+            for dup, survivor in result.slam.fused_features().items():
+                assert labels[dup] >= 0 and labels[dup] == labels[survivor]
+    # measured: 0.883 m and 43 duplicates without, 0.032 m and 3 with
+    assert ate[False] > 0.5 and ate[True] < 0.1
+    assert duplicates[False] > 30 and duplicates[True] <= 5
