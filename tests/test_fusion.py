@@ -61,7 +61,8 @@ def _different_segments(a: int, b: int) -> bool:
 
 def test_the_right_pairs_are_found_and_a_look_alike_a_bay_off_is_refused():
     estimates, cov, ids = _two_segments(2.4)
-    pairs, nis = pair_landmarks(estimates, cov, ids, _different_segments, 0.99, 3.0)
+    pairs, nis = pair_landmarks(estimates, cov, ids, _different_segments, 0.99, 3.0,
+                                unique=True)
     # the four copies, each with its own original; the fifth, 2.4 m on, is another corner
     assert pairs == [(5, 0), (6, 1), (7, 2), (8, 3)]
     assert 0.0 < nis < 20.09  # chi2(12) at 0.99
@@ -83,6 +84,37 @@ def test_the_test_is_blind_to_the_segments_common_heading():
     estimates, cov = _segment_copy(close, np.zeros(3), np.array([100.0, 100.0, 3.0]), 0.01)
     pairs, _ = pair_landmarks(estimates, cov, np.arange(2), lambda a, b: a < b, 0.99, 3.0)
     assert pairs == [(1, 0)]
+
+
+def _periodic(sigma_x: float):
+    """Six older corners a bay (2.4 m) apart along a corridor, all alike, and a newer
+    segment that mapped four of them again (x = 2.4 ... 9.6) 0.2 m off, its position along
+    the corridor known to ``sigma_x``."""
+    older = np.array([[2.4 * i, 1.0, 0.5] for i in range(6)])
+    newer, cov_newer = _segment_copy(older[1:5], np.array([0.2, 0.0, 0.0]),
+                                     np.array([sigma_x, 0.05, 0.002]), 0.01)
+    cov = np.zeros((30, 30))
+    cov[:18, :18] = 0.01**2 * np.eye(18)
+    cov[18:, 18:] = cov_newer
+    return np.concatenate((older, newer)), cov, np.arange(10)
+
+
+def _across(a: int, b: int) -> bool:
+    return a < 6 <= b
+
+
+def test_a_periodic_place_is_refused_when_a_bay_off_pairs_as_many():
+    # known along the corridor to 0.3 m: a bay off is 8 sigma away, the pairing is unique
+    estimates, cov, ids = _periodic(0.3)
+    pairs, _ = pair_landmarks(estimates, cov, ids, _across, 0.99, 3.0, unique=True)
+    assert pairs == [(6, 1), (7, 2), (8, 3), (9, 4)]
+    # known to 1.5 m: one bay on (or back) pairs all four too; without the test the
+    # pairing is taken, with it refused
+    estimates, cov, ids = _periodic(1.5)
+    pairs, _ = pair_landmarks(estimates, cov, ids, _across, 0.99, 3.0)
+    assert len(pairs) == 4
+    pairs, _ = pair_landmarks(estimates, cov, ids, _across, 0.99, 3.0, unique=True)
+    assert pairs == []
 
 
 def test_descriptors_and_distance_restrict_the_pairs():

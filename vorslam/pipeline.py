@@ -792,7 +792,8 @@ class SLAM:
             return agree is not False
 
         pairs, _ = pair_landmarks(est, joint, selected, compatible, cfg.fuse_gate_probability,
-                                  cfg.fuse_max_distance, self.config.association.jcbb_max_nodes)
+                                  cfg.fuse_max_distance, self.config.association.jcbb_max_nodes,
+                                  unique=cfg.fuse_unique)
         merged = resolve({dup: survivor for dup, survivor in pairs})
         return sorted(merged.items())
 

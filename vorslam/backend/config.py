@@ -216,6 +216,11 @@ class BackendConfig:
         3.0, unit="m", min=0.0,
         doc="landmarks farther apart than this in the graph's estimate are never fused "
             "(and not brought into the joint marginal)")
+    fuse_unique: bool = param(
+        True, unit="",
+        doc="an attempt's pairing is refused when another, in which no feature keeps its "
+            "partner, pairs as many (a periodic place the uncertainty cannot tell apart: "
+            "arches a bay apart)")
     fuse_max_landmarks: int = param(
         80, unit="landmarks", min=2,
         doc="at most this many landmarks (the nearest pairs first) go into one attempt's "

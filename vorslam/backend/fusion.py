@@ -32,8 +32,8 @@ Compatible = Callable[[int, int], bool]
 
 def pair_landmarks(estimates: np.ndarray, covariance: np.ndarray, ids: np.ndarray,
                    compatible: Compatible | None = None, gate_probability: float = 0.99,
-                   max_distance: float = float("inf"), max_nodes: int = 20000
-                   ) -> tuple[list[tuple[int, int]], float]:
+                   max_distance: float = float("inf"), max_nodes: int = 20000,
+                   unique: bool = False) -> tuple[list[tuple[int, int]], float]:
     """The jointly compatible pairs ``[(duplicate id, survivor id)]`` among landmarks.
 
     A pair is tested on the relative pose ``⊖f_survivor ⊕ f_duplicate`` (zero when the two
@@ -53,6 +53,9 @@ def pair_landmarks(estimates: np.ndarray, covariance: np.ndarray, ids: np.ndarra
             gates.
         max_distance: m; pairs farther apart in ``estimates`` are never paired.
         max_nodes: branch and bound's node limit.
+        unique: refuse the pairing (none is returned) when another one, in which no
+            landmark keeps its partner, pairs as many: a periodic place (arches a bay
+            apart) that the uncertainty cannot tell apart.
 
     Returns:
         The pairs, sorted, and their joint NIS (0 with none). A landmark is the duplicate
@@ -110,6 +113,13 @@ def pair_landmarks(estimates: np.ndarray, covariance: np.ndarray, ids: np.ndarra
         candidates.append(np.array([s for _, s in sorted(options)], dtype=int))
     pairs, nis, _, _ = branch_and_bound(candidates, nis_of, gate, max_nodes)
     pairs, nis = _extend(pairs, nis, candidates, nis_of, gate)
+    if unique and pairs:
+        partner = dict(pairs)
+        others = [c[c != partner[j]] if j in partner else c for j, c in enumerate(candidates)]
+        rival, rival_nis, _, _ = branch_and_bound(others, nis_of, gate, max_nodes)
+        rival, _ = _extend(rival, rival_nis, others, nis_of, gate)
+        if len(rival) >= len(pairs):
+            return [], 0.0
     out = sorted((int(ids[j]), int(ids[s])) for j, s in pairs)
     return out, (float(nis) if out else 0.0)
 
