@@ -277,3 +277,51 @@ def test_a_far_kidnap_joined_by_fixes_is_fused_onto_the_old_map(worlds_dir, tmp_
     # measured: 0.883 m and 43 duplicates without, 0.032 m and 5 with
     assert ate[False] > 0.5 and ate[True] < 0.1
     assert duplicates[False] > 30 and duplicates[True] < duplicates[False] / 5
+
+
+# --------------------------------------------------------------------------- the graph
+
+
+def _two_segment_graph():
+    """Segment 0: poses 0, 1 (held by the first pose's prior), landmarks 0 and 1 at
+    (2, 1) and (4, 1); segment 1: pose 2 under the weak segment prior, 0.4 m and 0.05 rad
+    off its true place (2, 0, 0), seeing corner (2, 1) again as landmark 2 and (4, 1) as
+    landmark 3 — with 2 mm noise, the graph's answer of its segment is off by the prior's
+    guess."""
+    from vorslam.backend import GraphBackend
+    from vorslam.geometry import relative
+
+    backend = GraphBackend()
+    cov = np.diag([1e-6, 1e-6, 1e-6])
+    truth = {0: np.array([0.0, 0.0, 0.0]), 1: np.array([1.0, 0.0, 0.0]),
+             2: np.array([2.0, 0.0, 0.0])}
+    corners = {0: np.array([2.0, 1.0, 0.5]), 1: np.array([4.0, 1.0, 2.0])}
+    backend.add_first_pose(0, truth[0])
+    backend.add_motion(1, truth[1], np.diag([1e-4, 1e-4, 1e-6]), truth[1])
+    for fid, corner in corners.items():
+        backend.add_landmark(fid, corner)
+        for node in (0, 1):
+            backend.add_observation(node, fid, relative(truth[node], corner), cov)
+    guess = truth[2] + np.array([0.4, -0.3, 0.05])
+    backend.add_segment_start(2, guess)
+    for fid, corner in ((2, corners[0]), (3, corners[1])):
+        backend.add_landmark(fid, compose(guess, relative(truth[2], corner)))
+        backend.add_observation(2, fid, relative(truth[2], corner), cov)
+    backend.update()
+    return backend, truth
+
+
+def test_fusion_factors_tie_the_segments_and_a_wrong_one_is_removed():
+    backend, truth = _two_segment_graph()
+    # the wrong pairing first: landmark 2 (corner (2, 1)) as corner (4, 1): the segment
+    # would have to be both 2 m on and where landmark 3 says; one of them is left strained
+    kept = backend.fuse([(2, 1), (3, 0)], reject_chi2=16.27)
+    assert not all(kept)
+    # the right pairs tie segment 1 to segment 0: its pose comes to the truth
+    backend, truth = _two_segment_graph()
+    assert np.hypot(*(backend.pose(2)[:2] - truth[2][:2])) > 0.4
+    kept = backend.fuse([(2, 0), (3, 1)], reject_chi2=16.27)
+    assert kept == [True, True]
+    assert np.allclose(backend.pose(2), truth[2], atol=5e-3)
+    assert backend.stats()["factors"]["fusion"] == 2
+    assert [c < 16.27 for _, _, c in backend.fusion_chi2()] == [True, True]
