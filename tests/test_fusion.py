@@ -179,13 +179,30 @@ def _config(fuse: bool, within: bool = False):
                                      "backend.fuse_within_segment": within})
 
 
+@pytest.fixture(scope="module")
+def kidnap(tmp_path_factory, worlds_dir):
+    """The tracking study's arched corridor, seed 1, 200 steps: kidnapped 2 m on and
+    turned 45° at step 75, σ = 0.5 m fixes in the first and last 20 % only."""
+    from vorslam.io.fixes import write_fixes
+    from vorslam.sim.simulate import FixModel, Kidnap, TimeWindow, simulate, write_simulation
+    from vorslam.sim.world import load_world
+
+    out = tmp_path_factory.mktemp("kidnap")
+    world = load_world(worlds_dir / "arched_corridor.geojson")
+    sim = simulate(world, 1, steps=200, kidnaps=[Kidnap(75, (2.0, 0.0, math.radians(45.0)))],
+                   fixes=FixModel(1.0, 0.5, outages=(TimeWindow(8.0, 24.0),)))
+    write_simulation(sim, out)
+    write_fixes(out / "fx.txt", sim.fixes)
+    return out, world
+
+
 @pytest.mark.slow
-def test_a_corridor_run_fuses_its_duplicates_and_only_true_ones(blackout, tmp_path):
-    """Within one segment too (backend.fuse_within_segment): the blackout's copies are
-    corners mapped again a few scans after they were first mapped."""
+def test_a_corridor_run_fuses_its_duplicates_and_only_true_ones(kidnap, tmp_path):
+    """Within one segment too (backend.fuse_within_segment): this run's copies are corners
+    mapped again a few scans after they were first mapped."""
     from vorslam.runner import run_log
 
-    sim, world = blackout
+    sim, world = kidnap
     runs = {}
     for fuse in (False, True):
         out = tmp_path / f"fuse_{fuse}"
@@ -193,12 +210,13 @@ def test_a_corridor_run_fuses_its_duplicates_and_only_true_ones(blackout, tmp_pa
                              fixes=sim / "fx.txt",
                              handle_sigterm=False)
     labels = _feature_labels(tmp_path / "fuse_True", sim, world)
-    before = _map_duplicates(tmp_path / "fuse_False", labels)
+    before = _map_duplicates(tmp_path / "fuse_False",
+                             _feature_labels(tmp_path / "fuse_False", sim, world))
     after = _map_duplicates(tmp_path / "fuse_True", labels)
     summary = runs[True].summary
     fused = summary["counts"]["fused"]
-    assert fused >= 4
-    assert after <= before - 4  # measured: 14 -> 8
+    assert fused >= 8
+    assert after <= before / 3  # measured: 15 -> 2, 11 fused
     # every fusion joined two copies of one true corner
     slam = runs[True].slam
     for dup, survivor in slam.fused_features().items():

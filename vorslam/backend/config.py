@@ -206,7 +206,7 @@ class BackendConfig:
         False, unit="",
         doc="also fuse two features of one segment that are one corner (a corner mapped "
             "again a few scans after it was first mapped; with fuse_segments). Off by "
-            "default: in the tracking study it fused 17 such pairs, none wrong, without "
+            "default: in the tracking study it fused 18 such pairs, none wrong, without "
             "moving the ATE, and on Intel 910 (9 fusions) the final error went from "
             "0.01674 to 0.01699 m")
     fuse_gate_probability: float = param(
