@@ -207,8 +207,8 @@ class BackendConfig:
         doc="also fuse two features of one segment that are one corner (a corner mapped "
             "again a few scans after it was first mapped; with fuse_segments). Off by "
             "default: in the tracking study it fused 18 such pairs, none wrong, without "
-            "moving the ATE, and on Intel 910 (9 fusions) the final error went from "
-            "0.01674 to 0.01699 m")
+            "moving the ATE, and on Intel 910 (9 fusions, before fuse_unique) the final "
+            "error went from 0.01674 to 0.01699 m")
     fuse_gate_probability: float = param(
         0.99, unit="", min=0.5, max=0.999999,
         doc="χ² probability of the fusion's individual and joint gates")
