@@ -766,14 +766,18 @@ class SLAM:
         cfg = self.config.backend
         back_end = self.back_end
         estimates = back_end.landmark_estimates(ids)
-        near = cKDTree(estimates[:, :2]).query_pairs(cfg.fuse_max_distance,
-                                                     output_type="ndarray")
+        tree = cKDTree(estimates[:, :2])
+        if since < 0:
+            near = tree.query_pairs(cfg.fuse_max_distance, output_type="ndarray").tolist()
+        else:  # only the features seen since: a long run's map is not searched each time
+            seen = np.flatnonzero([self.features[int(f)].last_seen > since for f in ids])
+            found = tree.query_ball_point(estimates[seen, :2], cfg.fuse_max_distance)
+            near = sorted({(min(i, j), max(i, j)) for i, others in zip(seen.tolist(), found,
+                                                                       strict=True)
+                           for j in others if j != i})
         rows = []
-        for i, j in near.tolist():
+        for i, j in near:
             a, b = sorted((int(ids[i]), int(ids[j])))
-            if since >= 0 and max(self.features[a].last_seen,
-                                  self.features[b].last_seen) <= since:
-                continue
             if self._may_fuse(a, b):
                 gap = float(np.hypot(*(estimates[i, :2] - estimates[j, :2])))
                 rows.append((gap, a, b))
