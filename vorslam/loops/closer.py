@@ -27,7 +27,9 @@ filtered pose and covariance, its points and the motion since the previous scan:
    robot should be loses to the right one. ICP (:mod:`scanmatch`) refines the chosen peak
    and gives the covariance.
 4. **Acceptance** only on: a score of at least ``min_score``; no other peak ranked within
-   ``max_ambiguity`` of it (look-alike places); a score that drops by more than
+   ``max_ambiguity`` of it (look-alike places); no distinct peak scoring more than
+   ``max_score_overturn`` times it by score alone (the prior chose a worse-fitting place:
+   the estimate has drifted); a score that drops by more than
    ``1 - max_flatness`` when the scan is shifted by ``flatness_shift`` in any direction
    (else a corridor: ``degenerate``); an ICP that is not degenerate, pairs at least
    ``min_points`` points and ``min_inlier_ratio`` of the scan with an RMS of at most
