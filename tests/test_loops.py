@@ -443,15 +443,18 @@ def test_a_higher_scoring_competitor_overturned_by_the_prior_refuses_the_loop():
     partial = np.concatenate([w for k, w in enumerate(walls) if k % 3 != 1])
     keyframe_points = np.vstack((scan, partial + [2.6, 0.0]))
 
-    def attempt(config: LoopConfig):
+    def attempt(config: LoopConfig, components=None):
         closer = LoopCloser(config)
+        closer.component_of = components
         closer.add_scan(0, np.zeros(3), np.eye(3) * 1e-6, keyframe_points, np.zeros(3),
                         np.eye(3) * 1e-6)
-        closer.add_scan(1, np.array([2.6, 0.0, 0.0]), np.eye(3) * 1e-6, scan,
-                        np.array([2.6, 0.0, 0.0]), np.eye(3) * 1e-6)
+        spread = np.diag([0.5**2, 0.5**2, 0.05**2])  # the window then reaches both copies
+        closer.add_scan(1, np.array([2.6, 0.0, 0.0]), spread, scan,
+                        np.array([2.6, 0.0, 0.0]), spread)
         assert closer.num_keyframes == 2
-        return closer._register(0, 1, np.array([2.55, 0.05, 0.0]),
-                                np.diag([0.5**2, 0.5**2, 0.05**2]), None)
+        if components is not None:  # through the closer's own choice of the prior
+            return closer._close_loops(1, spread, None)
+        return closer._register(0, 1, np.array([2.55, 0.05, 0.0]), spread, None)
 
     base = dataclasses.replace(LoopConfig(enabled=False), min_separation_steps=1,
                                min_separation_distance=0.0, keyframe_voxel=0.0,
@@ -463,3 +466,10 @@ def test_a_higher_scoring_competitor_overturned_by_the_prior_refuses_the_loop():
     assert accepted.score_ambiguity > 1.0
     assert attempt(dataclasses.replace(base, max_score_overturn=1.0)) == "overturned"
     assert LoopConfig().max_score_overturn == 1.0  # the default refuses it
+    # A loop that would join two map components ranks by score alone (join_prior_weight
+    # = 0): the whole copy, where the prior from a segment's dead reckoning means nothing.
+    searching = dataclasses.replace(base, enabled=True, max_candidates=1)
+    event = attempt(searching, components=lambda scan: 0)
+    assert event is not None and abs(event.relative[0] - 2.6) < 0.1, event
+    event = attempt(searching, components=lambda scan: scan)
+    assert event is not None and np.hypot(*event.relative[:2]) < 0.1, event

@@ -906,10 +906,10 @@ class LoopCloser:
         return SearchWindow(center=predicted, half_width=half), window_cov
 
     def _register(self, candidate: int, current: int, predicted: np.ndarray,
-                  cov: np.ndarray | None, sensor_origin: np.ndarray | None
-                  ) -> _Attempt | str:
+                  cov: np.ndarray | None, sensor_origin: np.ndarray | None,
+                  prior_weight: float | None = None) -> _Attempt | str:
         """Match the current keyframe's scan against the candidate's submap: the attempt,
-        or the failure reason."""
+        or the failure reason (peaks ranked with ``prior_weight``, default the config's)."""
         cfg = self.config
         cached = self._cached_submap(candidate, current)
         submap = cached[0]
@@ -943,7 +943,8 @@ class LoopCloser:
         offsets = relative(predicted, found.poses).reshape(-1, 3)
         distance_sq = np.einsum("pa,pa->p", offsets,
                                 np.linalg.solve(spread_window, offsets.T).T)
-        ranked = found.scores * np.exp(-0.5 * cfg.prior_weight * distance_sq)
+        weight = cfg.prior_weight if prior_weight is None else prior_weight
+        ranked = found.scores * np.exp(-0.5 * weight * distance_sq)
         order = np.argsort(-ranked, kind="stable")
         chosen = int(order[0])
         ambiguity = float(ranked[order[1]] / ranked[chosen]) if len(order) > 1 else 0.0
@@ -1010,7 +1011,13 @@ class LoopCloser:
         accepted: list[_Attempt] = []
         for candidate, predicted, cov in candidates:
             self._counts["attempted"] += 1
-            outcome = self._register(candidate, current, predicted, cov, sensor_origin)
+            prior_weight = cfg.prior_weight
+            if self.component_of is not None and (
+                    self.component_of(self._keyframes[candidate].index)
+                    != self.component_of(self._keyframes[current].index)):
+                prior_weight = cfg.join_prior_weight
+            outcome = self._register(candidate, current, predicted, cov, sensor_origin,
+                                     prior_weight)
             if isinstance(outcome, str):
                 self._failures[outcome] += 1
                 continue

@@ -185,6 +185,12 @@ class LoopConfig:
             "the segment lies; 1 = the first loop joins (the default: on MIT CSAIL and "
             "three perturbed copies 2 made the mean error worse, 0.27 -> 0.38 m, "
             "README 'Loops that join segments')")
+    join_prior_weight: float = param(
+        0.0, unit="", min=0.0,
+        doc="prior_weight of a loop that would tie two map components: the prediction of a "
+            "segment started by a tracking loss is where dead reckoning left it (MIT CSAIL, "
+            "perturbed copy 1: 3 m and 30 deg off), and a prior from it picks the look-alike "
+            "place beside it (0 = the peaks ranked by score alone)")
     join_max_ambiguity: float = param(
         1.0, unit="", min=0.0, max=1.0,
         doc="a loop that would tie two map components is refused as 'ambiguous' when a "
