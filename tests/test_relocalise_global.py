@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from carmen_split import second_half
 
 from vorslam.config import Config, with_overrides
 from vorslam.io.results import read_csv_columns
@@ -127,19 +128,6 @@ def test_the_arched_corridor_makes_no_wrong_join(worlds_dir, tmp_path, seed, ste
         assert counters.get("relocalised", 0) == 0
 
 
-def _second_half(log, first: int, out):
-    head, body, scans = [], [], 0
-    for line in log.read_text().splitlines(True):
-        if line.startswith(("#", "PARAM")):
-            head.append(line)
-            continue
-        scans += line.startswith("ROBOTLASER1")
-        if scans > first:
-            body.append(line)
-    out.write_text("".join(head + body))
-    return out
-
-
 def _two_sessions(worlds_dir, tmp_path, session_scans: int, split: int = 100,
                   offset=KIDNAP_BACK):
     """The office floor's first ``split`` scans make a map; the second session's log starts
@@ -149,7 +137,7 @@ def _two_sessions(worlds_dir, tmp_path, session_scans: int, split: int = 100,
     sim = tmp_path / "sim"
     if not sim.exists():
         _simulate(worlds_dir, "office_loop", 2, split + 80, split, offset, out=sim)
-    second_log = _second_half(sim / "log.clf", split, tmp_path / "second.clf")
+    second_log = second_half(sim / "log.clf", split, tmp_path / "second.clf")
     truth = read_tum(sim / "groundtruth.tum")
     at = dict(zip(truth.stamps, truth.poses, strict=True))
     config = _config(None, **{"backend.relocalise_session_scans": session_scans})

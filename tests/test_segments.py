@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
+from carmen_split import second_half
 
 from vorslam.alignment import AlignmentConfig
 from vorslam.config import Config, with_overrides
@@ -289,21 +289,6 @@ def test_a_resumed_run_with_fixes_and_a_segment_continues_exactly(worlds_dir, tm
     assert json.dumps(whole.summary["segments"]) == json.dumps(resumed.summary["segments"])
 
 
-def _second_half(log: Path, first: int, out: Path) -> Path:
-    """The CARMEN log from its ``first``-th scan on (header and PARAM lines kept): what a
-    second session driving on from there records; odometry stays in the log's frame."""
-    head, body, scans = [], [], 0
-    for line in log.read_text().splitlines(True):
-        if line.startswith(("#", "PARAM")):
-            head.append(line)
-            continue
-        scans += line.startswith("ROBOTLASER1")
-        if scans > first:
-            body.append(line)
-    out.write_text("".join(head + body))
-    return out
-
-
 @pytest.mark.slow
 def test_a_second_session_continues_the_saved_map(worlds_dir, tmp_path):
     from vorslam.sim.simulate import simulate, write_simulation
@@ -315,7 +300,7 @@ def test_a_second_session_continues_the_saved_map(worlds_dir, tmp_path):
     state = tmp_path / "first.npz"
     first = run_log(sim / "log.clf", tmp_path / "first", config, stop_after=100, save=state,
                     handle_sigterm=False)
-    second_log = _second_half(sim / "log.clf", 100, tmp_path / "second.clf")
+    second_log = second_half(sim / "log.clf", 100, tmp_path / "second.clf")
     second = run_log(second_log, tmp_path / "second", config, map_state=state,
                      save=tmp_path / "merged.npz", handle_sigterm=False)
     summary = second.summary
