@@ -325,3 +325,34 @@ def test_read_tum_and_errors(tmp_path) -> None:
     path.write_text("0.5 1 2 0 0 0 0\n")
     with pytest.raises(LogFormatError, match=r"trajectory\.tum:1: expected 8 columns"):
         read_tum(path)
+
+
+def test_compiled_ray_marks_equal_the_array_formula() -> None:
+    """The compiled ray marking sets exactly the cells of the array formula it replaced,
+    floor((origin + k step unit) / resolution) per axis, on random rays (bit for bit: a
+    fused multiply-add would move samples that lie on a cell boundary)."""
+    from vorslam._grid_kernel import mark_free
+
+    rng = np.random.default_rng(7)
+    resolution, step = 0.05, 0.025
+    for _ in range(20):
+        origin = rng.uniform(-30.0, 30.0, 2)
+        ends = origin + rng.uniform(-12.0, 12.0, (181, 2))
+        delta = ends - origin
+        length = np.hypot(delta[:, 0], delta[:, 1])
+        unit = delta / np.maximum(length, 1e-12)[:, None]
+        samples = np.maximum(np.ceil((length - 0.5 * resolution) / step), 0).astype(np.int64)
+        ray = np.repeat(np.arange(len(ends)), samples)
+        first = np.cumsum(samples) - samples
+        t = (np.arange(int(samples.sum())) - np.repeat(first, samples)) * step
+        cells = np.stack([np.floor((origin[a] + t * unit[ray, a]) / resolution)
+                          for a in (0, 1)], axis=1).astype(np.int64)
+        corners = np.floor(np.vstack((origin, ends)) / resolution).astype(np.int64)
+        low, high = corners.min(axis=0), corners.max(axis=0)
+        width = int(high[0] - low[0]) + 1
+        expected = np.zeros(width * (int(high[1] - low[1]) + 1), dtype=bool)
+        expected[(cells[:, 1] - low[1]) * width + (cells[:, 0] - low[0])] = True
+        marks = np.zeros_like(expected)
+        mark_free(float(origin[0]), float(origin[1]), unit, samples, step, resolution,
+                  int(low[0]), int(low[1]), width, marks)
+        np.testing.assert_array_equal(marks, expected)

@@ -167,16 +167,7 @@ class OccupancyGridBuilder:
         step = 0.5 * self.resolution
         # samples at t = 0, step, 2 step, ... short of the end point's own cell
         samples = np.maximum(np.ceil((length - 0.5 * self.resolution) / step), 0).astype(np.int64)
-        total = int(samples.sum())
-        ray = np.repeat(np.arange(len(ends)), samples)
-        first = np.cumsum(samples) - samples
-        t = (np.arange(total) - np.repeat(first, samples)) * step
         unit = delta / np.maximum(length, 1e-12)[:, None]
-        # Per axis (the same arithmetic as on (M, 2) arrays, without the copies).
-        free_cells = np.empty((total, 2), dtype=np.int64)
-        for axis in (0, 1):
-            free_cells[:, axis] = np.floor((origin[axis] + t * unit[ray, axis])
-                                           / self.resolution)
         end_cells = self._cells(ends[hit])
         # Every ray sample lies on the segment from the origin to its (clipped) end point,
         # at least half a cell short of it, and floor is monotonic: the cells of the origin
@@ -192,7 +183,10 @@ class OccupancyGridBuilder:
         hit_mark = np.zeros(box_cells, dtype=bool)
         hit_mark[(end_cells[:, 1] - low[1]) * box_width + (end_cells[:, 0] - low[0])] = True
         free_mark = np.zeros(box_cells, dtype=bool)
-        free_mark[(free_cells[:, 1] - low[1]) * box_width + (free_cells[:, 0] - low[0])] = True
+        from vorslam._grid_kernel import mark_free
+
+        mark_free(float(origin[0]), float(origin[1]), np.ascontiguousarray(unit), samples,
+                  step, self.resolution, int(low[0]), int(low[1]), box_width, free_mark)
         free_mark &= ~hit_mark
         width = self._log_odds.shape[1]
 
