@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.stats import chi2
 
 from vorslam.association.jcbb import branch_and_bound
+from vorslam.chi2 import chi2_ppf
 from vorslam.ekf import EKF, subtract_outer
 from vorslam.geometry import compose, compose_jacobians, compose_with_covariance, wrap_angle
 
@@ -129,7 +129,7 @@ def _stack(global_map: EKF, local_map: EKF) -> tuple[np.ndarray, np.ndarray]:
 @functools.lru_cache(maxsize=1024)
 def _chi2_gate(probability: float, dof: int) -> float:
     """``chi²(dof)``'s ``probability`` quantile (JCBB asks for it at every node)."""
-    return float(chi2.ppf(probability, dof))
+    return chi2_ppf(probability, dof)
 
 
 def _candidates(x: np.ndarray, P: np.ndarray, n: int, m: int, global_ids: np.ndarray,

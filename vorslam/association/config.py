@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
+from vorslam.chi2 import chi2_ppf
 from vorslam.params import param
 
 
@@ -50,12 +50,12 @@ class AssociationConfig:
 
     def gate(self) -> float:
         """The individual Mahalanobis gate ``chi²(3, gate_probability)``."""
-        return float(chi2.ppf(self.gate_probability, 3))
+        return chi2_ppf(self.gate_probability, 3)
 
     def distinct_gate(self) -> float:
         """The position gate ``chi²(2, new_feature_probability)`` of the distinctness test."""
-        return float(chi2.ppf(self.new_feature_probability, 2))
+        return chi2_ppf(self.new_feature_probability, 2)
 
     def joint_gate(self, dof: int) -> float:
         """The joint-compatibility gate ``chi²(dof, gate_probability)``."""
-        return float(chi2.ppf(self.gate_probability, dof))
+        return chi2_ppf(self.gate_probability, dof)

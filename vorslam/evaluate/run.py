@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
+from vorslam.chi2 import chi2_ppf
 from vorslam.errors import VorSLAMError
 from vorslam.evaluate.association import (
     AssociationAccuracy,
@@ -52,7 +52,7 @@ class Consistency:
     def as_dict(self) -> dict[str, Any]:
         """Plain-JSON form: mean, median, fraction inside the 95 % band of χ²(3)."""
         finite = self.nees[np.isfinite(self.nees)]
-        low, high = chi2.ppf([0.025, 0.975], 3)
+        low, high = chi2_ppf(0.025, 3), chi2_ppf(0.975, 3)
         return {
             "nees_mean": float(finite.mean()) if len(finite) else None,
             "nees_median": float(np.median(finite)) if len(finite) else None,
