@@ -126,6 +126,8 @@ class GraphBackend:
         self.retracted: list[tuple[int, int]] = []
         self._final_graph_error: float | None = None
         self.has_fix_frame = False
+        # (graph version, Bayes tree) of the final answer's marginals (see _marginals).
+        self._marginals_cache: tuple[tuple, gtsam.ISAM2] | None = None
 
     def _new_isam(self) -> None:
         self.isam = _isam(self.config.relinearize_threshold, self.config.relinearize_skip)
@@ -482,10 +484,20 @@ class GraphBackend:
 
     def _marginals(self) -> gtsam.ISAM2:
         """A Bayes tree of the whole graph linearized at the current answer, for marginal
-        covariances (iSAM2 by QR: ``gtsam.Marginals`` only factorizes by Cholesky)."""
+        covariances (iSAM2 by QR: ``gtsam.Marginals`` only factorizes by Cholesky).
+
+        Kept while the graph and the answer stay the same (the end of a run asks for the
+        poses' and then the landmarks' marginals of the final answer: one tree, not two)."""
+        version = (len(self._log_int), len(self._factors), len(self._removed),
+                   id(self.final))
+        cached = self._marginals_cache
+        if cached is not None and cached[0] == version and self.final is not None:
+            return cached[1]
         isam = _isam(self.config.relinearize_threshold)
         isam.update(self._active_graph(), self._as_values(self._all()))
+        self._marginals_cache = (version, isam) if self.final is not None else None
         return isam
+
 
     # ------------------------------------------------------------------ final solve
 
