@@ -167,6 +167,28 @@ def test_a_replayed_state_gives_the_same_estimates():
     np.testing.assert_array_equal(copy.poses(), backend.poses())
 
 
+def test_the_tree_finish_released_is_rebuilt_identical_on_use():
+    """finish() frees the online iSAM2 (memory for the batch solves); a later use rebuilds
+    it from the log: the same estimates bit for bit, then the same after a further update,
+    and the back end's own counts untouched by the replay."""
+    backend, _, _ = build(np.random.default_rng(7), noise=1.0)
+    backend.close_loops([(0, 31, np.array([0.0, -0.5, 0.0]), np.eye(3) * 1e-3)])
+    twin = GraphBackend.from_state_dict(backend.state_dict(), BackendConfig())
+    online = gtsam.utilities.extractPose2(backend.isam.calculateEstimate())
+    backend.finish()
+    assert backend._isam is None
+    counts, factors = dict(backend.counts), dict(backend._factors)
+    rebuilt = gtsam.utilities.extractPose2(backend.isam.calculateEstimate())
+    np.testing.assert_array_equal(rebuilt, online)
+    assert backend.counts == counts and backend._factors == factors
+    for b in (backend, twin):
+        b.add_motion(32, np.array([0.1, 0.0, 0.0]), np.eye(3) * 1e-4, np.zeros(3))
+        b.update()
+    np.testing.assert_array_equal(
+        gtsam.utilities.extractPose2(backend.isam.calculateEstimate()),
+        gtsam.utilities.extractPose2(twin.isam.calculateEstimate()))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("world", "method", "steps"), [
     ("arched_corridor.geojson", "vorslam", 160), ("square_room.geojson", "nn", None)])

@@ -51,6 +51,7 @@ from gtsam.symbol_shorthand import L, X
 
 from vorslam.backend.config import BackendConfig
 from vorslam.factors import fix_factor, robust_kernel, tangent_covariance
+from vorslam.memory import release_free_heap
 
 # Kinds of factor (``stats["factors"]`` keys).
 PRIOR = 0
@@ -130,11 +131,46 @@ class GraphBackend:
         self._marginals_cache: tuple[tuple, gtsam.ISAM2] | None = None
 
     def _new_isam(self) -> None:
-        self.isam = _isam(self.config.relinearize_threshold, self.config.relinearize_skip)
+        self._isam: gtsam.ISAM2 | None = _isam(self.config.relinearize_threshold,
+                                               self.config.relinearize_skip)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending: list[_Factor] = []
         self._remove: list[int] = []
+
+    @property
+    def isam(self) -> gtsam.ISAM2:
+        """The online iSAM2 (rebuilt from the operation log if :meth:`finish` released it)."""
+        if self._isam is None:
+            self._rebuild_isam()
+        return self._isam
+
+    def _rebuild_isam(self) -> None:
+        """A fresh iSAM2 from the log, the back end's bookkeeping left as it is (the replay
+        registers every logged factor again; the final solve's removals are not logged)."""
+        kept = (self._factors, self._removed, dict(self.counts), self.update_ms,
+                self.has_fix_frame)
+        self._factors, self._removed, self.update_ms = {}, {}, []
+        self._new_isam()
+        self._replay(np.asarray(self._log_int, dtype=np.int64).reshape(-1, 4),
+                     np.asarray(self._log_float, dtype=float).reshape(-1, 12))
+        (self._factors, self._removed, self.counts, self.update_ms,
+         self.has_fix_frame) = kept
+
+    def _replay(self, log_int: np.ndarray, log_float: np.ndarray) -> None:
+        """Apply logged operations ``(K, 4)`` / ``(K, 12)`` to iSAM2 (without logging them)."""
+        for (op, kind, key1, key2), data in zip(log_int, log_float, strict=True):
+            op, kind, key1, key2 = int(op), int(kind), int(key1), int(key2)
+            if op == _OP_VALUE:
+                self._values.insert(key1, gtsam.Pose2(*data[:3]))
+                self.has_fix_frame |= key1 == FIX_FRAME
+            elif op == _OP_FACTOR:
+                self._push_factor(_Factor(kind, key1, key2, data[:3].copy(),
+                                          data[3:].reshape(3, 3).copy()))
+            elif op == _OP_REMOVE:
+                self._remove.append(key1)
+            else:
+                self._run_update(key1, bool(key2))
 
     # ------------------------------------------------------------------ building
 
@@ -498,7 +534,6 @@ class GraphBackend:
         self._marginals_cache = (version, isam) if self.final is not None else None
         return isam
 
-
     # ------------------------------------------------------------------ final solve
 
     def _active_graph(self, robust_loops: bool = True) -> gtsam.NonlinearFactorGraph:
@@ -531,6 +566,12 @@ class GraphBackend:
         if not self.node_scan:
             return
         incremental = self.isam.calculateEstimate()
+        # The online tree is not needed for the answer any more: its memory (~130 MB at the
+        # whole Intel log's 13631 nodes) is freed before the batch solves and the marginals
+        # build theirs. A later use rebuilds it from the log (the same operations in the
+        # same order give the same tree).
+        self._isam = None
+        release_free_heap()
         best = incremental
         if self.config.final_solve:
             candidate = self._batch_solve(self._batch_solve(incremental, robust_loops=False))
@@ -566,7 +607,10 @@ class GraphBackend:
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, params)
         solved = optimizer.optimize()
         self.counts["final_solve_iterations"] += int(optimizer.iterations())
-        return solved if graph.error(solved) < graph.error(start) else start
+        better = graph.error(solved) < graph.error(start)
+        del optimizer, graph
+        release_free_heap()  # the solve's ~50 MB of factorization, before the next one
+        return solved if better else start
 
     def _retract(self, estimate: gtsam.Values) -> bool:
         """Remove the corner factors that fail ``retract_chi2`` at ``estimate`` (never a
@@ -642,18 +686,7 @@ class GraphBackend:
         backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2)
         log_int = np.asarray(state["log_int"], dtype=np.int64).reshape(-1, 4)
         log_float = np.asarray(state["log_float"], dtype=float).reshape(-1, 12)
-        for (op, kind, key1, key2), data in zip(log_int, log_float, strict=True):
-            op, kind, key1, key2 = int(op), int(kind), int(key1), int(key2)
-            if op == _OP_VALUE:
-                backend._values.insert(key1, gtsam.Pose2(*data[:3]))
-                backend.has_fix_frame |= key1 == FIX_FRAME
-            elif op == _OP_FACTOR:
-                backend._push_factor(_Factor(kind, key1, key2, data[:3].copy(),
-                                             data[3:].reshape(3, 3).copy()))
-            elif op == _OP_REMOVE:
-                backend._remove.append(key1)
-            else:
-                backend._run_update(key1, bool(key2))
+        backend._replay(log_int, log_float)
         backend._log_int = [tuple(int(v) for v in row) for row in log_int]
         backend._log_float = [row.copy() for row in log_float]
         backend.node_scan = [int(v) for v in state["node_scan"]]
