@@ -1,15 +1,20 @@
 """Loops that would tie two map components (a segment after a tracking loss and the older
 map) wait for confirmation: a second loop, from a current keyframe far enough along the
 path, must put the segment at the same place; a look-alike placement is dropped, and a
-placement another peak scores nearly as well is refused."""
+placement another peak scores nearly as well is refused. And the loop window's width follows
+the prediction source."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from vorslam.config import preset, with_overrides
 from vorslam.geometry import compose, relative
 from vorslam.loops import LoopCloser, LoopConfig
 from vorslam.loops.closer import _Attempt
+from vorslam.pipeline import SLAM
+from vorslam.sim import load_world, simulate
 
 FIRST_OF_SEGMENT = 40  # scans from here on belong to the new segment (component 1)
 CONFIRMING = LoopConfig(enabled=False, join_confirmations=2, join_max_ambiguity=0.9)
@@ -109,3 +114,20 @@ def test_held_joins_survive_a_saved_state():
     out = restored._confirm_joins([join_attempt(restored, 24, 64, RIGHT)])
     assert [(a.keyframe, a.current) for a in out[:1]] == [(held[0].keyframe, held[0].current)]
     assert restored.stats["joins_conflicting"] == 1
+
+
+@pytest.mark.parametrize(("source", "scale"), [("odometry", 4.0), ("scanmatch", 9.0)])
+def test_the_loop_window_is_wider_when_laser_odometry_predicts(worlds_dir, source, scale):
+    # Laser odometry's per-step covariance misses its biases on real logs: its windows are
+    # sized by search_covariance_scale_laser; wheel odometry's by search_covariance_scale.
+    sim = simulate(load_world(worlds_dir / "square_room.geojson"), np.random.default_rng(1),
+                   steps=30)
+    config = with_overrides(preset("default"), {"pipeline.predict_source": source})
+    assert (config.loops.search_covariance_scale,
+            config.loops.search_covariance_scale_laser) == (4.0, 9.0)
+    slam = SLAM(config, simulated=True)
+    for scan in sim.scans:
+        slam.step(scan)
+    assert slam.predict_source == source
+    assert slam.loops.laser_prediction == (source == "scanmatch")
+    assert slam.loops.covariance_scale == scale

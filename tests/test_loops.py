@@ -443,9 +443,10 @@ def test_a_higher_scoring_competitor_overturned_by_the_prior_refuses_the_loop():
     partial = np.concatenate([w for k, w in enumerate(walls) if k % 3 != 1])
     keyframe_points = np.vstack((scan, partial + [2.6, 0.0]))
 
-    def attempt(config: LoopConfig, components=None):
+    def attempt(config: LoopConfig, components=None, laser: bool = True):
         closer = LoopCloser(config)
         closer.component_of = components
+        closer.laser_prediction = laser
         closer.add_scan(0, np.zeros(3), np.eye(3) * 1e-6, keyframe_points, np.zeros(3),
                         np.eye(3) * 1e-6)
         spread = np.diag([0.5**2, 0.5**2, 0.05**2])  # the window then reaches both copies
@@ -465,6 +466,9 @@ def test_a_higher_scoring_competitor_overturned_by_the_prior_refuses_the_loop():
     assert abs(accepted.relative[0] - 2.6) < 0.1, accepted.relative
     assert accepted.score_ambiguity > 1.0
     assert attempt(dataclasses.replace(base, max_score_overturn=1.0)) == "overturned"
+    # Only with laser odometry: wheel odometry's covariance makes the prior trustworthy.
+    kept = attempt(dataclasses.replace(base, max_score_overturn=1.0), laser=False)
+    assert not isinstance(kept, str), kept
     assert LoopConfig().max_score_overturn == 1.0  # the default refuses it
     # A loop that would join two map components ranks by score alone (join_prior_weight
     # = 0): the whole copy, where the prior from a segment's dead reckoning means nothing.

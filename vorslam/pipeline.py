@@ -1060,6 +1060,7 @@ class SLAM:
         setting = self.config.loops.keyframe_registration
         self.loops.register_keyframes = self._smoothing and (
             setting == "on" or (setting == "auto" and self.predict_source == "odometry"))
+        self.loops.laser_prediction = self.predict_source == "scanmatch"
         try:
             event = self.loops.add_scan(scan.index, self._graph_pose, self._graph_cov,
                                         points_robot, self._last_increment,

@@ -21,15 +21,17 @@ filtered pose and covariance, its points and the motion since the previous scan:
    ``submap_keyframes`` chain neighbours each side, in the candidate's frame. A correlative
    search (:mod:`vorslam.loops.search`) over the window ``prediction ± sqrt((search_sigmas
    · σ)² + margin²)`` (capped; σ from the relative covariance times
-   ``search_covariance_scale``) finds the distinct peaks of the score; each is ranked by
-   its score times the prior ``exp(-prior_weight · d² / 2)`` (``d²``: its squared
-   Mahalanobis distance from the prediction), so a look-alike place far from where the
+   ``search_covariance_scale``, or ``search_covariance_scale_laser`` when the caller says
+   laser odometry predicts, :attr:`LoopCloser.laser_prediction`) finds the distinct peaks
+   of the score; each is ranked by its score times the prior
+   ``exp(-prior_weight · d² / 2)`` (``d²``: its squared Mahalanobis distance from the
+   prediction), so a look-alike place far from where the
    robot should be loses to the right one. ICP (:mod:`scanmatch`) refines the chosen peak
    and gives the covariance.
 4. **Acceptance** only on: a score of at least ``min_score``; no other peak ranked within
-   ``max_ambiguity`` of it (look-alike places); no distinct peak scoring more than
-   ``max_score_overturn`` times it by score alone (the prior chose a worse-fitting place:
-   the estimate has drifted); a score that drops by more than
+   ``max_ambiguity`` of it (look-alike places); with laser odometry, no distinct peak
+   scoring more than ``max_score_overturn`` times it by score alone (the prior chose a
+   worse-fitting place: the estimate has drifted); a score that drops by more than
    ``1 - max_flatness`` when the scan is shifted by ``flatness_shift`` in any direction
    (else a corridor: ``degenerate``); an ICP that is not degenerate, pairs at least
    ``min_points`` points and ``min_inlier_ratio`` of the scan with an RMS of at most
@@ -265,6 +267,11 @@ class LoopCloser:
         # Whether a new keyframe is registered against the previous one for the back end
         # (set by the caller: only when its motion does not come from the laser already).
         self.register_keyframes = False
+        # Whether laser odometry predicts the motion the closer is given (set by the caller):
+        # its per-step covariance misses its biases, so the windows are wider
+        # (search_covariance_scale_laser) and a prior from it may not overturn the score
+        # (max_score_overturn).
+        self.laser_prediction = False
         # Which map component (vorslam.recovery: segments tied by joins) a scan index belongs
         # to, set by a caller whose map has segments; loops between two components wait in
         # _pending_joins until confirmed (join_confirmations).
@@ -285,6 +292,13 @@ class LoopCloser:
     def num_keyframes(self) -> int:
         """Keyframes made so far."""
         return len(self._keyframes)
+
+    @property
+    def covariance_scale(self) -> float:
+        """The factor on a relative covariance before it sizes a search window."""
+        cfg = self.config
+        return (cfg.search_covariance_scale_laser if self.laser_prediction
+                else cfg.search_covariance_scale)
 
     def keyframe_poses(self) -> np.ndarray:
         """``(K, 3)`` keyframe poses, world frame (after the back end when it ran)."""
@@ -593,7 +607,7 @@ class LoopCloser:
         innovation = relative(guess, result.pose)
         frame = np.eye(3)
         frame[:2, :2] = rotation(-guess[2])
-        spread = frame @ (cfg.search_covariance_scale * guess_cov + covariance) @ frame.T
+        spread = frame @ (self.covariance_scale * guess_cov + covariance) @ frame.T
         if float(innovation @ np.linalg.solve(spread, innovation)) > cfg.consistency_gate:
             self._counts["keyframe_registrations_failed"] += 1
             return
@@ -649,7 +663,7 @@ class LoopCloser:
         """:meth:`_uncertainty` of a relative covariance whose window is capped in every
         direction (beyond it the graph's estimate no longer matters)."""
         cfg = self.config
-        sigmas = max(cfg.search_sigmas, 1e-9) * math.sqrt(max(cfg.search_covariance_scale,
+        sigmas = max(cfg.search_sigmas, 1e-9) * math.sqrt(max(self.covariance_scale,
                                                              1e-12))
         return float(self._uncertainty(np.diag([(cfg.max_search_xy / sigmas) ** 2] * 2
                                                + [(cfg.max_search_theta / sigmas) ** 2])))
@@ -828,7 +842,7 @@ class LoopCloser:
             if cov is None:
                 sigma = math.inf
             else:
-                sigma = math.sqrt(cfg.search_covariance_scale
+                sigma = math.sqrt(self.covariance_scale
                                   * max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0))
             allowance = min(cfg.search_sigmas * sigma + cfg.search_margin_xy,
                             cfg.max_search_xy)
@@ -899,7 +913,7 @@ class LoopCloser:
         if cov is None:
             window_cov = np.diag((caps / max(cfg.search_sigmas, 1e-9)) ** 2)
         else:
-            window_cov = (cfg.search_covariance_scale * cov
+            window_cov = (self.covariance_scale * cov
                           + np.diag((margins / max(cfg.search_sigmas, 1e-9)) ** 2))
         half = np.minimum(cfg.search_sigmas * np.sqrt(np.diag(window_cov)), caps)
         half = np.maximum(half, [cfg.search_resolution, cfg.search_resolution, 0.0])
@@ -954,7 +968,8 @@ class LoopCloser:
             return "ambiguous"
         score_ambiguity = float(np.max(np.delete(found.scores, chosen), initial=0.0)
                                 / found.scores[chosen])
-        if cfg.max_score_overturn > 0.0 and score_ambiguity > cfg.max_score_overturn:
+        if (self.laser_prediction and cfg.max_score_overturn > 0.0
+                and score_ambiguity > cfg.max_score_overturn):
             return "overturned"
         if cfg.max_flatness < 1.0 and self._flatness(field, source, found.poses[chosen],
                                                      found.scores[chosen]) >= cfg.max_flatness:

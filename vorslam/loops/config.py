@@ -77,9 +77,14 @@ class LoopConfig:
     search_covariance_scale: float = param(
         4.0, unit="", min=0.0,
         doc="the relative pose's covariance is multiplied by this before it sizes the "
-            "window and the consistency gate (for odometry errors its covariance misses: "
-            "on real logs laser odometry drifts by more than its per-step covariance says, "
-            "from biases no per-step model sees; 4 = twice the std)")
+            "window and the consistency gate (for odometry errors its covariance misses; "
+            "4 = twice the std) ...")
+    search_covariance_scale_laser: float = param(
+        9.0, unit="", min=0.0,
+        doc="... and this when laser odometry predicts: on real logs it drifts by more than "
+            "its per-step covariance says, from biases no per-step model sees (9 = three "
+            "times the std: with 4 the true pose of MIT CSAIL's long loops lay outside the "
+            "window, 3.4 m and 13 deg from a prediction whose window reached 2.1 m)")
     search_margin_xy: float = param(0.3, unit="m", min=0.0,
                                     doc="translation added to the search half-width")
     search_margin_theta: float = param(math.radians(3.0), unit="rad", min=0.0,
@@ -125,11 +130,12 @@ class LoopConfig:
             "of the best (equal pilasters, a featureless corridor)")
     max_score_overturn: float = param(
         1.0, unit="", min=0.0,
-        doc="reject 'overturned': a distinct peak scores more than this times the chosen "
-            "one by score alone, the prior having ranked the chosen first (0 = no test; "
-            "1 = a higher-scoring competitor refuses the loop: on a perturbed copy of MIT "
-            "CSAIL such loops were 2.9 m and 0.9 m off along corridors, and the run went "
-            "0.79 -> 0.037 m; no simulated run changed)")
+        doc="when laser odometry predicts, reject 'overturned': a distinct peak scores more "
+            "than this times the chosen one by score alone, the prior having ranked the "
+            "chosen first (0 = no test; 1 = a higher-scoring competitor refuses the loop: on "
+            "a perturbed copy of MIT CSAIL such loops were 2.9 m and 0.9 m off along "
+            "corridors, and the run went 0.79 -> 0.037 m). Not with wheel odometry, whose "
+            "covariance the prior can trust: on the loop world it refused right loops")
     ambiguity_distance: float = param(
         0.5, unit="m", min=0.0, doc="a competitor is distinct when farther than this ...")
     ambiguity_angle: float = param(math.radians(10.0), unit="rad", min=0.0,
