@@ -88,6 +88,15 @@ def test_a_placement_another_peak_scores_nearly_as_well_is_refused():
     assert closer.stats["failures"]["ambiguous"] == 1
 
 
+def test_the_ambiguity_test_works_without_confirmation():
+    closer = straight_closer(LoopConfig(enabled=False, join_max_ambiguity=0.9))
+    clear = join_attempt(closer, 8, 48, RIGHT)
+    assert closer._confirm_joins([clear]) == [clear]
+    assert closer._confirm_joins([join_attempt(closer, 12, 52, RIGHT,
+                                               score_ambiguity=0.95)]) == []
+    assert closer.stats["joins_ambiguous"] == 1 and closer._pending_joins == []
+
+
 def test_loops_within_one_component_and_single_loop_joins_pass_at_once():
     closer = straight_closer(CONFIRMING)
     inside = join_attempt(closer, 44, 72, np.zeros(3))

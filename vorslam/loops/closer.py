@@ -1098,7 +1098,8 @@ class LoopCloser:
         then goes in with every held loop that agrees, and the held ones that do not are
         dropped (``joins_conflicting``). Unconfirmed joining loops are held."""
         cfg = self.config
-        if self.component_of is None or cfg.join_confirmations <= 1:
+        if self.component_of is None or (cfg.join_confirmations <= 1
+                                         and cfg.join_max_ambiguity >= 1.0):
             return attempts
         component_of = self.component_of
 
@@ -1130,6 +1131,9 @@ class LoopCloser:
             if attempt.score_ambiguity >= cfg.join_max_ambiguity:
                 self._failures["ambiguous"] += 1
                 self._counts["joins_ambiguous"] += 1
+                continue
+            if cfg.join_confirmations <= 1:
+                out.append(attempt)
                 continue
             rivals = [p for p in self._pending_joins if pair(p) == key]
             agreeing = [p for p in rivals if self._joins_agree(p, attempt)]
