@@ -1096,7 +1096,8 @@ class LoopCloser:
         and a loop tying two components once ``join_confirmations`` loops from current
         keyframes ``join_confirm_distance`` apart agree with it (:meth:`_joins_agree`); it
         then goes in with every held loop that agrees, and the held ones that do not are
-        dropped (``joins_conflicting``). Unconfirmed joining loops are held."""
+        dropped (``joins_conflicting``). Unconfirmed joining loops are held; a joining loop
+        a competitor scores ``join_max_ambiguity`` of by score alone is refused."""
         cfg = self.config
         if self.component_of is None or (cfg.join_confirmations <= 1
                                          and cfg.join_max_ambiguity >= 1.0):
