@@ -35,14 +35,7 @@ WORLDS = Path(__file__).resolve().parents[1] / "data" / "worlds"
 
 def settings() -> GlobalSearch:
     """The global search's settings from the back end's defaults."""
-    cfg = BackendConfig()
-    return GlobalSearch(resolution=cfg.relocalise_global_resolution,
-                        sigma=cfg.relocalise_global_resolution,
-                        angle_step=cfg.relocalise_global_angle_step,
-                        margin=cfg.relocalise_global_margin,
-                        candidates=cfg.relocalise_global_candidates,
-                        min_score=cfg.relocalise_global_min_score,
-                        max_cells=cfg.relocalise_global_max_cells)
+    return GlobalSearch.from_backend(BackendConfig())
 
 
 def main() -> None:

@@ -641,18 +641,23 @@ class SLAM:
         points = points[np.hypot(*(points - pose[:2]).T) <= radius]
         return inverse_transform_points(pose, points) if len(points) else None
 
+    def _merge_feature_info(self, duplicate: int, survivor: int) -> None:
+        """Feature ``duplicate`` is one with ``survivor`` (fusion, map joining): its record
+        goes, its opening angle, observation count and first/last sighting join the
+        survivor's."""
+        info = self.features.pop(duplicate, None)
+        keep = self.features.get(survivor)
+        if info is not None and keep is not None:
+            keep.fuse_angle(info.angle, info.angle_var)
+            keep.observations += info.observations
+            keep.created = min(keep.created, info.created)
+            keep.last_seen = max(keep.last_seen, info.last_seen)
+
     def _global_search(self):
         """The global search's settings (``backend.relocalise_global_*``)."""
         from vorslam.relocalise import GlobalSearch
 
-        cfg = self.config.backend
-        return GlobalSearch(resolution=cfg.relocalise_global_resolution,
-                            sigma=cfg.relocalise_global_resolution,
-                            angle_step=cfg.relocalise_global_angle_step,
-                            margin=cfg.relocalise_global_margin,
-                            candidates=cfg.relocalise_global_candidates,
-                            min_score=cfg.relocalise_global_min_score,
-                            max_cells=cfg.relocalise_global_max_cells)
+        return GlobalSearch.from_backend(self.config.backend)
 
     def _link_fixes(self, node: int, index: int) -> bool:
         """The fix of this scan, if any (:class:`vorslam.recovery.FixPairing`), and the
@@ -833,13 +838,7 @@ class SLAM:
             self.counters["fusion_filter_update_skipped"] += 1
         for dup, survivor in pairs:
             ekf.remove(dup)
-            info = self.features.pop(dup, None)
-            keep = self.features.get(survivor)
-            if info is not None and keep is not None:
-                keep.fuse_angle(info.angle, info.angle_var)
-                keep.observations += info.observations
-                keep.created = min(keep.created, info.created)
-                keep.last_seen = max(keep.last_seen, info.last_seen)
+            self._merge_feature_info(dup, survivor)
             self._landmark_node.pop(dup, None)
             for label, fid in list(self._label_to_feature.items()):
                 if fid == dup:
@@ -1959,13 +1958,7 @@ class SLAM:
             if final:
                 merged.update(self.joiner.collapse())
             for dup, survivor in merged.items():
-                info = self.features.pop(dup, None)
-                keep = self.features.get(survivor)
-                if info is not None and keep is not None:
-                    keep.fuse_angle(info.angle, info.angle_var)
-                    keep.observations += info.observations
-                    keep.created = min(keep.created, info.created)
-                    keep.last_seen = max(keep.last_seen, info.last_seen)
+                self._merge_feature_info(dup, survivor)
             self._joined_dense.absorb(self.local_maps, merged)
             self.counters["local_maps_closed"] += 1
             self.counters["map_joining_pairs"] += len(merged)

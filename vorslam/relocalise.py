@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from vorslam.geometry import rotation, transform_points, wrap_angle
 from vorslam.loops.closer import voxel_subsample
 from vorslam.loops.config import LoopConfig
 from vorslam.loops.search import LikelihoodField, SearchResult, SearchWindow, correlative_search
+
+if TYPE_CHECKING:
+    from vorslam.backend.config import BackendConfig
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,17 @@ class GlobalSearch:
     min_score: float = 0.4
     max_points: int = 400
     max_cells: int = 20_000_000
+
+    @classmethod
+    def from_backend(cls, cfg: BackendConfig) -> GlobalSearch:
+        """The settings ``backend.relocalise_global_*`` of a back-end configuration."""
+        return cls(resolution=cfg.relocalise_global_resolution,
+                   sigma=cfg.relocalise_global_resolution,
+                   angle_step=cfg.relocalise_global_angle_step,
+                   margin=cfg.relocalise_global_margin,
+                   candidates=cfg.relocalise_global_candidates,
+                   min_score=cfg.relocalise_global_min_score,
+                   max_cells=cfg.relocalise_global_max_cells)
 
 
 def relocalise_global(scan_points: np.ndarray, map_points: np.ndarray,
