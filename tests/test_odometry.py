@@ -51,9 +51,10 @@ def test_csail_increments_agree_with_corrected_poses(shared_data) -> None:
     raw FLASER scans by timestamp; laser odometry runs on every raw scan in between).
 
     Measured: translation median 0.021 m, p95 0.059 m; heading median 0.25 deg (its p95,
-    ~13 deg, comes from the reference itself: during fast turns single corrected poses
-    jump, and the two increments around one are off by the same amount in opposite
-    directions); raw odometry: median 0.035 m, 2.2 deg."""
+    ~13 deg, comes from single scans in fast turns that keep the wheels' heading, 13-19
+    degrees off, under the fixed 12 degree heading gate: the two increments around one are
+    off by the same amount in opposite directions; see
+    test_csail_heading_gate_growing_with_the_turn); raw odometry: median 0.035 m, 2.2 deg."""
     folder = shared_data / "mit-csail"
     reference = list(open_log(folder / "csail-course-robotlaser1.log"))[:200]
     corrected = {scan.stamp: scan.odometry for scan in reference}
@@ -149,6 +150,57 @@ def test_intel_multistart_only_when_needed_and_heading_holds(shared_data) -> Non
                for k in range(len(scans))]
     assert max(heading) < math.radians(10.0)  # measured 6.1 degrees
     assert sum(r.multistart for r in results) <= 20  # measured 7
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_csail_heading_gate_growing_with_the_turn(shared_data) -> None:
+    """The first 200 corrected MIT CSAIL scans (as above): with the heading gate the larger
+    of 12 degrees and 0.7 of the wheels' turn the increments' heading p95 drops from 13
+    to 1.2 degrees (measured), the median unchanged."""
+    folder = shared_data / "mit-csail"
+    reference = list(open_log(folder / "csail-course-robotlaser1.log"))[:200]
+    corrected = {scan.stamp: scan.odometry for scan in reference}
+    raw = [scan for scan in open_log(folder / "mit-csail.clf.gz")
+           if scan.timestamp <= reference[-1].timestamp + 1e-6]
+    at_reference = [k for k, scan in enumerate(raw) if scan.stamp in corrected]
+    p95 = {}
+    for per_turn in (0.0, 0.7):
+        poses, _ = run(raw, LaserOdometryConfig(max_guess_error_theta_per_turn=per_turn))
+        rot = []
+        for a, b in zip(at_reference, at_reference[1:], strict=False):
+            truth = relative(corrected[raw[a].stamp], corrected[raw[b].stamp])
+            rot.append(abs(wrap_angle(relative(truth, relative(poses[a], poses[b]))[2])))
+        p95[per_turn] = math.degrees(float(np.percentile(rot, 95)))
+        assert math.degrees(float(np.median(rot))) <= 0.3
+    assert p95[0.0] > 10.0
+    assert p95[0.7] < 3.0
+
+
+@pytest.mark.slow
+def test_heading_gate_grows_with_the_wheels_turn() -> None:
+    """Wheels that over-report every turn by 60 % (MIT CSAIL's wheels call 10-20 degree
+    turns 27-33 degrees): with a fixed 12 degree gate the right registrations of the
+    sharpest turns (up to 30 degrees, 18 degrees off the wheels) are refused and the step
+    keeps the wheels' heading; with a gate of 0.7 of the wheels' turn (when above 12
+    degrees) they are kept. Measured: largest heading error 18.0 and 0.41 degrees."""
+    simulation = simulate(standard_world("loop"), 1, steps=200, noise="none",
+                          max_turn=math.radians(30.0))
+    truth = simulation.poses_true
+    steps = [relative(truth[k - 1], truth[k]) for k in range(1, len(truth))]
+    worst = {}
+    for per_turn in (0.0, 0.7):
+        odometry = LaserOdometry(LaserOdometryConfig(max_guess_error_theta_per_turn=per_turn))
+        odometry.step(simulation.scans[0].points_robot())
+        errors = []
+        for scan, step in zip(simulation.scans[1:], steps, strict=True):
+            wheel = step * np.array([1.0, 1.0, 1.6])
+            result = odometry.step(scan.points_robot(), wheel, scan.laser_pose[:2])
+            errors.append(abs(wrap_angle(result.increment[2] - step[2])))
+        worst[per_turn] = max(errors)
+    assert max(abs(step[2]) for step in steps) > math.radians(25.0)  # sharp turns exist
+    assert worst[0.0] > math.radians(12.0)  # the wheels' heading kept
+    assert worst[0.7] < math.radians(1.0)
 
 
 def test_headings_are_symmetric_and_nearest_first() -> None:

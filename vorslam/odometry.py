@@ -14,7 +14,11 @@ against it with :mod:`scanmatch`:
    degrees per metre and 1°-spaced beams trap point-to-point ICP in a local minimum): a
    multi-start heading search, ±``multistart_half_width`` in ``multistart_step`` steps,
    then ±``multistart_wide_half_width`` if the cost is still poor; the lowest cost wins;
-4. the increment ``⊖x_{k-1} ⊕ x_k`` in the previous robot frame: the registration fused
+4. a registration farther from a wheel-odometry guess than that odometry can err by
+   (``max_guess_error_xy``; in heading ``max_guess_error_theta``, or
+   ``max_guess_error_theta_per_turn`` of the wheels' own turn when larger: wheels err most
+   when they turn fast) is refused, and the guess kept;
+5. the increment ``⊖x_{k-1} ⊕ x_k`` in the previous robot frame: the registration fused
    with the guess by their covariances (``motion_prior``; the guess decides along what the
    scan leaves unconstrained), and its covariance: the fused one scaled by
    ``covariance_scale`` (calibrated on the MIT CSAIL log against its corrected poses: the
@@ -46,7 +50,8 @@ that the fusion with the guess takes the guess's value along it."""
 
 @dataclass(frozen=True)
 class LaserOdometryConfig:
-    """Laser odometry: scan-to-map registration with a multi-start heading search."""
+    """Laser odometry: scan-to-map registration with a multi-start heading search, checked
+    against the wheel odometry's guess by a gate that grows with its turn."""
 
     max_scan_points: int = param(
         200, unit="points", min=10,
@@ -116,6 +121,14 @@ class LaserOdometryConfig:
     max_guess_error_theta: float = param(
         math.radians(12.0), unit="rad", min=0.0,
         doc="... and turn at most this from it (Intel odometry: up to 10.6 degrees per step)")
+    max_guess_error_theta_per_turn: float = param(
+        0.0, unit="rad/rad", min=0.0,
+        doc="... or this fraction of the odometry's own turn in the step when that is "
+            "larger: wheel odometry errs most in heading when it turns fast (MIT CSAIL: "
+            "12-19 degrees on steps the wheels call a 27-33 degree turn), and a right "
+            "registration refused there leaves the step the wheels' wrong heading (0 = the "
+            "fixed bound only; 0.7 halves CSAIL's rotational error but flips the loop "
+            "world's seed-7 run of tests/test_loops_slam.py, so it is off by default)")
     multistart_cost: float = param(
         0.5, unit="", min=0.0, max=1.0,
         doc="run the multi-start heading search when the single start's alignment cost "
@@ -286,7 +299,7 @@ class LaserOdometry:
             widths = [cfg.multistart_half_width, cfg.multistart_wide_half_width]
             if guess_kind == "odometry":
                 # Beyond what the odometry can err by, a heading would be rejected anyway.
-                widths = [min(w, cfg.max_guess_error_theta) for w in widths]
+                widths = [min(w, self._heading_allowance(increment_guess)) for w in widths]
             for half_width in widths:
                 offsets = [o for o in _headings(half_width, cfg.multistart_step)
                            if all(abs(o - t) > 1e-9 for t in tried)]
@@ -306,7 +319,8 @@ class LaserOdometry:
                     break
 
         usable = best.failure is None or (best.failure == "degenerate" and cfg.motion_prior)
-        failed = not usable or not self._plausible(best.pose, guess, guess_kind)
+        failed = not usable or not self._plausible(best.pose, guess, guess_kind,
+                                                   increment_guess)
         if multistart:
             self.multistart_steps += 1
         registration_cov = None
@@ -391,13 +405,22 @@ class LaserOdometry:
     def _poor(self, result: MatchResult) -> bool:
         return result.failure not in _USABLE or result.cost > self.config.multistart_cost
 
-    def _plausible(self, pose: np.ndarray, guess: np.ndarray, guess_kind: str) -> bool:
+    def _plausible(self, pose: np.ndarray, guess: np.ndarray, guess_kind: str,
+                   increment_guess: np.ndarray) -> bool:
         """Whether ``pose`` lies within what the guess's own error allows."""
         if guess_kind != "odometry":
             return True
         offset = relative(guess, pose)
         return (math.hypot(offset[0], offset[1]) <= self.config.max_guess_error_xy
-                and abs(offset[2]) <= self.config.max_guess_error_theta)
+                and abs(offset[2]) <= self._heading_allowance(increment_guess))
+
+    def _heading_allowance(self, increment_guess: np.ndarray) -> float:
+        """How far (rad) a registration may turn from a wheel-odometry guess whose step is
+        ``increment_guess`` ``(3,)``: a fixed bound, or one proportional to its turn when
+        that is larger (so steps that turn little keep the fixed bound exactly)."""
+        cfg = self.config
+        return max(cfg.max_guess_error_theta,
+                   cfg.max_guess_error_theta_per_turn * abs(wrap_angle(increment_guess[2])))
 
     def _is_keyframe(self, failed: bool) -> bool:
         """Whether the scan joins the map: after enough motion, and — so that a scan placed
