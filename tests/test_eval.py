@@ -70,6 +70,35 @@ def test_eval_scores_the_final_trajectory_and_the_online_one_beside_it(scored_ru
     assert report["reference"]["ate_rmse_m"] < 0.05 < report["online"]["reference"]["ate_rmse_m"]
 
 
+def test_eval_scores_every_session_of_a_continued_map(scored_run, capsys):
+    run_dir, data, times, truth, final, online = scored_run
+    # the run covers the log's second half; trajectory_sessions.tum both halves
+    half = STEPS // 2
+    stamps = [f"{t:.6f}" for t in times]
+    earlier = truth + np.random.default_rng(5).normal(0.0, 0.1, truth.shape) * [1, 1, 0]
+    sessions = np.concatenate((earlier[:half], final[half:]))
+    write_tum(run_dir / "trajectory.tum", stamps[half:], final[half:])
+    write_tum(run_dir / "trajectory_online.tum", stamps[half:], online[half:])
+    write_tum(run_dir / "trajectory_sessions.tum", stamps, sessions)
+    assert main(["eval", str(run_dir), "--reference", str(data / "reference.tum"),
+                 "--relations", str(data / "intel.relations")]) == 0
+    assert "every session (trajectory_sessions.tum)" in capsys.readouterr().out
+    report = json.loads((run_dir / "eval.json").read_text())
+    assert report["sessions"]["reference"]["matched"] == STEPS
+    assert report["reference"]["matched"] == STEPS - half
+    expected = absolute_trajectory_error(sessions, truth)
+    assert report["sessions"]["reference"]["ate_rmse_m"] == pytest.approx(expected.rmse,
+                                                                          rel=1e-12)
+    relations = np.loadtxt(data / "intel.relations")[:, [0, 1, 2, 3, 7]]
+    expected_rel = relations_error(times, sessions, relations)
+    got = report["sessions"]["relations"]["all"]["translational_m"]
+    assert got["mean"] == pytest.approx(expected_rel.translational.mean(), rel=1e-9)
+    # gone with its file: a re-made run without sessions has no sessions section
+    (run_dir / "trajectory_sessions.tum").unlink()
+    assert main(["eval", str(run_dir), "--reference", str(data / "reference.tum")]) == 0
+    assert "sessions" not in json.loads((run_dir / "eval.json").read_text())
+
+
 def test_eval_drops_sections_of_files_the_run_no_longer_has(scored_run, capsys):
     run_dir, data, *_ = scored_run
     (run_dir / "eval.json").write_text(json.dumps({

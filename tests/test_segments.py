@@ -336,10 +336,43 @@ def test_a_second_session_continues_the_saved_map(worlds_dir, tmp_path):
              for k, i in enumerate(before["id"])]
     assert max(moved) < (0.05 if joined else 1e-3)
     assert first.summary["segments"]["count"] == 1
-    # the merged state continues again
+    # trajectory_sessions.tum: both sessions' scans, the new log's exactly trajectory.tum,
+    # the saved session's re-solved (the session's own output is the pose it wrote)
+    both = read_tum(tmp_path / "second" / "trajectory_sessions.tum")
+    assert both.stamps == truth.stamps
+    assert np.array_equal(both.poses[100:], run.poses)
+    err_both = [np.hypot(*(p[:2] - true_at[s][:2])) for s, p in zip(both.stamps[:100],
+                                                                   both.poses[:100],
+                                                                   strict=True)]
+    assert max(err_both) < max(err_one) + start_error + 0.1
+    assert not (tmp_path / "first" / "trajectory_sessions.tum").exists()
+    # the merged state continues again, and the third session's file has all three
     third = run_log(second_log, tmp_path / "third", config, map_state=tmp_path / "merged.npz",
                     handle_sigterm=False, stop_after=5)
     assert third.summary["segments"]["count"] == 3
+    assert read_tum(tmp_path / "third" / "trajectory_sessions.tum").stamps == (
+        truth.stamps + truth.stamps[100:105])
+
+
+def test_a_resumed_second_session_continues_exactly(worlds_dir, tmp_path):
+    sim = _simulate(worlds_dir, tmp_path / "sim", 60, 4)
+    config = _config()
+    state = tmp_path / "first.npz"
+    run_log(sim / "log.clf", tmp_path / "first", config, stop_after=30, save=state,
+            handle_sigterm=False)
+    second_log = second_half(sim / "log.clf", 30, tmp_path / "second.clf")
+    run_log(second_log, tmp_path / "whole", config, map_state=state, handle_sigterm=False)
+    partway = tmp_path / "partway.npz"
+    run_log(second_log, tmp_path / "partway", config, map_state=state, stop_after=12,
+            save=partway, handle_sigterm=False)
+    resumed = run_log(second_log, tmp_path / "resumed", config, resume=partway,
+                      handle_sigterm=False)
+    # the resumed session's scans keep their numbering on from the saved map's
+    assert resumed.summary["scans"] == 30
+    for name in ("trajectory.tum", "trajectory_online.tum", "trajectory_sessions.tum",
+                 "segments.csv"):
+        assert (tmp_path / "whole" / name).read_text() == (tmp_path / "resumed" / name
+                                                           ).read_text(), name
 
 
 def test_relocalisation_finds_a_scan_in_a_map_and_refuses_an_empty_one(worlds_dir):

@@ -201,6 +201,10 @@ class SLAM:
         self._step_timestamp = 0.0
         self.index_offset = 0  # added to a continued map's new scans (start_session)
         self.steps_before_session = 0
+        # The scans (log indices, numbered on, and timestamp texts) of the earlier sessions
+        # of a continued map, one pair per session: their poses are re-solved with the new
+        # session's, and session_trajectory() gives them.
+        self.earlier_sessions: list[tuple[list[int], list[str]]] = []
         self._session_pending = False
         self._relocalised: tuple[int, np.ndarray] | None = None  # the last find, unconfirmed
         # The places global searches gave the open segment: (segment, [(node, pose (3,))]).
@@ -1115,6 +1119,28 @@ class SLAM:
                                np.asarray(self.scan_indices), side="right") - 1
         return self.scan_stamps, poses[np.maximum(rows, 0)]
 
+    def session_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """The graph's pose ``(K, 3)`` (world frame) of every scan of every session of a
+        continued map (the earlier sessions' first, in their order, then this log's), after
+        the final solve, with the scans' timestamp texts; None when the map has one session
+        or no graph."""
+        if not self.earlier_sessions:
+            return None
+        current = self.final_trajectory()
+        if current is None:
+            return None
+        nodes = np.asarray(self.back_end.node_scan)
+        poses = self.back_end.poses()
+        stamps: list[str] = []
+        parts: list[np.ndarray] = []
+        for indices, session_stamps in self.earlier_sessions:
+            rows = np.searchsorted(nodes, np.asarray(indices), side="right") - 1
+            parts.append(poses[np.maximum(rows, 0)])
+            stamps.extend(session_stamps)
+        stamps.extend(current[0])
+        parts.append(current[1])
+        return stamps, np.concatenate(parts)
+
     def retracted_associations(self) -> list[tuple[int, int]]:
         """``(step, feature id)`` of every association the final solve retracted."""
         return [] if self.back_end is None else list(self.back_end.retracted)
@@ -1691,6 +1717,12 @@ class SLAM:
             state["pipeline/local_travel"] = np.array(self._local_travel)
         state["pipeline/scan_indices"] = np.asarray(self.scan_indices, dtype=np.int64)
         state["pipeline/scan_stamps"] = np.asarray(self.scan_stamps, dtype=str)
+        state["pipeline/earlier_session_lengths"] = np.asarray(
+            [len(indices) for indices, _ in self.earlier_sessions], dtype=np.int64)
+        state["pipeline/earlier_scan_indices"] = np.asarray(
+            [i for indices, _ in self.earlier_sessions for i in indices], dtype=np.int64)
+        state["pipeline/earlier_scan_stamps"] = np.asarray(
+            [t for _, stamps in self.earlier_sessions for t in stamps], dtype=str)
         state["pipeline/last_increment"] = np.concatenate(
             (self._last_increment, self._last_increment_cov.ravel()))
         keys = sorted(self._anchor_covs)
@@ -1721,7 +1753,10 @@ class SLAM:
             "context_segment": self._context[0],
             "fused": [[k, v] for k, v in self.fused.items()],
             "fuse_pending": self._fuse_pending, "fuse_last": self._fuse_last,
-            "inflate_pending": self._inflate_pending}))
+            "inflate_pending": self._inflate_pending,
+            "index_offset": self.index_offset,
+            "steps_before_session": self.steps_before_session,
+            "session_pending": self._session_pending}))
         kept = self._context[1]
         state["pipeline/relocalise_context"] = (
             np.concatenate([np.column_stack([np.full(len(p), n, dtype=float), p])
@@ -1785,6 +1820,15 @@ class SLAM:
         if "pipeline/scan_indices" in state:
             self.scan_indices = [int(v) for v in state["pipeline/scan_indices"]]
             self.scan_stamps = [str(v) for v in state["pipeline/scan_stamps"]]
+        self.earlier_sessions = []
+        if "pipeline/earlier_session_lengths" in state:
+            indices = [int(v) for v in state["pipeline/earlier_scan_indices"]]
+            stamps = [str(v) for v in state["pipeline/earlier_scan_stamps"]]
+            start = 0
+            for length in (int(v) for v in state["pipeline/earlier_session_lengths"]):
+                self.earlier_sessions.append((indices[start:start + length],
+                                              stamps[start:start + length]))
+                start += length
         if "pipeline/last_increment" in state:
             packed = np.asarray(state["pipeline/last_increment"], dtype=float)
             self._last_increment = packed[:3].copy()
@@ -1819,6 +1863,10 @@ class SLAM:
             self._loss_start = int(recovery["loss_start"])
             self._failed_since = recovery["failed_since"]
             self._loss_wheel = bool(recovery.get("loss_wheel", False))
+            # A continued map's run, resumed: its new scans keep their numbering.
+            self.index_offset = int(recovery.get("index_offset", 0))
+            self.steps_before_session = int(recovery.get("steps_before_session", 0))
+            self._session_pending = bool(recovery.get("session_pending", False))
             found = recovery.get("relocalised")
             self._relocalised = (None if found is None
                                  else (int(found[0]), np.array(found[1:], dtype=float)))
@@ -1842,7 +1890,8 @@ class SLAM:
         which relocalisation against the old map (:meth:`_relocalise`) or loops join; then
         mapping goes on. The new log's scans are numbered on from the saved ones
         (:attr:`index_offset` is added to their indices) so that no node, keyframe or step
-        is confused with an old one; the trajectories cover the new log only."""
+        is confused with an old one; :meth:`final_trajectory` covers the new log,
+        :meth:`session_trajectory` every session."""
         if not self._segmenting:
             raise ConfigError("backend.kind", "continuing a map (--map) needs the factor "
                                               "graph with segments (backend.kind = 'graph', "
@@ -1855,6 +1904,8 @@ class SLAM:
         self._pending_cov = np.zeros((3, 3))
         self.index_offset = self.last_index + 1
         self.steps_before_session = self.steps_done
+        if self.scan_indices:
+            self.earlier_sessions.append((self.scan_indices, self.scan_stamps))
         self.scan_indices, self.scan_stamps = [], []
         self._session_pending = True
         self._inflate_pending = True

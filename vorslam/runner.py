@@ -401,6 +401,11 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
             offset = getattr(slam, "index_offset", 0)
             grid_indices, grid_poses = [i - offset for i in slam.scan_indices], final[1]
             map_source = "final"
+        sessions = slam.session_trajectory()
+        if sessions is not None:
+            # The earlier sessions' poses, re-solved with this log's loops and features:
+            # the map's whole trajectory as the final solve has it.
+            write_tum(out / "trajectory_sessions.tum", sessions[0], sessions[1])
     else:
         online = (out / "trajectory_online.tum").read_text(encoding="utf-8")
         atomic_write_text(out / "trajectory.tum", online)

@@ -50,6 +50,11 @@ class Estimator(Protocol):
         """``(K, 3, 3)`` covariances of :meth:`final_trajectory`'s poses, or None."""
         ...
 
+    def session_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """A continued map's every session: the timestamp text and final world pose
+        ``(K, 3)`` of every scan of its sessions, or None for a map of one session."""
+        ...
+
     @property
     def num_features(self) -> int:
         """Features in the map."""

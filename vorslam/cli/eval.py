@@ -5,7 +5,9 @@ The functions ``evaluate_run_*`` read a run directory and what it is scored agai
 command prints their results and writes them to ``RUN_DIR/eval.json``. A run is scored on
 ``trajectory.tum`` (its final answer) and, when it wrote one, also on
 ``trajectory_online.tum`` (each scan's pose as estimated at that scan): the ``online``
-section of ``eval.json``.
+section of ``eval.json``; a run that continued a saved map (``--map``) also on
+``trajectory_sessions.tum`` (every session's scans, re-solved), the ``sessions`` section,
+against relations or a reference only (a simulation's truth covers one log).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vorslam.io.runs import ONLINE_TRAJECTORY, TRAJECTORY
+from vorslam.io.runs import ONLINE_TRAJECTORY, SESSIONS_TRAJECTORY, TRAJECTORY
 
 if TYPE_CHECKING:  # the command imports the library when it runs, so --help stays quick
     from vorslam.evaluate.run import ReferenceEvaluation, TruthEvaluation
@@ -113,7 +115,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "(sections truth / relations / reference are kept from earlier calls). "
                     "The run is scored on trajectory.tum (its final answer) and, when it "
                     "has one, on trajectory_online.tum (the poses as estimated scan by "
-                    "scan: the 'online' section).")
+                    "scan: the 'online' section) and on trajectory_sessions.tum (a continued "
+                    "map's every session: the 'sessions' section, relations and reference "
+                    "only).")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a folder written by 'vorslam run'")
     parser.add_argument("--truth", metavar="SIM_DIR",
                         help="a folder written by 'vorslam simulate' (ATE, NEES, associations)")
@@ -227,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
         if not isinstance(report, dict):
             report = {}
     # Sections of earlier calls stay; those of other, older output layouts do not.
-    report = {key: value for key, value in report.items() if key in SECTIONS + ("online",)}
+    report = {key: value for key, value in report.items()
+              if key in SECTIONS + ("online", "sessions")}
     _check_run_rows(run_dir)
     report.update(_sections(args, run_dir, TRAJECTORY))
     online = (run_dir / ONLINE_TRAJECTORY).is_file()
@@ -236,6 +241,15 @@ def run(args: argparse.Namespace) -> int:
         report["online"] = {**kept, **_sections(args, run_dir, ONLINE_TRAJECTORY)}
     else:  # an earlier eval of a run since re-made without an online trajectory
         report.pop("online", None)
+    sessions = (run_dir / SESSIONS_TRAJECTORY).is_file() and bool(args.relations
+                                                                  or args.reference)
+    if sessions:
+        kept = report.get("sessions") if isinstance(report.get("sessions"), dict) else {}
+        report["sessions"] = {**kept, **_sections(
+            argparse.Namespace(**{**vars(args), "truth": None}), run_dir,
+            SESSIONS_TRAJECTORY)}
+    elif not (run_dir / SESSIONS_TRAJECTORY).is_file():
+        report.pop("sessions", None)
     atomic_write_json(eval_path, report)
     if args.json:
         print(json.dumps(report, indent=2))
@@ -243,13 +257,17 @@ def run(args: argparse.Namespace) -> int:
     shown = [(report, f"final ({TRAJECTORY})")]
     if online:
         shown.append((report["online"], f"online ({ONLINE_TRAJECTORY})"))
+    if sessions:
+        shown.append((report["sessions"], f"every session ({SESSIONS_TRAJECTORY})"))
     for section, asked, show in (("truth", args.truth, _print_truth),
                                  ("relations", args.relations, _print_relations),
                                  ("reference", args.reference, _print_reference)):
         if not asked:
             continue
         for part, label in shown:
-            if online:
+            if section not in part:  # the sessions are not scored on a simulation's truth
+                continue
+            if len(shown) > 1:
                 print(label)
             show(part[section])
     print(f"written to {eval_path}")

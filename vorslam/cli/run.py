@@ -49,7 +49,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     continuing.add_argument("--map", metavar="STATE", dest="map_state",
                             help="continue the map of STATE with this log (a new session: "
                                  "relocalised against the map near the log's odometry start, "
-                                 "then mapping goes on); --save writes the merged map")
+                                 "then mapping goes on); --save writes the merged map and "
+                                 "trajectory_sessions.tum every session's re-solved poses")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
     add_config_options(parser)
     add_log_options(parser)
@@ -173,6 +174,8 @@ def run(args: argparse.Namespace) -> int:
     if backend.get("kind") == "graph":
         print("trajectory.tum: the factor graph's final answer; trajectory_online.tum: "
               "the estimate at each scan")
+    if (result.out_dir / "trajectory_sessions.tum").is_file():
+        print("trajectory_sessions.tum: every session of the map, re-solved with this one")
     losses = summary.get("tracking_losses") or []
     if losses:
         where = ", ".join(f"scan {loss['step']} ({loss['reason']})" for loss in losses[:5])

@@ -739,6 +739,10 @@ class FastSLAM:
         """None: a particle filter keeps no map segments."""
         return None
 
+    def session_trajectory(self) -> tuple[list[str], np.ndarray] | None:
+        """None: a particle filter does not continue a saved map."""
+        return None
+
     def segments_summary(self) -> dict:
         """For ``summary.json`` ``segments``: none without the factor graph."""
         return {"enabled": False, "note": "map segments need the factor graph"}

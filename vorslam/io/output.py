@@ -25,7 +25,7 @@ class OutputConfig:
 
 
 RUN_OUTPUTS = (
-    "trajectory.tum", "trajectory_online.tum", "trajectory_smoothed.tum",
+    "trajectory.tum", "trajectory_online.tum", "trajectory_smoothed.tum", "trajectory_sessions.tum",
     "pose_covariance.csv", "associations.csv", "features.csv", "segments.csv",
     "local_maps.npz", "cells.geojson", "map.pgm", "map.yaml", "config.toml", "summary.json",
     "eval.json", "partition.png", "partition.svg", "*_vsvb.png", "*_vsvb.svg",

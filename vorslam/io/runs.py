@@ -36,6 +36,9 @@ TRAJECTORY = "trajectory.tum"
 """The run's final answer: every scan's pose after the last solve."""
 ONLINE_TRAJECTORY = "trajectory_online.tum"
 """Each scan's pose as estimated at that scan (causal)."""
+SESSIONS_TRAJECTORY = "trajectory_sessions.tum"
+"""A continued map's (``--map``) every session, this log's last: every scan's pose after
+the last solve."""
 
 
 @dataclass(frozen=True)
