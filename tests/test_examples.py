@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,3 +121,37 @@ def test_backend_study_reads_the_online_and_final_files_of_either_contract(
     for name in files:
         (tmp_path / name).write_text("", encoding="utf-8")
     assert backend_study.trajectory_files(tmp_path) == (online, final)
+
+
+@pytest.mark.slow
+def test_two_sessions_are_scored_against_one_run(tmp_path) -> None:
+    from vorslam.geometry import relative
+    from vorslam.io.tum import read_tum
+
+    truth = read_tum(SAMPLE / "groundtruth.tum")
+    pairs = [(k, k + 1) for k in range(len(truth.stamps) - 1)]
+    delta = relative(truth.poses[[a for a, _ in pairs]], truth.poses[[b for _, b in pairs]])
+    with open(tmp_path / "sample.relations", "w", encoding="ascii") as out:
+        for (a, b), d in zip(pairs, delta, strict=True):
+            out.write(f"{truth.stamps[a]} {truth.stamps[b]} {float(d[0])!r} {float(d[1])!r} "
+                      f"0 0 0 {float(d[2])!r}\n")
+    out = run_example("two_sessions.py", str(SAMPLE / "log.clf"), "--relations",
+                      str(tmp_path / "sample.relations"), "--split", "30", "--out", "work",
+                      cwd=tmp_path)
+    rows = {line.split("|")[1].strip(): line.split("|")[2:4] for line in out.splitlines()
+            if line.startswith("| ") and "trajectory |" not in line}
+    # the one run and the two sessions' re-solved trajectory each cover every relation;
+    # their errors are the scores of the files the runs wrote
+    from vorslam.evaluate.run import evaluate_relations
+    from vorslam.io.runs import read_relations
+
+    relations = read_relations(tmp_path / "sample.relations")
+    for label, path in (("one run, trajectory.tum", "one_run/trajectory.tum"),
+                        ("two sessions, trajectory_sessions.tum",
+                         "second/trajectory_sessions.tum")):
+        used, error = rows[label]
+        assert int(used) == len(pairs)
+        run = read_tum(tmp_path / "work" / path)
+        expected = evaluate_relations(np.array([float(s) for s in run.stamps]), run.poses,
+                                      relations).translational.mean()
+        assert float(error.split("±")[0]) == pytest.approx(expected, abs=5e-5)

@@ -29,6 +29,8 @@ from vorslam.io.carmen import FLASER_DEFAULT_MAX_RANGE, MIN_RANGE, NO_RETURN_FRA
 from vorslam.io.carmen_writer import CarmenWriter
 from vorslam.scan import Scan
 
+REPO_SAMPLE = Path(__file__).resolve().parents[1] / "data" / "samples" / "square_room"
+
 INTEL = "intel/intel-910scans-odom.clf"
 CSAIL = "mit-csail/mit-csail.clf.gz"
 CSAIL_RL1 = "mit-csail/csail-course-robotlaser1.log"
@@ -698,3 +700,29 @@ def test_a_negative_reading_is_no_point(tmp_path: Path) -> None:
     points = scan.points_robot()
     assert len(points) == 179
     assert np.all(np.hypot(points[:, 0], points[:, 1]) >= 2.0 - 1e-9)
+
+
+@pytest.mark.parametrize("suffix", [".clf", ".clf.gz"])
+def test_a_split_log_reads_as_the_whole_in_two_parts(tmp_path: Path, suffix: str) -> None:
+    from vorslam.io.carmen_writer import split_carmen_log
+
+    whole = REPO_SAMPLE / "log.clf"
+    log = tmp_path / f"whole{suffix}"
+    with (gzip.open if suffix.endswith(".gz") else open)(log, "wb") as handle:
+        handle.write(whole.read_bytes())
+    first, second = tmp_path / f"a{suffix}", tmp_path / f"b{suffix}"
+    assert split_carmen_log(log, 25, first, second) == (25, 43)
+    scans = list(open_log(whole))
+    parts = [list(open_log(first)), list(open_log(second))]
+    assert [len(p) for p in parts] == [25, 43]
+    for got, expected in zip(parts[0] + parts[1], scans, strict=True):
+        assert got.stamp == expected.stamp
+        assert np.array_equal(got.ranges, expected.ranges)
+        assert np.array_equal(got.odometry, expected.odometry)
+    # the header (PARAM lines: the laser's mounting, its range) is in both parts
+    params = [line for line in whole.read_text().splitlines() if line.startswith("PARAM")]
+    assert params
+    for part in (first, second):
+        with gzip.open(part, "rt") if suffix.endswith(".gz") else open(part) as handle:
+            text = handle.read()
+        assert all(line in text.splitlines() for line in params)

@@ -90,3 +90,46 @@ class CarmenWriter:
             ts, HOSTNAME, ts,
         ]
         self._file.write(" ".join(fields) + "\n")
+
+
+def split_carmen_log(path: str | Path, scans: int, first_out: str | Path,
+                     second_out: str | Path, laser: str = "front") -> tuple[int, int]:
+    """Split the CARMEN log ``path`` (``.gz`` read and written as gzip) before its
+    ``scans``-th laser scan (``FLASER`` / ``ROBOTLASER1`` / ``RAWLASER1``; ``laser="rear"``
+    counts the rear ones) into two logs, as two sessions of one robot record them: the
+    header (comments and ``PARAM`` lines before the first scan) and the messages between the
+    two parts' scans go to both, every other line to the part of the scan it follows;
+    odometry stays in the log's frame. Returns the scans in each part."""
+    from vorslam.io.carmen import FRONT_MESSAGES, REAR_MESSAGES
+
+    messages = FRONT_MESSAGES if laser == "front" else REAR_MESSAGES
+    path = Path(path)
+    opener = gzip.open if path.suffix == ".gz" else open
+    counts = [0, 0]
+    with opener(path, "rt", encoding="ascii", errors="surrogateescape") as source, \
+            _open_text(first_out) as first, _open_text(second_out) as second:
+        seen = 0
+        for line in source:
+            keyword = line.split(maxsplit=1)[0] if line.strip() else ""
+            if keyword in messages:
+                seen += 1
+                counts[seen > scans] += 1
+            header = seen == 0 and (keyword.startswith("#") or keyword == "PARAM"
+                                    or not keyword)
+            # Odometry and other messages between the two parts' scans: both sessions
+            # recorded them (the second's first scan is interpolated from them).
+            between = seen == scans and keyword not in messages
+            if header or between:
+                first.write(line)
+                second.write(line)
+            else:
+                (first if seen <= scans else second).write(line)
+    return counts[0], counts[1]
+
+
+def _open_text(path: str | Path) -> io.TextIOBase:
+    """A text file for writing a log (gzip for ``.gz`` names), keeping undecodable bytes."""
+    path = Path(path)
+    if path.suffix == ".gz":
+        return gzip.open(path, "wt", encoding="ascii", errors="surrogateescape")
+    return open(path, "w", encoding="ascii", errors="surrogateescape")  # noqa: SIM115
