@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vorslam.config import Config, dump_config, load_config
-from vorslam.geometry import relative, wrap_angle
+from vorslam.geometry import compose, relative, wrap_angle
 from vorslam.io.logs import open_log
 from vorslam.odometry import LaserOdometry, LaserOdometryConfig, _headings
 from vorslam.sim.simulate import simulate
@@ -174,3 +174,62 @@ def test_config_round_trip_through_toml(tmp_path) -> None:
     config = load_config(path)
     assert config.odometry.multistart_cost == 0.4
     assert config.scanmatch.fine_distance == 0.05
+
+
+@pytest.mark.parametrize("slide", [0.5, 1.5])
+def test_a_corridor_slide_keeps_the_heading_and_leaves_the_axis_to_the_guess(monkeypatch,
+                                                                              slide) -> None:
+    """A registration in a plain corridor that slid 0.5 m along its axis (beyond
+    ``max_guess_error_xy``: what noise and pairing do where nothing fixes the axis) is
+    degenerate: the step keeps its heading and cross-corridor position, takes the axis from
+    the guess, and does not fail (a failed step would leave the heading to the guess's
+    loose covariance); the scan does not join the map, whose keyframes stay registered.
+    A slide beyond ``max_guess_slide_xy`` (1 m here: a structure's period, aliasing) fails,
+    and by default (0) every slide fails, as before the option."""
+    from dataclasses import replace
+
+    from scanmatch.synthetic import scan as synthetic_scan
+
+    walls = np.array([[[-30.0, 0.0], [30.0, 0.0]], [[-30.0, 2.0], [30.0, 2.0]]])
+    rng = np.random.default_rng(3)
+    start = np.array([0.0, 1.0, 0.05])
+    truth = np.array([0.25, 0.03, 0.02])  # the motion, in the start's frame
+    moved = compose(start, truth)
+    guess = truth + np.array([0.0, 0.04, math.radians(3.0)])  # wheel odometry's error
+    odometry = LaserOdometry(LaserOdometryConfig(max_guess_slide_xy=1.0))
+    odometry.step(synthetic_scan(walls, start, rng, max_range=8.0))
+    keyframes = len(odometry._keyframes)
+    register = odometry._register
+
+    def sliding(points, guess_pose, origin):
+        result = register(points, guess_pose, origin)
+        slid = result.pose.copy()
+        # along the corridor's axis: world x, seen from the odometry frame (the start's)
+        slid[:2] += slide * np.array([math.cos(start[2]), -math.sin(start[2])])
+        return replace(result, pose=slid)
+
+    monkeypatch.setattr(odometry, "_register", sliding)
+    result = odometry.step(synthetic_scan(walls, moved, rng, max_range=8.0), guess)
+    assert result.registration.degenerate
+    if slide > odometry.config.max_guess_slide_xy:
+        assert result.failed
+        np.testing.assert_allclose(result.increment, guess, atol=1e-12)
+        return
+    # the default fails the same slide: the guess, as before
+    default = LaserOdometry(LaserOdometryConfig())
+    default.step(synthetic_scan(walls, start, np.random.default_rng(3), max_range=8.0))
+    register = default._register  # ``sliding`` now wraps the default odometry's
+    monkeypatch.setattr(default, "_register", sliding)
+    rng_state = np.random.default_rng(3)
+    synthetic_scan(walls, start, rng_state, max_range=8.0)
+    assert default.step(synthetic_scan(walls, moved, rng_state, max_range=8.0), guess).failed
+    assert not result.failed
+    assert len(odometry._keyframes) == keyframes
+    error = relative(truth, result.increment)
+    # heading and cross-corridor position from the walls, not the guess's 3 degrees, 4 cm
+    assert abs(error[2]) < math.radians(0.5)
+    world_error = compose(start, result.increment)[:2] - moved[:2]
+    assert abs(world_error[1]) < 0.01
+    # along the axis the guess decides (its own error there is 0)
+    assert abs(world_error[0]) < 0.05
+    assert_spd(result.covariance)

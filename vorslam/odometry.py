@@ -116,6 +116,16 @@ class LaserOdometryConfig:
     max_guess_error_theta: float = param(
         math.radians(12.0), unit="rad", min=0.0,
         doc="... and turn at most this from it (Intel odometry: up to 10.6 degrees per step)")
+    max_guess_slide_xy: float = param(
+        0.0, unit="m", min=0.0,
+        doc="0 (default): a degenerate registration (a corridor) beyond max_guess_error_xy "
+            "from the guess fails the step. Above 0, one that is good in itself and agrees "
+            "with the guess where it is constrained may slide along its free direction up "
+            "to this and still be used, that direction taken from the guess (1.0 m: the "
+            "loop world's plain corridors slid good fits 0.3-0.74 m, the arched corridor's "
+            "bays repeat every ~2.2 m). Off by default: on Freiburg 079 one marginal fit "
+            "(cost 0.496, slid 0.97 m while turning in place) was accepted 3 degrees off "
+            "and the run ended 0.45 m off instead of 0.038 m")
     multistart_cost: float = param(
         0.5, unit="", min=0.0, max=1.0,
         doc="run the multi-start heading search when the single start's alignment cost "
@@ -218,6 +228,10 @@ class OdometryResult:
     guess: str
 
 
+_SLIDE_CHI2 = 16.27
+"""chi-square(3, 0.999): a degenerate registration off the guess beyond this, where it is
+constrained, is not a slide along its free direction."""
+
 _USABLE = (None, "degenerate")
 """Registration outcomes a step may use. A degenerate one (a corridor) still fixes the
 directions it constrains; fused with the motion prior, the prior decides the others."""
@@ -306,32 +320,51 @@ class LaserOdometry:
                     break
 
         usable = best.failure is None or (best.failure == "degenerate" and cfg.motion_prior)
-        failed = not usable or not self._plausible(best.pose, guess, guess_kind)
         if multistart:
             self.multistart_steps += 1
         registration_cov = None
-        if failed:
-            self.failed_steps += 1
-            new_pose = guess
-        else:
-            new_pose = best.pose
-            registration_cov = self._to_previous_frame(best.covariance)
+        new_pose = guess
+        failed = not usable
+        slid = False
+        if usable:
+            candidate = best.pose
+            candidate_cov = self._to_previous_frame(best.covariance)
             if best.degenerate:
                 # Along the direction the scan leaves (almost) free, the estimate is set by
                 # noise and by which points happen to pair, not by what the covariance says:
                 # leave that direction to the guess entirely.
-                variances, directions = np.linalg.eigh(registration_cov)
+                variances, directions = np.linalg.eigh(candidate_cov)
                 weak = directions[:, -1]
-                registration_cov = registration_cov + UNCONSTRAINED_VARIANCE * np.outer(weak,
-                                                                                         weak)
+                candidate_cov = candidate_cov + UNCONSTRAINED_VARIANCE * np.outer(weak, weak)
+            scaled_cov = cfg.covariance_scale * candidate_cov
             if cfg.motion_prior:
-                new_pose, registration_cov = self._fuse(new_pose, registration_cov,
-                                                        increment_guess)
+                candidate, candidate_cov = self._fuse(candidate, candidate_cov,
+                                                      increment_guess)
+            failed = not self._plausible(best.pose, guess, guess_kind)
+            if failed and best.degenerate and cfg.motion_prior and guess_kind == "odometry":
+                # A degenerate registration is judged after the fusion when it differs from
+                # the guess only along the direction it leaves free (a corridor's axis):
+                # the guess decides that direction anyway, and failing the step would
+                # throw away the heading and cross-corridor position the walls do fix (a
+                # failed step leaves them to the guess's loose covariance). One that is poor
+                # in itself (its alignment cost above multistart_cost: after a kidnap the
+                # scan slides because it fits nowhere) or also contradicts the guess where
+                # it is constrained still fails.
+                offset = relative(guess, best.pose)
+                slid = (math.hypot(offset[0], offset[1]) <= cfg.max_guess_slide_xy
+                        and not self._poor(best)
+                        and self._consistent_slide(best.pose, scaled_cov, increment_guess)
+                        and self._plausible(candidate, guess, guess_kind))
+                failed = not slid
+            if not failed:
+                new_pose, registration_cov = candidate, candidate_cov
+        if failed:
+            self.failed_steps += 1
         increment = relative(self.pose, new_pose)
         covariance = self._increment_covariance(increment, registration_cov)
         self.pose = new_pose
         self._last_increment = increment
-        if self._is_keyframe(failed):
+        if self._is_keyframe(failed or slid):
             self._insert(points_robot)
         return OdometryResult(increment=increment, covariance=covariance, pose=self.pose.copy(),
                               registration=best, multistart=multistart, starts=starts,
@@ -447,6 +480,17 @@ class LaserOdometry:
 
     def _odometry_covariance(self, increment: np.ndarray) -> np.ndarray:
         return guess_covariance(self.config, increment)
+
+    def _consistent_slide(self, pose: np.ndarray, covariance: np.ndarray,
+                          odom_increment: np.ndarray) -> bool:
+        """Whether a degenerate registration ``pose`` (3,) (odometry frame), with its
+        covariance ``(3, 3)`` (previous robot frame, scaled, its free direction inflated),
+        agrees with the wheel-odometry increment within chi-square(3, 0.999) of both
+        covariances: it differs from the guess only where it leaves the pose free."""
+        difference = relative(self.pose, pose) - odom_increment
+        difference[2] = wrap_angle(difference[2])
+        innovation = covariance + self._odometry_covariance(odom_increment)
+        return float(difference @ np.linalg.solve(innovation, difference)) <= _SLIDE_CHI2
 
     def _fuse(self, pose: np.ndarray, covariance: np.ndarray, odom_increment: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:
