@@ -10,6 +10,14 @@ public logs of ``../shared/data``, scored against their references.
   the corrected poses (target 0.15 m). The campus and corridor logs have constant
   timestamps: they run with ``--time-from-index 0.1`` and are paired with their reference
   by scan order.
+- Full length (not in the default ``--logs``: 5-10 minutes each): the whole Intel log
+  ``intel.log.gz`` (13631 scans), MIT CSAIL and the whole raw Freiburg 079 log
+  ``fr079-complete.log.gz``, each against all its Kümmerle relations, and
+  ``csail-full-perturbed``: the raw CSAIL log with more odometry noise (``vorslam
+  perturb``'s model, 0.01 m/m and 0.3 °/m, seeds 1..N) against the same relations. Their
+  table puts the published rows beside ours (Hess et al. 2016, Table II: Cartographer's
+  translational and rotational errors and the graph-mapping and GMapping errors it cites;
+  Cartographer's real-time factor is wall time on a workstation, ours CPU time).
 
 Every run goes through :func:`vorslam.runner.run_log` (the files of ``vorslam run``, one
 folder per run under ``OUT/runs``) and is scored twice: its final answer
@@ -23,6 +31,8 @@ trajectories (PNG).
     python examples/benchmark_real.py --out out/real                      # everything
     python examples/benchmark_real.py --out out/real --logs intel csail --figures examples/figures
     python examples/benchmark_real.py --out out/real --logs aces --seeds 1 --methods vorslam
+    python examples/benchmark_real.py --out out/full --methods vorslam \
+        --logs intel-full csail-full fr079-full csail-full-perturbed
 
 ``OUT/benchmark_real.md`` holds every run made into ``OUT`` so far.
 """
@@ -31,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import os
 import time
@@ -62,7 +73,30 @@ LOGS = {
     "corridor": (None, "perturb", "mit-infinite-corridor/infinite-corridor-corrected.log.gz",
                  0.1),
     "campus": (None, "perturb", "freiburg-campus/freiburg-campus-corrected.log.gz", 0.1),
+    "intel-full": ("intel/intel.log.gz", "relations", "intel/intel.relations", None),
+    "csail-full": ("mit-csail/mit-csail.clf.gz", "relations", "mit-csail/mit-csail.relations",
+                   None),
+    "fr079-full": ("fr079/fr079-complete.log.gz", "relations", "fr079/fr079.relations", None),
+    "csail-full-perturbed": ("mit-csail/mit-csail.clf.gz", "relations-perturb",
+                             "mit-csail/mit-csail.relations", None),
 }
+FULL_LENGTH = ("intel-full", "csail-full", "fr079-full", "csail-full-perturbed")
+"""Logs run only when asked for (``--logs``): several minutes each."""
+PERTURBED = ("perturb", "relations-perturb")
+"""Reference kinds whose log is a perturbed copy, one per seed."""
+RAW_LOG_NOISE = {"per_metre": 0.01, "per_metre_theta": math.radians(0.3)}
+"""The extra odometry noise of ``relations-perturb`` copies (``vorslam perturb
+--per-metre 0.01 --per-metre-theta 0.3``): a raw log already has its own odometry error."""
+
+PUBLISHED = {
+    # log: (Cartographer m mean, std, deg mean, std; graph mapping m; GMapping m;
+    #       Cartographer's real-time factor, wall time)
+    "intel-full": (0.0229, 0.0239, 0.45, 1.34, 0.031, 0.070, 15.0),
+    "csail-full": (0.0319, 0.0363, 0.37, 0.37, 0.004, 0.049, 12.0),
+    "fr079-full": (0.0452, 0.0354, 0.54, 0.72, 0.056, 0.061, 17.0),
+}
+"""Hess et al. (2016), Table II (relations error of Kümmerle et al. 2009): what the
+full-length rows are compared with; the perturbed CSAIL copies with CSAIL's row."""
 
 # method label: (preset, overrides)
 METHODS = {
@@ -96,6 +130,18 @@ def prepare(name: str, seed: int, work: Path) -> tuple[Path, str, Path, float | 
         log_path, ref_path = DATA / log, DATA / reference
         return (log_path, kind, ref_path, time_step) \
             if log_path.exists() and ref_path.exists() else None
+    if kind == "relations-perturb":
+        source, ref_path = DATA / log, DATA / reference
+        if not (source.exists() and ref_path.exists()):
+            return None
+        from vorslam.sim.perturb import ProportionalNoise, perturb_log
+
+        work.mkdir(parents=True, exist_ok=True)
+        log_path = work / f"{name}-s{seed}.log.gz"
+        if not log_path.exists():
+            perturb_log(source, log_path, np.random.default_rng(seed),
+                        ProportionalNoise(**RAW_LOG_NOISE))
+        return log_path, "relations", ref_path, time_step
     source = DATA / reference
     if not source.exists():
         return None
@@ -120,6 +166,7 @@ def score(kind: str, reference: Path, run_dir: Path, trajectory: str, by_order: 
                 "consecutive_m": error["consecutive"]["translational_m"]["mean"],
                 "long_m": error["long"]["translational_m"]["mean"],
                 "error_deg": error["all"]["rotational_deg"]["mean"],
+                "error_deg_std": error["all"]["rotational_deg"]["std"],
                 "used": error["all"]["translational_m"]["count"]}
     ate = evaluate_run_reference(run_dir, reference, MATCH_TOLERANCE, trajectory,
                                  pair_by_order=by_order).as_dict()
@@ -184,7 +231,7 @@ def table(rows: list[dict]) -> str:
         group = [r for r in rows if r["log"] == log and r["method"] == method]
         online = [e for e in (errors(r)[0] for r in group) if e is not None]
         final = [errors(r)[1] for r in group]
-        metric = "relations" if LOGS[log][1] == "relations" else "ATE"
+        metric = "relations" if LOGS[log][1].startswith("relations") else "ATE"
         cpu_factor = [r["real_time_factor_cpu"] for r in group if r.get("real_time_factor_cpu")]
         lines.append(
             f"| {log} ({metric}) | {method} | {len(group)} | {group[0]['scans']} | "
@@ -194,6 +241,47 @@ def table(rows: list[dict]) -> str:
             f"{stat([r['ms_per_scan'] for r in group], 1)} | "
             f"{stat([r['peak_memory_mb'] for r in group], 0)} |")
     return "\n".join(lines)
+
+
+def _spread(group: list[dict], key: str, std_key: str, digits: int) -> str:
+    """One run's final ``key`` ± its ``std_key`` over the relations; several runs' mean and
+    range."""
+    values = [r["final"][key] for r in group]
+    if len(group) == 1:
+        return f"{values[0]:.{digits}f} ± {group[0]['final'][std_key]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ({min(values):.{digits}f}–{max(values):.{digits}f})"
+
+
+def published_table(rows: list[dict]) -> str:
+    """The full-length rows against the published ones: per log (vorslam runs) the final
+    relations error, translational m and rotational °, mean ± std over the relations (over
+    seeds: the mean of the runs' means, their range in brackets), the online error, speed
+    and memory, then Hess et al.'s figures."""
+    lines = ["| log | runs | final m | final ° | online m | RTF on CPU | peak MB | "
+             "Cartographer m | Cartographer ° | graph mapping m | GMapping m | "
+             "Cartographer RTF (wall) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for log in (name for name in LOGS if name in FULL_LENGTH):
+        group = [r for r in rows if r["log"] == log and r["method"] == "vorslam"
+                 and "error_std_m" in r["final"]]
+        if not group:
+            continue
+        published = PUBLISHED.get(log.replace("-perturbed", ""))
+        online = [r["online"]["error_m"] for r in group if "online" in r]
+        cpu = [r["real_time_factor_cpu"] for r in group if r.get("real_time_factor_cpu")]
+        ours = (f"| {log} | {len(group)} | {_spread(group, 'error_m', 'error_std_m', 4)} | "
+                f"{_spread(group, 'error_deg', 'error_deg_std', 2)} | ")
+        ours += f"{np.mean(online):.4f} | " if online else "– | "
+        ours += (f"{np.mean(cpu):.1f} | " if cpu else "– | ")
+        ours += f"{max(r['peak_memory_mb'] for r in group):.0f} | "
+        if published is None:
+            ours += "– | – | – | – | – |"
+        else:
+            m, m_std, deg, deg_std, graph, gmapping, factor = published
+            ours += (f"{m:.4f} ± {m_std:.4f} | {deg:.2f} ± {deg_std:.2f} | {graph:.3f} | "
+                     f"{gmapping:.3f} | {factor:.0f} |")
+        lines.append(ours)
+    return "\n".join(lines) if len(lines) > 2 else ""
 
 
 def draw_map(run_dir: Path, target: Path, title: str) -> None:
@@ -240,7 +328,10 @@ def draw_map(run_dir: Path, target: Path, title: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("benchmark_real"))
-    parser.add_argument("--logs", nargs="+", default=list(LOGS), choices=list(LOGS))
+    parser.add_argument("--logs", nargs="+", choices=list(LOGS),
+                        default=[name for name in LOGS if name not in FULL_LENGTH],
+                        help="default: all but the full-length ones (" +
+                             ", ".join(FULL_LENGTH) + ")")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--seeds", type=int, default=3,
                         help="perturbation seeds of the corrected logs (1..N)")
@@ -257,7 +348,7 @@ def main() -> None:
     done = {(r["log"], r["seed"], r["method"]) for r in rows}
     todo = []
     for name in args.logs:
-        seeds = range(1, args.seeds + 1) if LOGS[name][1] == "perturb" else [0]
+        seeds = range(1, args.seeds + 1) if LOGS[name][1] in PERTURBED else [0]
         todo += [(name, seed, method) for seed in seeds for method in args.methods
                  if (name, seed, method) not in done]
     # Perturbed logs are made here, once, before runs that share them start in parallel.
@@ -287,13 +378,16 @@ def main() -> None:
                   f"({row['real_time_factor_cpu']:.1f} on CPU time)", flush=True)
     if args.figures is not None and "vorslam" in args.methods:
         for name in args.logs:
-            seed = 1 if LOGS[name][1] == "perturb" else 0
+            seed = 1 if LOGS[name][1] in PERTURBED else 0
             run_dir = args.out / "runs" / f"{name}-s{seed}-vorslam"
             if (run_dir / "map.pgm").exists():
                 draw_map(run_dir, args.figures / f"map_{name}.png", f"{name}: vorslam")
     # Every run of OUT, not only this invocation's logs: runs in several invocations (as
     # the README's two commands do) make one table.
     text = table(rows)
+    published = published_table(rows)
+    if published:
+        text += "\n\nFull length, against the published rows (Hess et al. 2016):\n\n" + published
     (args.out / "benchmark_real.md").write_text(text + "\n", encoding="utf-8")
     print(text)
 

@@ -155,3 +155,34 @@ def test_two_sessions_are_scored_against_one_run(tmp_path) -> None:
         expected = evaluate_relations(np.array([float(s) for s in run.stamps]), run.poses,
                                       relations).translational.mean()
         assert float(error.split("±")[0]) == pytest.approx(expected, abs=5e-5)
+
+
+def test_the_full_length_benchmark_rows_stand_beside_the_published_ones() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("benchmark_real",
+                                                  REPO / "examples" / "benchmark_real.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+
+    def row(log: str, seed: int, mean: float, deg: float) -> dict:
+        return {"log": log, "seed": seed, "method": "vorslam", "real_time_factor_cpu": 10.0,
+                "peak_memory_mb": 400.0 + seed,
+                "final": {"error_m": mean, "error_std_m": 0.01, "error_deg": deg,
+                          "error_deg_std": 0.5},
+                "online": {"error_m": 0.1}}
+
+    rows = [row("intel-full", 0, 0.0201, 0.34), row("csail-full-perturbed", 1, 0.03, 0.6),
+            row("csail-full-perturbed", 2, 0.05, 0.8)]
+    lines = benchmark.published_table(rows).splitlines()
+    intel = next(line for line in lines if line.startswith("| intel-full |"))
+    cells = [c.strip() for c in intel.split("|")[1:-1]]
+    # ours (one run: mean ± std over the relations), then Hess et al.'s Table II
+    assert cells[:7] == ["intel-full", "1", "0.0201 ± 0.0100", "0.34 ± 0.50", "0.1000",
+                         "10.0", "400"]
+    assert cells[7:] == ["0.0229 ± 0.0239", "0.45 ± 1.34", "0.031", "0.070", "15"]
+    copies = next(line for line in lines if line.startswith("| csail-full-perturbed |"))
+    cells = [c.strip() for c in copies.split("|")[1:-1]]
+    # two seeds: the mean of their means and the range; compared with CSAIL's published row
+    assert cells[1:4] == ["2", "0.0400 (0.0300–0.0500)", "0.70 (0.60–0.80)"]
+    assert cells[6] == "402" and cells[7] == "0.0319 ± 0.0363"
