@@ -248,6 +248,13 @@ def test_anchored_keyframes_follow_their_feature():
     np.testing.assert_allclose(after[1], before[1])             # not anchored
     closer.feature_poses_changed(lambda fid: None)              # feature gone: keep
     np.testing.assert_allclose(closer.keyframe_poses(), after)
+    # fused into feature 3 (the same corner): the keyframe follows feature 3 from now on
+    assert closer.remap_anchor(7, 3) == 1 and closer.remap_anchor(7, 3) == 0
+    assert closer.keyframe_anchor(0)[0] == 3 and closer.keyframe_anchor(1)[0] == -1
+    np.testing.assert_allclose(closer.keyframe_anchor(0)[1], anchor_pose)
+    closer.feature_poses_changed({3: feature[7] + [0.1, 0.0, 0.0]}.get)
+    np.testing.assert_allclose(closer.keyframe_poses()[0],
+                               compose(feature[7] + [0.1, 0.0, 0.0], anchor_pose))
 
 
 # ---------------------------------------------------------------- state

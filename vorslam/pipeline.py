@@ -648,9 +648,13 @@ class SLAM:
     def _merge_feature_info(self, duplicate: int, survivor: int) -> None:
         """Feature ``duplicate`` is one with ``survivor`` (fusion, map joining): its record
         goes, its opening angle, observation count and first/last sighting join the
-        survivor's."""
+        survivor's, and the loop closer's keyframes anchored to it move to the survivor."""
         info = self.features.pop(duplicate, None)
         keep = self.features.get(survivor)
+        if self.loops is not None:
+            # A loop at such a keyframe still updates the filter through the survivor.
+            self.counters["keyframe_anchors_moved"] += self.loops.remap_anchor(duplicate,
+                                                                             survivor)
         if info is not None and keep is not None:
             keep.fuse_angle(info.angle, info.angle_var)
             keep.observations += info.observations

@@ -310,6 +310,17 @@ class LoopCloser:
         kf = self._keyframes[keyframe]
         return kf.anchor_id, kf.anchor_pose.copy()
 
+    def remap_anchor(self, duplicate: int, survivor: int) -> int:
+        """Keyframes anchored to feature ``duplicate``, which became one with ``survivor``
+        (fusion, map joining: the identity imposed, so the two frames coincide), are
+        anchored to ``survivor`` with the same pose in its frame. Returns how many."""
+        moved = 0
+        for keyframe in self._keyframes:
+            if keyframe.anchor_id == duplicate:
+                keyframe.anchor_id = int(survivor)
+                moved += 1
+        return moved
+
     def keyframe_scan_indices(self) -> np.ndarray:
         """``(K,)`` the scan index each keyframe was made from."""
         return np.array([kf.index for kf in self._keyframes], dtype=int)
