@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,3 +121,68 @@ def test_backend_study_reads_the_online_and_final_files_of_either_contract(
     for name in files:
         (tmp_path / name).write_text("", encoding="utf-8")
     assert backend_study.trajectory_files(tmp_path) == (online, final)
+
+
+@pytest.mark.slow
+def test_two_sessions_are_scored_against_one_run(tmp_path) -> None:
+    from vorslam.geometry import relative
+    from vorslam.io.tum import read_tum
+
+    truth = read_tum(SAMPLE / "groundtruth.tum")
+    pairs = [(k, k + 1) for k in range(len(truth.stamps) - 1)]
+    delta = relative(truth.poses[[a for a, _ in pairs]], truth.poses[[b for _, b in pairs]])
+    with open(tmp_path / "sample.relations", "w", encoding="ascii") as out:
+        for (a, b), d in zip(pairs, delta, strict=True):
+            out.write(f"{truth.stamps[a]} {truth.stamps[b]} {float(d[0])!r} {float(d[1])!r} "
+                      f"0 0 0 {float(d[2])!r}\n")
+    out = run_example("two_sessions.py", str(SAMPLE / "log.clf"), "--relations",
+                      str(tmp_path / "sample.relations"), "--split", "30", "--out", "work",
+                      cwd=tmp_path)
+    rows = {line.split("|")[1].strip(): line.split("|")[2:4] for line in out.splitlines()
+            if line.startswith("| ") and "trajectory |" not in line}
+    # the one run and the two sessions' re-solved trajectory each cover every relation;
+    # their errors are the scores of the files the runs wrote
+    from vorslam.evaluate.run import evaluate_relations
+    from vorslam.io.runs import read_relations
+
+    relations = read_relations(tmp_path / "sample.relations")
+    for label, path in (("one run, trajectory.tum", "one_run/trajectory.tum"),
+                        ("two sessions, trajectory_sessions.tum",
+                         "second/trajectory_sessions.tum")):
+        used, error = rows[label]
+        assert int(used) == len(pairs)
+        run = read_tum(tmp_path / "work" / path)
+        expected = evaluate_relations(np.array([float(s) for s in run.stamps]), run.poses,
+                                      relations).translational.mean()
+        assert float(error.split("±")[0]) == pytest.approx(expected, abs=5e-5)
+
+
+def test_the_full_length_benchmark_rows_stand_beside_the_published_ones() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("benchmark_real",
+                                                  REPO / "examples" / "benchmark_real.py")
+    benchmark = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(benchmark)
+
+    def row(log: str, seed: int, mean: float, deg: float) -> dict:
+        return {"log": log, "seed": seed, "method": "vorslam", "real_time_factor_cpu": 10.0,
+                "peak_memory_mb": 400.0 + seed,
+                "final": {"error_m": mean, "error_std_m": 0.01, "error_deg": deg,
+                          "error_deg_std": 0.5},
+                "online": {"error_m": 0.1}}
+
+    rows = [row("intel-full", 0, 0.0201, 0.34), row("csail-full-perturbed", 1, 0.03, 0.6),
+            row("csail-full-perturbed", 2, 0.05, 0.8)]
+    lines = benchmark.published_table(rows).splitlines()
+    intel = next(line for line in lines if line.startswith("| intel-full |"))
+    cells = [c.strip() for c in intel.split("|")[1:-1]]
+    # ours (one run: mean ± std over the relations), then Hess et al.'s Table II
+    assert cells[:7] == ["intel-full", "1", "0.0201 ± 0.0100", "0.34 ± 0.50", "0.1000",
+                         "10.0", "400"]
+    assert cells[7:] == ["0.0229 ± 0.0239", "0.45 ± 1.34", "0.031", "0.070", "15"]
+    copies = next(line for line in lines if line.startswith("| csail-full-perturbed |"))
+    cells = [c.strip() for c in copies.split("|")[1:-1]]
+    # two seeds: the mean of their means and the range; compared with CSAIL's published row
+    assert cells[1:4] == ["2", "0.0400 (0.0300–0.0500)", "0.70 (0.60–0.80)"]
+    assert cells[6] == "402" and cells[7] == "0.0319 ± 0.0363"
