@@ -6,6 +6,14 @@ Intel run (13631 pose nodes) climbed from 524 to 614 MB over the final solve's f
 Levenberg-Marquardt solves although each needed only ~50 MB while it ran: trimming after
 each returned 50-60 MB. Where the C library has no ``malloc_trim`` (not glibc) nothing is
 done. No numbers change: only where freed memory lives.
+
+Large blocks (:func:`map_large_blocks`): glibc serves a block of at least its mmap
+threshold (128 KiB) from its own mapping, returned to the OS when freed, but every such
+block freed raises the threshold to the block's size (up to 32 MiB). After the EKF's
+covariance buffer and a few megabyte temporaries had been freed, every later array below
+that size came from the heap, among the small blocks that live on (GTSAM's, Python's), and
+the holes they left could not be given back: on Intel's first 4000 scans 55 of the heap's
+134 MB were free. With the threshold held at 128 KiB: 7 of 78 MB, 328 -> 278 MB resident.
 """
 
 from __future__ import annotations
@@ -14,21 +22,42 @@ import ctypes
 import ctypes.util
 import functools
 
+M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter (malloc.h)
+LARGE_BLOCK_BYTES = 128 * 1024  # glibc's own initial threshold
+
 
 @functools.lru_cache(maxsize=1)
-def _malloc_trim():
+def _libc():
     name = ctypes.util.find_library("c")
     try:
-        return ctypes.CDLL(name).malloc_trim if name else None
-    except (OSError, AttributeError):
+        return ctypes.CDLL(name) if name else None
+    except OSError:
         return None
+
+
+def _function(name: str):
+    libc = _libc()
+    return getattr(libc, name, None) if libc is not None else None
 
 
 def release_free_heap() -> bool:
     """Return the C heap's free pages to the OS (glibc ``malloc_trim(0)``); False where
     the C library cannot."""
-    trim = _malloc_trim()
+    trim = _function("malloc_trim")
     if trim is None:
         return False
     trim(0)
     return True
+
+
+def map_large_blocks(threshold: int = LARGE_BLOCK_BYTES) -> bool:
+    """Serve every C heap block of at least ``threshold`` bytes from its own mapping for
+    the rest of the process (glibc ``mallopt(M_MMAP_THRESHOLD)``, which also stops glibc
+    from raising the threshold after large frees: module docstring); False where the C
+    library cannot. Only where memory lives changes, never a number."""
+    mallopt = _function("mallopt")
+    if mallopt is None or _function("malloc_trim") is None:  # not glibc
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return bool(mallopt(M_MMAP_THRESHOLD, int(threshold)))
