@@ -7,6 +7,7 @@ class."""
 from __future__ import annotations
 
 import time
+from array import array
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -93,7 +94,9 @@ class StageTimer:
     a shared machine's load does not inflate)."""
 
     def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
-        self.durations: dict[str, list[float]] = defaultdict(list)
+        # array('d'): 8 bytes a duration rather than 32 for a list of floats (11 stages
+        # per scan: 4.8 -> 1.2 MB on the whole Intel log).
+        self.durations: dict[str, array] = defaultdict(lambda: array("d"))
         self.clock = clock
 
     @contextmanager

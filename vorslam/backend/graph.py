@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -88,13 +87,91 @@ def _spd(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
     return (vectors * np.maximum(values, floor)) @ vectors.T
 
 
-@dataclass(frozen=True)
 class _Factor:
-    kind: int
-    key1: int
-    key2: int
-    measured: np.ndarray  # (3,)
-    covariance: np.ndarray  # (3, 3), tangent space
+    """A factor's kind, keys and numbers: ``data`` ``(12,)`` is the measured value (3,) then
+    the covariance (3, 3, tangent space) row by row — its row of the operation log, shared,
+    not copied (a whole Intel log has ~60000 factors)."""
+
+    __slots__ = ("kind", "key1", "key2", "data")
+
+    def __init__(self, kind: int, key1: int, key2: int, data: np.ndarray) -> None:
+        self.kind, self.key1, self.key2, self.data = kind, key1, key2, data
+
+    @property
+    def measured(self) -> np.ndarray:
+        """``(3,)`` (a view: do not write)."""
+        return self.data[:3]
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """``(3, 3)``, tangent space (a view: do not write)."""
+        return self.data[3:].reshape(3, 3)
+
+    def as_kind(self, kind: int) -> _Factor:
+        """The same keys and numbers as another kind of factor."""
+        return _Factor(kind, self.key1, self.key2, self.data)
+
+
+class _OpLog:
+    """The operation log in chunks of rows, an operation a row: ``(op, kind, key1, key2)``
+    int64 and 12 floats (a value's pose, a factor's measured value and covariance; zeros
+    otherwise). Chunks rather than a list of small arrays: 128 bytes an operation instead
+    of ~350 (a Python tuple and a 12-float array each; ~55000 operations on the whole
+    Intel log)."""
+
+    _ROWS = 4096
+
+    def __init__(self) -> None:
+        self._ints: list[np.ndarray] = []
+        self._floats: list[np.ndarray] = []
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def append(self, op: int, kind: int, key1: int, key2: int,
+               data: np.ndarray | None = None) -> np.ndarray:
+        """Log an operation; returns its float row ``(12,)`` (a view), ``data`` in front
+        (zeros without)."""
+        row = self._size % self._ROWS
+        if row == 0:
+            self._ints.append(np.zeros((self._ROWS, 4), dtype=np.int64))
+            self._floats.append(np.zeros((self._ROWS, 12)))
+        self._ints[-1][row] = (op, kind, key1, key2)
+        floats = self._floats[-1][row]
+        if data is not None:
+            floats[: len(data)] = data
+        self._size += 1
+        return floats
+
+    def rows(self):
+        """Every operation in order: ``((op, kind, key1, key2) ints, float row (12,) view)``."""
+        for chunk, (ints, floats) in enumerate(zip(self._ints, self._floats, strict=True)):
+            count = min(self._ROWS, self._size - chunk * self._ROWS)
+            for i in range(count):
+                yield tuple(int(v) for v in ints[i]), floats[i]
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The whole log as ``(K, 4)`` int64 and ``(K, 12)`` float arrays (copies)."""
+        if not self._size:
+            return np.zeros((0, 4), dtype=np.int64), np.zeros((0, 12))
+        return (np.concatenate(self._ints)[: self._size],
+                np.concatenate(self._floats)[: self._size])
+
+    @classmethod
+    def from_arrays(cls, log_int: np.ndarray, log_float: np.ndarray) -> _OpLog:
+        """A log of the operations ``(K, 4)`` / ``(K, 12)`` (copied in)."""
+        log = cls()
+        for start in range(0, len(log_int), cls._ROWS):
+            ints = np.zeros((cls._ROWS, 4), dtype=np.int64)
+            floats = np.zeros((cls._ROWS, 12))
+            count = min(cls._ROWS, len(log_int) - start)
+            ints[:count] = log_int[start : start + count]
+            floats[:count] = log_float[start : start + count]
+            log._ints.append(ints)
+            log._floats.append(floats)
+        log._size = len(log_int)
+        return log
 
 
 class GraphBackend:
@@ -115,8 +192,7 @@ class GraphBackend:
         self.loop_kernel_scale = float(loop_kernel_scale)
         self.outlier_chi2 = float(outlier_chi2)
         self._new_isam()
-        self._log_int: list[tuple[int, int, int, int]] = []
-        self._log_float: list[np.ndarray] = []
+        self._log = _OpLog()
         self.node_scan: list[int] = []          # scan index of every pose node
         self._scan_node: dict[int, int] = {}
         self.landmarks: set[int] = set()
@@ -160,21 +236,18 @@ class GraphBackend:
         self._factors, self._removed, self.update_ms = {}, {}, []
         self._observed_from = {}
         self._new_isam()
-        self._replay(np.asarray(self._log_int, dtype=np.int64).reshape(-1, 4),
-                     np.asarray(self._log_float, dtype=float).reshape(-1, 12))
+        self._replay(self._log.rows())
         (self._factors, self._removed, self.counts, self.update_ms,
          self.has_fix_frame, self._observed_from) = kept
 
-    def _replay(self, log_int: np.ndarray, log_float: np.ndarray) -> None:
-        """Apply logged operations ``(K, 4)`` / ``(K, 12)`` to iSAM2 (without logging them)."""
-        for (op, kind, key1, key2), data in zip(log_int, log_float, strict=True):
-            op, kind, key1, key2 = int(op), int(kind), int(key1), int(key2)
+    def _replay(self, rows) -> None:
+        """Apply logged operations (:meth:`_OpLog.rows`) to iSAM2 (without logging them)."""
+        for (op, kind, key1, key2), data in rows:
             if op == _OP_VALUE:
                 self._values.insert(key1, gtsam.Pose2(*data[:3]))
                 self.has_fix_frame |= key1 == FIX_FRAME
             elif op == _OP_FACTOR:
-                self._push_factor(_Factor(kind, key1, key2, data[:3].copy(),
-                                          data[3:].reshape(3, 3).copy()))
+                self._push_factor(_Factor(kind, key1, key2, data))
             elif op == _OP_REMOVE:
                 self._remove.append(key1)
             else:
@@ -233,17 +306,16 @@ class GraphBackend:
     # ------------------------------------------------------------------ the log
 
     def _apply_value(self, key: int, pose: np.ndarray) -> None:
-        self._log_int.append((_OP_VALUE, 0, key, 0))
-        self._log_float.append(np.concatenate((pose.reshape(3), np.zeros(9))))
+        self._log.append(_OP_VALUE, 0, key, 0, pose.reshape(3))
         self._values.insert(key, gtsam.Pose2(*map(float, pose)))
 
     def _add_factor(self, kind: int, key1: int, key2: int, measured: np.ndarray,
                     covariance: np.ndarray) -> None:
         measured = np.asarray(measured, dtype=float).reshape(3)
         covariance = _spd(np.asarray(covariance, dtype=float).reshape(3, 3))
-        self._log_int.append((_OP_FACTOR, kind, key1, key2))
-        self._log_float.append(np.concatenate((measured, covariance.ravel())))
-        self._push_factor(_Factor(kind, key1, key2, measured, covariance))
+        data = self._log.append(_OP_FACTOR, kind, key1, key2,
+                                np.concatenate((measured, covariance.ravel())))
+        self._push_factor(_Factor(kind, key1, key2, data))
 
     def _push_factor(self, factor: _Factor) -> None:
         if factor.kind == LANDMARK:
@@ -253,8 +325,7 @@ class GraphBackend:
         self._pending.append(factor)
 
     def _remove_factor(self, index: int) -> None:
-        self._log_int.append((_OP_REMOVE, 0, int(index), 0))
-        self._log_float.append(np.zeros(12))
+        self._log.append(_OP_REMOVE, 0, int(index), 0)
         self._remove.append(int(index))
 
     def _gtsam_factor(self, factor: _Factor):
@@ -281,8 +352,7 @@ class GraphBackend:
         """Hand the pending factors and values to iSAM2 (one Gauss-Newton step), then
         ``iterations`` more steps without new factors; ``relinearize``: every step
         relinearizes what moved beyond the threshold, whatever ``relinearize_skip`` says."""
-        self._log_int.append((_OP_UPDATE, 0, int(iterations), int(relinearize)))
-        self._log_float.append(np.zeros(12))
+        self._log.append(_OP_UPDATE, 0, int(iterations), int(relinearize))
         self._run_update(iterations, relinearize)
 
     def _run_update(self, iterations: int, relinearize: bool = False) -> None:
@@ -492,8 +562,7 @@ class GraphBackend:
     def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
         """A factor's residual ``(3,)`` in the tangent space (robust kernels play no part)."""
         if factor.kind in (LANDMARK, LOOP, LOOP_GAUSSIAN, FUSION):  # as a plain between factor
-            factor = _Factor(MOTION, factor.key1, factor.key2, factor.measured,
-                             factor.covariance)
+            factor = factor.as_kind(MOTION)
         return np.asarray(self._gtsam_factor(factor).unwhitenedError(values), dtype=float)
 
     def _estimate_of(self, keys) -> gtsam.Values:
@@ -585,7 +654,7 @@ class GraphBackend:
 
         Kept while the graph and the answer stay the same (the end of a run asks for the
         poses' and then the landmarks' marginals of the final answer: one tree, not two)."""
-        version = (len(self._log_int), len(self._factors), len(self._removed),
+        version = (len(self._log), len(self._factors), len(self._removed),
                    id(self.final))
         cached = self._marginals_cache
         if cached is not None and cached[0] == version and self.final is not None:
@@ -604,8 +673,7 @@ class GraphBackend:
         for index in sorted(self._factors):
             factor = self._factors[index]
             if factor.kind == LOOP and not robust_loops:
-                factor = _Factor(LOOP_GAUSSIAN, factor.key1, factor.key2, factor.measured,
-                                 factor.covariance)
+                factor = factor.as_kind(LOOP_GAUSSIAN)
             graph.add(self._gtsam_factor(factor))
         return graph
 
@@ -739,8 +807,8 @@ class GraphBackend:
         """The back end as plain arrays: the log of every operation (replayed on load)."""
         if self._pending or self._remove:
             raise RuntimeError("save the back end between updates, not with factors pending")
-        return {"log_int": np.asarray(self._log_int, dtype=np.int64).reshape(-1, 4),
-                "log_float": np.asarray(self._log_float, dtype=float).reshape(-1, 12),
+        log_int, log_float = self._log.arrays()
+        return {"log_int": log_int, "log_float": log_float,
                 "node_scan": np.asarray(self.node_scan, dtype=np.int64),
                 "landmarks": np.asarray(sorted(self.landmarks), dtype=np.int64),
                 "update_ms": np.asarray(self.update_ms, dtype=float),
@@ -755,11 +823,10 @@ class GraphBackend:
         through a fresh iSAM2 (the same operations in the same order give the same
         estimates)."""
         backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2)
-        log_int = np.asarray(state["log_int"], dtype=np.int64).reshape(-1, 4)
-        log_float = np.asarray(state["log_float"], dtype=float).reshape(-1, 12)
-        backend._replay(log_int, log_float)
-        backend._log_int = [tuple(int(v) for v in row) for row in log_int]
-        backend._log_float = [row.copy() for row in log_float]
+        backend._log = _OpLog.from_arrays(
+            np.asarray(state["log_int"], dtype=np.int64).reshape(-1, 4),
+            np.asarray(state["log_float"], dtype=float).reshape(-1, 12))
+        backend._replay(backend._log.rows())
         backend.node_scan = [int(v) for v in state["node_scan"]]
         backend._scan_node = {s: n for n, s in enumerate(backend.node_scan)}
         backend.landmarks = {int(v) for v in state["landmarks"]}
