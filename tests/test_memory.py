@@ -16,7 +16,7 @@ from vorslam.memory import map_large_blocks, release_free_heap
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Bytes glibc has mapped for large blocks while a 1 MiB array lives, after an 8 MiB array
+# Bytes glibc has mapped for large blocks while an 8 MiB array lives, after a 24 MiB array
 # was freed; with map_large_blocks first when the argument says so. (A fresh interpreter
 # each: glibc serves a block from free heap space whatever the threshold says.)
 _PROBE = """
@@ -31,17 +31,17 @@ class Info(ctypes.Structure):
 libc = ctypes.CDLL(None)
 libc.mallinfo2.restype = Info
 
-def mapped_while_one_mib_lives():
-    big = np.ones(1 << 20)  # 8 MiB, mapped; freeing it raises glibc's dynamic threshold
+def mapped_while_eight_mib_live():
+    big = np.ones(3 << 20)  # 24 MiB, mapped; freeing it raises glibc's dynamic threshold
     del big
     before = libc.mallinfo2().hblkhd
-    block = np.ones(1 << 17)  # 1 MiB
+    block = np.ones(1 << 20)  # 8 MiB, above map_large_blocks' 4 MiB
     grown = libc.mallinfo2().hblkhd - before
     del block
     return grown
 
 ok = map_large_blocks() if sys.argv[1] == "held" else None
-print(json.dumps([ok, mapped_while_one_mib_lives()]))
+print(json.dumps([ok, mapped_while_eight_mib_live()]))
 """
 
 
@@ -62,12 +62,12 @@ def test_large_blocks_stay_mapped_after_a_larger_free() -> None:
         return json.loads(out.stdout)
 
     (_, default), (ok, held) = probe("default"), probe("held")
-    # glibc's default: after the 8 MiB free the 1 MiB array comes from the heap (the
+    # glibc's default: after the 24 MiB free the 8 MiB array comes from the heap (the
     # holes vorslam.memory's docstring describes) ...
     assert default == 0
     # ... held at 128 KiB it gets a mapping of its own, given back when freed.
     assert ok is True
-    assert held >= 1 << 20
+    assert held >= 8 << 20
 
 
 @pytest.mark.skipif(ctypes.util.find_library("c") is None, reason="no C library found")

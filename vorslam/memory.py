@@ -8,12 +8,16 @@ each returned 50-60 MB. Where the C library has no ``malloc_trim`` (not glibc) n
 done. No numbers change: only where freed memory lives.
 
 Large blocks (:func:`map_large_blocks`): glibc serves a block of at least its mmap
-threshold (128 KiB) from its own mapping, returned to the OS when freed, but every such
-block freed raises the threshold to the block's size (up to 32 MiB). After the EKF's
+threshold from its own mapping, returned to the OS when freed, but every such block freed
+raises the threshold to the block's size (from 128 KiB up to 32 MiB). After the EKF's
 covariance buffer and a few megabyte temporaries had been freed, every later array below
 that size came from the heap, among the small blocks that live on (GTSAM's, Python's), and
 the holes they left could not be given back: on Intel's first 4000 scans 55 of the heap's
-134 MB were free. With the threshold held at 128 KiB: 7 of 78 MB, 328 -> 278 MB resident.
+134 MB were free, and the whole log's peak scattered between 529 and 634 MB in runs of one
+code. Held at 4 MiB the peak of Intel's first 3000 scans is 291 against 321 MB, as with
+128 KiB (292 MB), at 72 000 minor page faults instead of 380 000-570 000: a block mapped
+afresh is zeroed page by page. The heap's top is trimmed above twice the threshold, the
+ratio glibc's own adjustment keeps.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ import ctypes
 import ctypes.util
 import functools
 
-M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter (malloc.h)
-LARGE_BLOCK_BYTES = 128 * 1024  # glibc's own initial threshold
+M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
+M_MMAP_THRESHOLD = -3
+LARGE_BLOCK_BYTES = 4 * 1024 * 1024
 
 
 @functools.lru_cache(maxsize=1)
@@ -52,12 +57,14 @@ def release_free_heap() -> bool:
 
 def map_large_blocks(threshold: int = LARGE_BLOCK_BYTES) -> bool:
     """Serve every C heap block of at least ``threshold`` bytes from its own mapping for
-    the rest of the process (glibc ``mallopt(M_MMAP_THRESHOLD)``, which also stops glibc
-    from raising the threshold after large frees: module docstring); False where the C
-    library cannot. Only where memory lives changes, never a number."""
+    the rest of the process, and trim the heap's top above ``2 · threshold`` (glibc
+    ``mallopt``, which also stops glibc from raising the threshold after large frees:
+    module docstring); False where the C library cannot. Only where memory lives changes,
+    never a number."""
     mallopt = _function("mallopt")
     if mallopt is None or _function("malloc_trim") is None:  # not glibc
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    return bool(mallopt(M_MMAP_THRESHOLD, int(threshold)))
+    return bool(mallopt(M_MMAP_THRESHOLD, int(threshold))
+                and mallopt(M_TRIM_THRESHOLD, 2 * int(threshold)))
