@@ -14,10 +14,10 @@ covariance buffer and a few megabyte temporaries had been freed, every later arr
 that size came from the heap, among the small blocks that live on (GTSAM's, Python's), and
 the holes they left could not be given back: on Intel's first 4000 scans 55 of the heap's
 134 MB were free, and the whole log's peak scattered between 529 and 634 MB in runs that
-gave the same results. Held at 4 MiB the peak of Intel's first 3000 scans is 291 against 321 MB, as with
-128 KiB (292 MB), at 72 000 minor page faults instead of 380 000-570 000: a block mapped
-afresh is zeroed page by page. The heap's top is trimmed above twice the threshold, the
-ratio glibc's own adjustment keeps.
+gave the same results. Held at 4 MiB the peak of Intel's first 3000 scans is 291 against
+321 MB, as with 128 KiB (292 MB), at 72 000 minor page faults instead of 380 000-570 000:
+a block mapped afresh is zeroed page by page. The heap's top is trimmed above twice the
+threshold, the ratio glibc's own adjustment keeps.
 """
 
 from __future__ import annotations
