@@ -90,7 +90,7 @@ def _spd(covariance: np.ndarray, floor: float = 1e-12) -> np.ndarray:
 class _Factor:
     """A factor's kind, keys and numbers: ``data`` ``(12,)`` is the measured value (3,) then
     the covariance (3, 3, tangent space) row by row — its row of the operation log, shared,
-    not copied (a whole Intel log has ~60000 factors)."""
+    not copied (the whole Intel log: ~25000 factors)."""
 
     __slots__ = ("kind", "key1", "key2", "data")
 
