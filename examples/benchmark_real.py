@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from vorslam.cli.eval import evaluate_run_reference, evaluate_run_relations
-from vorslam.config import preset, with_overrides
+from vorslam.config import load_config, preset, with_overrides
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
 from vorslam.io.runs import ONLINE_TRAJECTORY, TRAJECTORY
@@ -105,11 +105,19 @@ METHODS = {
     "vorslam": ("default", {"pipeline.method": "vorslam"}),
     "vorslam-paper": ("paper", {"pipeline.method": "vorslam",
                                 "pipeline.predict_source": "scanmatch"}),
+    "vorslam-dataset": ("dataset", {"pipeline.method": "vorslam"}),
 }
 """``vorslam-paper`` is the paper's configuration (no loops, no standstill skip, the
 literal shape checks) with laser odometry as the prediction: the paper's constant process
 noise on raw wheel odometry is not a configuration anyone would run on these logs, and
-the benchmark measures the method, not its odometry."""
+the benchmark measures the method, not its odometry. ``vorslam-dataset`` is ``vorslam``
+with the log's own file of ``data/configs`` (:data:`DATASET_CONFIGS`), run only on the logs
+that have one."""
+
+CONFIGS = Path(__file__).resolve().parents[1] / "data" / "configs"
+DATASET_CONFIGS = {"csail": "mit-csail.toml", "csail-full": "mit-csail.toml",
+                   "csail-full-perturbed": "mit-csail.toml"}
+"""The per-dataset configuration files (``data/configs``) and the logs they are for."""
 
 
 def prepare(name: str, seed: int, work: Path) -> tuple[Path, str, Path, float | None] | None:
@@ -181,7 +189,12 @@ def run_one(name: str, seed: int, method: str, work: Path) -> dict | None:
         return None
     log_path, kind, reference, time_step = prepared
     base, overrides = METHODS[method]
-    config = with_overrides(preset(base), overrides)
+    if base == "dataset":
+        if name not in DATASET_CONFIGS:
+            return None
+        config = with_overrides(load_config(CONFIGS / DATASET_CONFIGS[name]), overrides)
+    else:
+        config = with_overrides(preset(base), overrides)
     out = work / "runs" / f"{name}-s{seed}-{method}"
     options = LogOptions(time_from_index=time_step)
     started = time.perf_counter()
@@ -253,7 +266,8 @@ def _spread(group: list[dict], key: str, std_key: str, digits: int) -> str:
 
 
 def published_table(rows: list[dict]) -> str:
-    """The full-length rows against the published ones: per log (vorslam runs) the final
+    """The full-length rows against the published ones: per log (``vorslam`` runs, then
+    ``vorslam-dataset`` runs with the log's ``data/configs`` file) the final
     relations error, translational m and rotational °, mean ± std over the relations (over
     seeds: the mean of the runs' means, their range in brackets), the online error, speed
     and memory, then Hess et al.'s figures."""
@@ -261,15 +275,17 @@ def published_table(rows: list[dict]) -> str:
              "Cartographer m | Cartographer ° | graph mapping m | GMapping m | "
              "Cartographer RTF (wall) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for log in (name for name in LOGS if name in FULL_LENGTH):
-        group = [r for r in rows if r["log"] == log and r["method"] == "vorslam"
+    for log, method in ((name, method) for name in LOGS if name in FULL_LENGTH
+                        for method in ("vorslam", "vorslam-dataset")):
+        group = [r for r in rows if r["log"] == log and r["method"] == method
                  and "error_std_m" in r["final"]]
         if not group:
             continue
+        label = log if method == "vorslam" else f"{log}, {DATASET_CONFIGS[log]}"
         published = PUBLISHED.get(log.replace("-perturbed", ""))
         online = [r["online"]["error_m"] for r in group if "online" in r]
         cpu = [r["real_time_factor_cpu"] for r in group if r.get("real_time_factor_cpu")]
-        ours = (f"| {log} | {len(group)} | {_spread(group, 'error_m', 'error_std_m', 4)} | "
+        ours = (f"| {label} | {len(group)} | {_spread(group, 'error_m', 'error_std_m', 4)} | "
                 f"{_spread(group, 'error_deg', 'error_deg_std', 2)} | ")
         ours += f"{np.mean(online):.4f} | " if online else "– | "
         ours += (f"{np.mean(cpu):.1f} | " if cpu else "– | ")
@@ -350,7 +366,8 @@ def main() -> None:
     for name in args.logs:
         seeds = range(1, args.seeds + 1) if LOGS[name][1] in PERTURBED else [0]
         todo += [(name, seed, method) for seed in seeds for method in args.methods
-                 if (name, seed, method) not in done]
+                 if (name, seed, method) not in done
+                 and (METHODS[method][0] != "dataset" or name in DATASET_CONFIGS)]
     # Perturbed logs are made here, once, before runs that share them start in parallel.
     absent = set()
     for name, seed, _ in todo:

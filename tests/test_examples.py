@@ -165,15 +165,16 @@ def test_the_full_length_benchmark_rows_stand_beside_the_published_ones() -> Non
     benchmark = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(benchmark)
 
-    def row(log: str, seed: int, mean: float, deg: float) -> dict:
-        return {"log": log, "seed": seed, "method": "vorslam", "real_time_factor_cpu": 10.0,
+    def row(log: str, seed: int, mean: float, deg: float, method: str = "vorslam") -> dict:
+        return {"log": log, "seed": seed, "method": method, "real_time_factor_cpu": 10.0,
                 "peak_memory_mb": 400.0 + seed,
                 "final": {"error_m": mean, "error_std_m": 0.01, "error_deg": deg,
                           "error_deg_std": 0.5},
                 "online": {"error_m": 0.1}}
 
     rows = [row("intel-full", 0, 0.0201, 0.34), row("csail-full-perturbed", 1, 0.03, 0.6),
-            row("csail-full-perturbed", 2, 0.05, 0.8)]
+            row("csail-full-perturbed", 2, 0.05, 0.8),
+            row("csail-full", 0, 0.0317, 0.52, "vorslam-dataset")]
     lines = benchmark.published_table(rows).splitlines()
     intel = next(line for line in lines if line.startswith("| intel-full |"))
     cells = [c.strip() for c in intel.split("|")[1:-1]]
@@ -186,3 +187,8 @@ def test_the_full_length_benchmark_rows_stand_beside_the_published_ones() -> Non
     # two seeds: the mean of their means and the range; compared with CSAIL's published row
     assert cells[1:4] == ["2", "0.0400 (0.0300–0.0500)", "0.70 (0.60–0.80)"]
     assert cells[6] == "402" and cells[7] == "0.0319 ± 0.0363"
+    # a run with the log's data/configs file says so, beside the same published row
+    dataset = next(line for line in lines if line.startswith("| csail-full, "))
+    cells = [c.strip() for c in dataset.split("|")[1:-1]]
+    assert cells[0] == "csail-full, mit-csail.toml" and cells[2] == "0.0317 ± 0.0100"
+    assert cells[7:9] == ["0.0319 ± 0.0363", "0.37 ± 0.37"]
