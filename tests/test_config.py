@@ -112,3 +112,17 @@ def test_cli_reports_bad_key_on_stderr(capsys) -> None:
     assert main(["config", "--set", "ekf.bogus=1"]) != 0
     err = capsys.readouterr().err
     assert "ekf.bogus" in err
+
+
+def test_every_dataset_configuration_loads_and_changes_something() -> None:
+    """``data/configs``: per-dataset files the README's rows name; each must load and
+    differ from the default (else it would be a row of the default configuration)."""
+    from pathlib import Path
+
+    from vorslam.config import Config, dump_config, load_config
+
+    files = sorted((Path(__file__).resolve().parents[1] / "data" / "configs").glob("*.toml"))
+    assert files
+    default = dump_config(Config())
+    for path in files:
+        assert dump_config(load_config(path)) != default, path
