@@ -86,7 +86,7 @@ def main() -> None:
     print(relations_row("two sessions, their own trajectory.tum put together",
                         own[0].stamps + own[1].stamps,
                         np.concatenate((own[0].poses, own[1].poses)), relations))
-    segments = [row for row in (out / "second" / "segments.csv").read_text().splitlines()[1:]]
+    segments = (out / "second" / "segments.csv").read_text().splitlines()[1:]
     print("segments (second session):", "; ".join(segments))
     reference = cKDTree(feature_xy(out / "one_run"))
     for label, run_dir in (("merged map", out / "second"), ("first session", out / "first")):

@@ -102,6 +102,8 @@ def split_carmen_log(path: str | Path, scans: int, first_out: str | Path,
     odometry stays in the log's frame. Returns the scans in each part."""
     from vorslam.io.carmen import FRONT_MESSAGES, REAR_MESSAGES
 
+    if laser not in ("front", "rear"):
+        raise ValueError(f"laser must be 'front' or 'rear', not {laser!r}")
     messages = FRONT_MESSAGES if laser == "front" else REAR_MESSAGES
     path = Path(path)
     opener = gzip.open if path.suffix == ".gz" else open
