@@ -356,3 +356,54 @@ def test_compiled_ray_marks_equal_the_array_formula() -> None:
         mark_free(float(origin[0]), float(origin[1]), unit, samples, step, resolution,
                   int(low[0]), int(low[1]), width, marks)
         np.testing.assert_array_equal(marks, expected)
+
+
+def test_a_reserved_grid_gives_the_grown_grids_map() -> None:
+    """Allocated once for the extent the scans can reach, the grid marks the same cells and
+    exports the same image, origin and log-odds as one grown scan by scan."""
+    rng = np.random.default_rng(5)
+    angles = np.linspace(-1.5, 1.5, 90)
+    scans = []
+    for k in range(12):
+        pose = np.array([0.4 * k, 0.1 * np.sin(k), 0.2 * k])
+        ranges = rng.uniform(0.5, 6.0, len(angles))
+        scans.append((pose, np.column_stack((ranges * np.cos(angles),
+                                             ranges * np.sin(angles)))))
+    grown = OccupancyGridBuilder(0.05, max_range=4.0)
+    reserved = OccupancyGridBuilder(0.05, max_range=4.0)
+    xy = np.array([p[:2] for p, _ in scans])
+    reserved.reserve(xy.min(axis=0) - 4.5, xy.max(axis=0) + 4.5)
+    before = reserved._log_odds.shape
+    for pose, points in scans:
+        grown.add_scan(pose, points)
+        reserved.add_scan(pose, points)
+    assert reserved._log_odds.shape == before  # never grown
+    a, b = grown.grid(), reserved.grid()
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.origin, b.origin)
+    assert np.array_equal(a.log_odds, b.log_odds)
+    with pytest.raises(ValueError, match="before the first scan"):
+        reserved.reserve(np.zeros(2), np.ones(2))
+
+
+def test_a_map_too_large_for_the_cell_cap_is_drawn_with_larger_cells(tmp_path) -> None:
+    from pathlib import Path
+
+    from vorslam.config import Config, with_overrides
+    from vorslam.runner import run_log
+
+    sample = Path(__file__).resolve().parents[1] / "data" / "samples" / "square_room"
+    config = with_overrides(Config(), {"output.occupancy_max_cells": 20_000})
+    result = run_log(sample / "log.clf", tmp_path / "run", config, handle_sigterm=False,
+                     stop_after=20)
+    resolution = result.summary["map_resolution_m"]
+    assert resolution > 0.05
+    meta = dict(line.split(":", 1) for line in
+                (tmp_path / "run" / "map.yaml").read_text().splitlines() if ":" in line)
+    assert float(meta["resolution"]) == pytest.approx(resolution)
+    header = (tmp_path / "run" / "map.pgm").read_bytes().split(b"\n")
+    width, height = (int(v) for v in next(h for h in header[1:] if not h.startswith(b"#")
+                                          ).split())
+    assert width * height <= 20_000
+    default = run_log(sample / "log.clf", tmp_path / "default", Config(),
+                      handle_sigterm=False, stop_after=20)
+    assert default.summary["map_resolution_m"] == 0.05

@@ -136,6 +136,19 @@ class OccupancyGridBuilder:
             seen[rows, cols] = self._seen
         self._log_odds, self._seen, self._ix0, self._iy0 = grown, seen, ix0, iy0
 
+    def reserve(self, low: np.ndarray, high: np.ndarray) -> None:
+        """Allocate the grid once to cover world points ``low..high`` ``(2,)`` (m), so that
+        scans inside never grow it (growing copies the grid and pads it by half); the cells
+        and what :meth:`grid` returns are those of a grid grown scan by scan."""
+        if self._log_odds.size:
+            raise ValueError("reserve() before the first scan")
+        cell_low = self._cells(np.asarray(low, dtype=float).reshape(1, 2))[0]
+        cell_high = self._cells(np.asarray(high, dtype=float).reshape(1, 2))[0]
+        shape = (int(cell_high[1] - cell_low[1]) + 1, int(cell_high[0] - cell_low[0]) + 1)
+        self._log_odds = np.zeros(shape, dtype=np.float32)
+        self._seen = np.zeros(shape, dtype=bool)
+        self._ix0, self._iy0 = int(cell_low[0]), int(cell_low[1])
+
     def _linear(self, cells: np.ndarray) -> np.ndarray:
         width = self._log_odds.shape[1]
         return (cells[:, 1] - self._iy0) * width + (cells[:, 0] - self._ix0)
@@ -227,17 +240,21 @@ class OccupancyGridBuilder:
         cols = np.flatnonzero(self._seen.any(axis=0))
         r0, r1 = rows[0] - margin_cells, rows[-1] + 1 + margin_cells
         c0, c1 = cols[0] - margin_cells, cols[-1] + 1 + margin_cells
-        # The crop plus its margin, copied once (the grid keeps growth room beyond it).
         height, width = self._log_odds.shape
         shape = (r1 - r0, c1 - c0)
-        log_odds = np.zeros(shape, dtype=np.float32)
-        seen = np.zeros(shape, dtype=bool)
-        src_rows = slice(max(r0, 0), min(r1, height))
-        src_cols = slice(max(c0, 0), min(c1, width))
-        dst = (slice(src_rows.start - r0, src_rows.stop - r0),
-               slice(src_cols.start - c0, src_cols.stop - c0))
-        log_odds[dst] = self._log_odds[src_rows, src_cols]
-        seen[dst] = self._seen[src_rows, src_cols]
+        if r0 >= 0 and c0 >= 0 and r1 <= height and c1 <= width:
+            # Inside the grid (always, for a reserved one): views, not a second grid.
+            log_odds = self._log_odds[r0:r1, c0:c1]
+            seen = self._seen[r0:r1, c0:c1]
+        else:  # the margin reaches past the grid's edge: the crop copied once
+            log_odds = np.zeros(shape, dtype=np.float32)
+            seen = np.zeros(shape, dtype=bool)
+            src_rows = slice(max(r0, 0), min(r1, height))
+            src_cols = slice(max(c0, 0), min(c1, width))
+            dst = (slice(src_rows.start - r0, src_rows.stop - r0),
+                   slice(src_cols.start - c0, src_cols.stop - c0))
+            log_odds[dst] = self._log_odds[src_rows, src_cols]
+            seen[dst] = self._seen[src_rows, src_cols]
         image = np.full(shape, PGM_UNKNOWN, dtype=np.uint8)
         # Row blocks: the float64 probabilities of a campus-sized map would be gigabytes.
         block = max(1, 2**22 // max(shape[1], 1))

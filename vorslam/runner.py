@@ -11,6 +11,7 @@ locked for the run and starts without any earlier run's files (:mod:`vorslam.io.
 from __future__ import annotations
 
 import dataclasses
+import math
 import platform
 import resource
 import signal
@@ -349,16 +350,35 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
     return RunResult(out, summary, slam)
 
 
+_LASER_OFFSET_MARGIN = 2.0
+"""m: how far from the robot's origin a laser may sit for the grid's reserved extent (a
+laser farther off only makes the grid grow)."""
+
+
 def _grid_from_poses(reader: Any, indices: list[int], poses: np.ndarray,
                      config: Config) -> OccupancyGridBuilder:
     """An occupancy grid of the scans of ``reader`` whose log index is in ``indices``
     ``(K,)``, each at its pose ``(K, 3)`` (world frame); the log is read up to the last."""
     output = config.output
-    grid = OccupancyGridBuilder(output.occupancy_resolution,
-                                max_range=output.occupancy_max_range)
-    pose_of = dict(zip(indices, range(len(indices)), strict=True))
     if not indices:
-        return grid
+        return OccupancyGridBuilder(output.occupancy_resolution,
+                                    max_range=output.occupancy_max_range)
+    # Every ray ends within occupancy_max_range of the laser, and the laser sits near the
+    # robot: the map's extent is known before a scan is drawn, so the grid is allocated
+    # once (growing it copied it and padded it by half: 330 MB of the infinite corridor's
+    # 800) and, when that extent at the configured cell size would exceed
+    # occupancy_max_cells (a diverged run over a campus), drawn with larger cells.
+    margin = output.occupancy_max_range + _LASER_OFFSET_MARGIN
+    low = poses[:, :2].min(axis=0) - margin
+    high = poses[:, :2].max(axis=0) + margin
+    resolution = output.occupancy_resolution
+    cells = float(np.prod((high - low) / resolution))
+    if output.occupancy_max_cells and cells > output.occupancy_max_cells:
+        resolution = math.ceil(1e3 * resolution
+                               * math.sqrt(cells / output.occupancy_max_cells)) / 1e3
+    grid = OccupancyGridBuilder(resolution, max_range=output.occupancy_max_range)
+    grid.reserve(low, high)
+    pose_of = dict(zip(indices, range(len(indices)), strict=True))
     last = max(indices)
     for scan in reader:
         row = pose_of.get(scan.index)
@@ -459,6 +479,8 @@ def _finish(out: Path, slam: Estimator, reader: Any, started: tuple[float, float
         "peak_memory_mb": _peak_memory_mb(),
         "predict_source": slam.predict_source,
         "map_source": map_source if grid is not None else None,
+        # larger than output.occupancy_resolution when occupancy_max_cells coarsened it
+        "map_resolution_m": grid.resolution if grid is not None else None,
         "backend": slam.backend_stats(),
         "tracking_losses": slam.tracking_losses(),
         "segments": slam.segments_summary(),

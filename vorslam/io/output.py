@@ -18,6 +18,12 @@ class OutputConfig:
         15.0, unit="m", min=0.1,
         doc="beams longer than this clear free space up to it and mark no obstacle (long "
             "SICK beams would otherwise cost most of the grid's time for little map)")
+    occupancy_max_cells: int = param(
+        16_000_000, unit="", min=0,
+        doc="the occupancy grid has at most about this many cells (80 MB): when the map's "
+            "extent (the trajectory plus occupancy_max_range) needs more at "
+            "occupancy_resolution, its cells are made larger (summary.json "
+            "map_resolution_m; 0: no cap)")
     cells_margin: float = param(1.0, unit="m", min=0.0,
                                 doc="cells.geojson is clipped to the map's extent plus this")
 
