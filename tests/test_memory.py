@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from vorslam.memory import map_large_blocks, release_free_heap, single_arena
+from vorslam.memory import map_large_blocks, release_free_heap
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -74,5 +74,3 @@ def test_large_blocks_stay_mapped_after_a_larger_free() -> None:
 def test_release_free_heap_reports_glibc() -> None:
     assert release_free_heap() is _glibc()
     assert map_large_blocks() is _glibc()
-    # glibc accepts the one-arena setting (mallopt returns 1), other C libraries are left
-    assert single_arena() is _glibc()

@@ -13,7 +13,7 @@ import numpy as np
 from vorslam.config import Config
 from vorslam.io.logs import open_log
 from vorslam.io.options import LogOptions
-from vorslam.memory import map_large_blocks, single_arena
+from vorslam.memory import map_large_blocks
 from vorslam.pipeline import StageTimer
 from vorslam.runner import make_slam
 from vorslam.threads import single_threaded_blas
@@ -43,7 +43,6 @@ def bench_pipeline(log_path: str | Path, config: Config, options: LogOptions | N
     show which stage grows with the map.
     """
     map_large_blocks()  # as vorslam run does: the heap's layout costs CPU too
-    single_arena()
     started = time.perf_counter()
     started_cpu = time.process_time()
     reader = open_log(log_path, options or LogOptions())

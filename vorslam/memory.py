@@ -18,12 +18,6 @@ gave the same results. Held at 4 MiB the peak of Intel's first 3000 scans is 291
 321 MB, as with 128 KiB (292 MB), at 72 000 minor page faults instead of 380 000-570 000:
 a block mapped afresh is zeroed page by page. The heap's top is trimmed above twice the
 threshold, the ratio glibc's own adjustment keeps.
-
-One heap (:func:`single_arena`): glibc gives a thread that meets a locked heap an arena of
-its own, and kiss-icp's worker threads do on a loaded machine. The whole Intel log then
-peaked at 579-582 MB in runs beside other jobs against 477 MB alone (same results); with
-one arena it peaked at 475 MB beside another job, at the same CPU time (8.4× real time
-against 8.3× for the same load).
 """
 
 from __future__ import annotations
@@ -34,7 +28,6 @@ import functools
 
 M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
 M_MMAP_THRESHOLD = -3
-M_ARENA_MAX = -8
 LARGE_BLOCK_BYTES = 4 * 1024 * 1024
 
 
@@ -60,18 +53,6 @@ def release_free_heap() -> bool:
         return False
     trim(0)
     return True
-
-
-def single_arena() -> bool:
-    """Let every thread of the process share glibc's one main heap from now on (``mallopt
-    M_ARENA_MAX``; arenas made before stay): module docstring. False where the C library
-    cannot. Only where memory lives changes, never a number."""
-    mallopt = _function("mallopt")
-    if mallopt is None or _function("malloc_trim") is None:  # not glibc
-        return False
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
-    return bool(mallopt(M_ARENA_MAX, 1))
 
 
 def map_large_blocks(threshold: int = LARGE_BLOCK_BYTES) -> bool:

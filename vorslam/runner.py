@@ -53,7 +53,7 @@ from vorslam.io.rundir import (
 )
 from vorslam.io.tum import read_tum, write_tum
 from vorslam.mapping import OccupancyGridBuilder, map_bounds
-from vorslam.memory import map_large_blocks, single_arena
+from vorslam.memory import map_large_blocks
 from vorslam.methods import PARTICLE_METHODS
 from vorslam.pipeline import SLAM, Oracle, StepRecord
 from vorslam.state import check_same_log, load_state, log_identity, save_state
@@ -171,7 +171,6 @@ def run_log(
     # Before the run's allocations: a long run's freed temporaries otherwise stay in the
     # heap as holes (vorslam.memory; ~50 MB by Intel's scan 4000). No number changes.
     map_large_blocks()
-    single_arena()
     if fixes is not None and not isinstance(fixes, Fixes):
         from vorslam.io.fixes import read_fixes
 
