@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scanmatch import ICPConfig, KissVoxelMap, MatchResult, Target, match_target, screen_starts
+from vorslam.chi2 import chi2_ppf
 from vorslam.geometry import compose, relative, rotation, transform_points, wrap_angle
 from vorslam.params import param
 
@@ -241,9 +242,9 @@ class OdometryResult:
     guess: str
 
 
-_SLIDE_CHI2 = 16.27
-"""chi-square(3, 0.999): a degenerate registration off the guess beyond this, where it is
-constrained, is not a slide along its free direction."""
+_SLIDE_PROBABILITY = 0.999
+"""A degenerate registration off the guess beyond chi-square(3) at this probability, where
+it is constrained, is not a slide along its free direction."""
 
 _USABLE = (None, "degenerate")
 """Registration outcomes a step may use. A degenerate one (a corridor) still fixes the
@@ -349,12 +350,13 @@ class LaserOdometry:
                 variances, directions = np.linalg.eigh(candidate_cov)
                 weak = directions[:, -1]
                 candidate_cov = candidate_cov + UNCONSTRAINED_VARIANCE * np.outer(weak, weak)
-            scaled_cov = cfg.covariance_scale * candidate_cov
+            registered_cov = candidate_cov
             if cfg.motion_prior:
                 candidate, candidate_cov = self._fuse(candidate, candidate_cov,
                                                       increment_guess)
             failed = not self._plausible(best.pose, guess, guess_kind, increment_guess)
-            if failed and best.degenerate and cfg.motion_prior and guess_kind == "odometry":
+            if (failed and cfg.max_guess_slide_xy > 0 and best.degenerate and cfg.motion_prior
+                    and guess_kind == "odometry"):
                 # A degenerate registration is judged after the fusion when it differs from
                 # the guess only along the direction it leaves free (a corridor's axis):
                 # the guess decides that direction anyway, and failing the step would
@@ -366,7 +368,9 @@ class LaserOdometry:
                 offset = relative(guess, best.pose)
                 slid = (math.hypot(offset[0], offset[1]) <= cfg.max_guess_slide_xy
                         and not self._poor(best)
-                        and self._consistent_slide(best.pose, scaled_cov, increment_guess)
+                        and self._consistent_slide(best.pose,
+                                                   cfg.covariance_scale * registered_cov,
+                                                   increment_guess)
                         and self._plausible(candidate, guess, guess_kind, increment_guess))
                 failed = not slid
             if not failed:
@@ -512,7 +516,8 @@ class LaserOdometry:
         difference = relative(self.pose, pose) - odom_increment
         difference[2] = wrap_angle(difference[2])
         innovation = covariance + self._odometry_covariance(odom_increment)
-        return float(difference @ np.linalg.solve(innovation, difference)) <= _SLIDE_CHI2
+        return (float(difference @ np.linalg.solve(innovation, difference))
+                <= chi2_ppf(_SLIDE_PROBABILITY, 3))
 
     def _fuse(self, pose: np.ndarray, covariance: np.ndarray, odom_increment: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray]:

@@ -1118,10 +1118,14 @@ class SLAM:
         answer)."""
         if not self._smoothing or self.back_end.num_nodes == 0 or not self.scan_indices:
             return None
-        poses = self.back_end.poses()
+        return self.scan_stamps, self.back_end.poses()[self._node_rows(self.scan_indices)]
+
+    def _node_rows(self, scan_indices: list[int]) -> np.ndarray:
+        """The graph node ``(K,)`` of each of ``scan_indices`` ``(K,)``: its own, or for a
+        scan skipped at a standstill the last processed scan's before it."""
         rows = np.searchsorted(np.asarray(self.back_end.node_scan),
-                               np.asarray(self.scan_indices), side="right") - 1
-        return self.scan_stamps, poses[np.maximum(rows, 0)]
+                               np.asarray(scan_indices), side="right") - 1
+        return np.maximum(rows, 0)
 
     def session_trajectory(self) -> tuple[list[str], np.ndarray] | None:
         """The graph's pose ``(K, 3)`` (world frame) of every scan of every session of a
@@ -1133,13 +1137,11 @@ class SLAM:
         current = self.final_trajectory()
         if current is None:
             return None
-        nodes = np.asarray(self.back_end.node_scan)
         poses = self.back_end.poses()
         stamps: list[str] = []
         parts: list[np.ndarray] = []
         for indices, session_stamps in self.earlier_sessions:
-            rows = np.searchsorted(nodes, np.asarray(indices), side="right") - 1
-            parts.append(poses[np.maximum(rows, 0)])
+            parts.append(poses[self._node_rows(indices)])
             stamps.extend(session_stamps)
         stamps.extend(current[0])
         parts.append(current[1])
@@ -1173,9 +1175,7 @@ class SLAM:
         except RuntimeError:  # an indeterminate graph: the filter's covariances stand
             self.counters["backend_marginals_failed"] += 1
             return None
-        rows = np.searchsorted(np.asarray(self.back_end.node_scan),
-                               np.asarray(self.scan_indices), side="right") - 1
-        return covariances[np.maximum(rows, 0)]
+        return covariances[self._node_rows(self.scan_indices)]
 
     def finish(self) -> None:
         """End-of-run work: the open local map joined into the global map (map joining),
