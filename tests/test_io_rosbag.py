@@ -1,7 +1,8 @@
 """ROS bag reader: the shared demo bags against an independent decoding of their raw bytes,
 round trips through rosbags' own writers (ROS 1 with every chunk compression, ROS 2 sqlite3
 and mcap; LaserScan + Odometry, odometry interpolated at the scan times against the
-analytic motion), both ROS 1 back ends agreeing, topic choice and its errors, strict and
+analytic motion; NavSatFix fixes to local metres with their sigmas), both ROS 1 back ends
+agreeing, topic choice and its errors, strict and
 lenient handling of malformed messages, the missing-dependency error, byte-mutation
 fuzzing (only ``LogFormatError``), and ``vorslam info`` on the demo bag."""
 
@@ -22,9 +23,11 @@ from hypothesis import strategies as st
 
 from vorslam.cli.main import main
 from vorslam.errors import LogFormatError, MissingDependencyError
+from vorslam.fixes import local_east_north
 from vorslam.geometry import wrap_angle
 from vorslam.io import LogOptions, detect_format, open_log
-from vorslam.io.rosbag import RosbagReader
+from vorslam.io.fixes import read_log_fixes
+from vorslam.io.rosbag import NAVSAT_SIGMA_BY_STATUS, RosbagReader, read_rosbag_fixes
 
 rosbags = pytest.importorskip("rosbags", reason="ROS bags need the optional package rosbags")
 
@@ -38,6 +41,7 @@ SPARSIFIER = "ccny-scan-tools-bags/laser_scan_sparsifier_demo.bag"
 SCAN = "sensor_msgs/msg/LaserScan"
 ODOM = "nav_msgs/msg/Odometry"
 STRING = "std_msgs/msg/String"
+NAVSAT = "sensor_msgs/msg/NavSatFix"
 NS = 1_000_000_000
 
 TS1 = get_typestore(Stores.ROS1_NOETIC)
@@ -165,6 +169,47 @@ def write_ros2(path: Path, messages, storage: str = "sqlite3") -> Path:
 def ros1_bag(tmp_path_factory) -> Path:
     return write_ros1(tmp_path_factory.mktemp("ros1") / "synthetic.bag",
                       synthetic_messages(TS1))
+
+
+def navsat_message(ts, stamp_ns: int, latitude: float, longitude: float, status: int = 0,
+                   covariance_type: int = 0, variances: tuple[float, float] = (0.0, 0.0)):
+    covariance = np.zeros(9)
+    covariance[0], covariance[4] = variances
+    return ts.types[NAVSAT](
+        header=_header(ts, stamp_ns, "gps"),
+        status=ts.types["sensor_msgs/msg/NavSatStatus"](status=status, service=1),
+        latitude=latitude, longitude=longitude, altitude=250.0,
+        position_covariance=covariance, position_covariance_type=covariance_type)
+
+
+FIX_ORIGIN = (48.0123, 7.8345)  # degrees: where the synthetic fixes start
+FIX_RATE = 5.0  # Hz
+
+
+def fix_rows() -> list[tuple[int, float, float, int, int, tuple[float, float]]]:
+    """``(stamp_ns, latitude, longitude, status, covariance_type, (var_e, var_n))`` of the
+    synthetic fixes: a track north-east at about 1 m/s; every covariance type, every status
+    (one no-fix, whose position is NaN as drivers write it)."""
+    rows = []
+    for j in range(6):
+        stamp = T0 * NS + j * NS // int(FIX_RATE) + 7_000_000
+        latitude = FIX_ORIGIN[0] + j * 2e-6
+        longitude = FIX_ORIGIN[1] + j * 3e-6
+        status, kind, variances = [(0, 2, (0.04, 0.09)), (1, 0, (0.0, 0.0)),
+                                   (-1, 0, (0.0, 0.0)), (2, 3, (0.0004, 0.0001)),
+                                   (0, 1, (4.0, 1.0)), (2, 0, (0.0, 0.0))][j]
+        if status < 0:
+            latitude = longitude = math.nan
+        rows.append((stamp, latitude, longitude, status, kind, variances))
+    return rows
+
+
+def messages_with_fixes(ts) -> list[tuple[str, str, int, object]]:
+    """:func:`synthetic_messages` with a ``/fix`` NavSatFix topic (:func:`fix_rows`)."""
+    fixes = [("/fix", NAVSAT, stamp + 3_000_000,
+              navsat_message(ts, stamp, lat, lon, status, kind, variances))
+             for stamp, lat, lon, status, kind, variances in fix_rows()]
+    return sorted(synthetic_messages(ts) + fixes, key=lambda m: m[2])
 
 
 # --------------------------------------------------------------------------- independent decoding
@@ -377,6 +422,83 @@ def test_ros2_round_trip(tmp_path: Path, storage: str) -> None:
     (folder / "metadata.yaml").unlink()
     check_round_trip(open_log(folder, LogOptions(odom_topic="none")), with_odometry=False)
     check_round_trip(open_log(folder), with_odometry=True)
+
+
+def check_fixes(reader: RosbagReader) -> None:
+    """The fixes of :func:`messages_with_fixes` read (after the scans were): the no-fix one
+    skipped, positions in metres about the first fix, sigmas from the covariance or the
+    status."""
+    fixes = reader.fixes
+    rows = [r for r in fix_rows() if r[3] >= 0]
+    assert len(fixes) == len(rows) == 5
+    np.testing.assert_array_equal(fixes.timestamps, [r[0] / NS for r in rows])
+    assert fixes.origin == (rows[0][1], rows[0][2])
+    expected = local_east_north(np.array([r[1] for r in rows]), np.array([r[2] for r in rows]),
+                                fixes.origin)
+    np.testing.assert_allclose(fixes.xy, expected, atol=1e-9)
+    # 2e-6 degrees of latitude are 0.22 m north, 3e-6 of longitude 0.22 m east at 48 N.
+    assert fixes.xy[-1] == pytest.approx([5 * 0.2236, 5 * 0.2224], abs=2e-3)
+    np.testing.assert_allclose(fixes.sigma, [0.3, NAVSAT_SIGMA_BY_STATUS[1], 0.02, 2.0,
+                                             NAVSAT_SIGMA_BY_STATUS[2]])
+
+
+@pytest.mark.parametrize("kind", ["ros1-rosbags", "ros1-records", "ros2"])
+def test_navsatfix_topics_become_fixes(tmp_path: Path, kind: str) -> None:
+    if kind == "ros2":
+        path = write_ros2(tmp_path / "bag", messages_with_fixes(TS2))
+        reader = open_log(path)
+    else:
+        path = write_ros1(tmp_path / "x.bag", messages_with_fixes(TS1), "lz4")
+        reader = RosbagReader(path, backend=kind.split("-")[1])
+    assert reader.fix_topic == "/fix"
+    assert any("fixes from /fix" in note for note in reader.meta.notes)
+    scans = list(reader)
+    assert len(scans) == NUM_SCANS
+    check_fixes(reader)
+    assert reader.stats.used["/fix"] == 5 and reader.stats.skipped["/fix"] == 1
+    # read alone (also as any log's fixes are), the same fixes
+    alone = read_rosbag_fixes(path)
+    np.testing.assert_array_equal(read_log_fixes(path).xy, reader.fixes.xy)
+    np.testing.assert_array_equal(alone.xy, reader.fixes.xy)
+    np.testing.assert_array_equal(alone.sigma, reader.fixes.sigma)
+    # 'none': no fixes, and the messages are counted as skipped
+    without = open_log(path, LogOptions(fix_topic="none"))
+    assert len(list(without)) == NUM_SCANS and len(without.fixes) == 0
+    assert without.stats.skipped["/fix"] == 6
+    assert len(read_rosbag_fixes(path, LogOptions(fix_topic="none"))) == 0
+    with pytest.raises(LogFormatError, match=r"'/odom' \(--fix-topic\) carries"):
+        open_log(path, LogOptions(fix_topic="/odom"))
+
+
+@pytest.mark.parametrize(("edit", "reason"), [
+    ({"latitude": math.nan}, r"latitude nan and longitude .* must be finite"),
+    ({"latitude": 91.0}, r"within \+-90"),
+    ({"status": 3}, r"status 3 is not a NavSatStatus"),
+    ({"covariance_type": 2}, r"position_covariance_type 2 says the covariance is known"),
+    ({"covariance_type": 7}, r"position_covariance_type 7 is not 0-3"),
+    ({"stamp_ns": T0 * NS}, r"not after the previous fix's"),
+])
+def test_malformed_navsatfix_messages(tmp_path: Path, edit: dict, reason: str) -> None:
+    messages = messages_with_fixes(TS1)
+    positions = [k for k, m in enumerate(messages) if m[0] == "/fix"]
+    at = positions[3]  # a valid fix (status 2, covariance known)
+    stamp, lat, lon, status, kind, variances = fix_rows()[3]
+    fields = {"stamp_ns": stamp, "latitude": lat, "longitude": lon, "status": status,
+              "covariance_type": kind, "variances": variances}
+    if "covariance_type" in edit:
+        fields["variances"] = (0.0, 0.0)
+    fields.update(edit)
+    messages[at] = (*messages[at][:3], navsat_message(TS1, fields.pop("stamp_ns"), **fields))
+    path = write_ros1(tmp_path / "bad.bag", messages)
+    for read in (lambda: list(open_log(path)), lambda: read_rosbag_fixes(path)):
+        with pytest.raises(LogFormatError, match=rf"^{path}:{at + 1}: message {at + 1} of the "
+                                                 rf"bag, topic /fix: .*{reason}") as caught:
+            read()
+        assert "\n" not in str(caught.value)
+    lenient = open_log(path, LogOptions(lenient=True))
+    assert len(list(lenient)) == NUM_SCANS
+    assert lenient.stats.bad_lines == 1 and len(lenient.fixes) == 4
+    assert len(read_rosbag_fixes(path, LogOptions(lenient=True))) == 4
 
 
 def test_both_ros1_back_ends_agree(tmp_path: Path) -> None:

@@ -142,6 +142,7 @@ def run_log(
     resume: str | Path | None = None,
     localize: str | Path | None = None,
     fixes: Fixes | str | Path | None = None,
+    log_fixes: bool = True,
     map_state: str | Path | None = None,
 ) -> RunResult:
     """Run SLAM over a log and write every result file into ``out_dir``.
@@ -162,7 +163,10 @@ def run_log(
     or growing local maps. ``fixes`` (a :class:`~vorslam.fixes.Fixes` or a fix file,
     :func:`vorslam.io.fixes.read_fixes`) are absolute positions in a frame of their own:
     they become position factors of the graph (README, *Absolute fixes*); a resumed run
-    needs the same fixes again. ``map_state`` continues the map of a saved state with this
+    needs the same fixes again. Without ``fixes``, the GPS fixes the log carries (CARMEN
+    GGA lines, a ROS bag's NavSatFix topic: :func:`vorslam.io.fixes.read_log_fixes`) are
+    used when it has any and ``log_fixes`` is true (a note in the summary says so, or why
+    they are not used). ``map_state`` continues the map of a saved state with this
     log (a new session: :meth:`vorslam.pipeline.SLAM.start_session`); the saved
     configuration is used.
     """
@@ -198,7 +202,30 @@ def run_log(
         return _run_log(log_path, out, config, options, reader, saved, identity, total,
                         stop_after=stop_after, oracle=oracle, progress=progress,
                         handle_sigterm=handle_sigterm, save=save, resume=resume,
-                        localize=localize, fixes=fixes, map_state=map_state)
+                        localize=localize, fixes=fixes, map_state=map_state,
+                        log_fixes=log_fixes)
+
+
+def _log_fixes(log_path: str | Path, options: LogOptions, config: Config,
+               notes: list[str]) -> Fixes | None:
+    """The log's own GPS fixes when it has any and the run can use them, else None; either
+    way a line in ``notes`` says what became of them."""
+    from vorslam.io.fixes import read_log_fixes
+
+    found = read_log_fixes(log_path, options)
+    if not len(found):
+        return None
+    what = f"{len(found)} GPS fixes in the log"
+    if options.time_from_index is not None:
+        notes.append(f"{what} not used: --time-from-index restamps the scans, so the fixes' "
+                     "times do not pair with them")
+        return None
+    if config.pipeline.method in PARTICLE_METHODS or config.backend.kind != "graph":
+        notes.append(f"{what} not used: fixes need the factor graph (an EKF method with "
+                     "backend.kind = graph)")
+        return None
+    notes.append(f"{what}: position factors of the graph (--fixes none: without)")
+    return found
 
 
 def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOptions,
@@ -207,12 +234,16 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
              progress: Callable[[Progress], None] | None, handle_sigterm: bool,
              save: str | Path | None, resume: str | Path | None,
              localize: str | Path | None, fixes: Fixes | None = None,
-             map_state: str | Path | None = None) -> RunResult:
+             map_state: str | Path | None = None, log_fixes: bool = False) -> RunResult:
     """:func:`run_log` once the output directory is locked and cleared."""
     started = time.perf_counter()
     started_cpu = time.process_time()
     if saved is not None:
         config = config_from_toml(saved.config_toml, str(resume or localize or map_state))
+    fixes_from = "file" if fixes is not None else None
+    if fixes is None and log_fixes:
+        fixes = _log_fixes(log_path, options, config, reader.meta.notes)
+        fixes_from = "log" if fixes is not None else None
     slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle, fixes=fixes)
     resume_after = -1
     if saved is not None:
@@ -334,6 +365,8 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
         problems = [str(e) for e in later]
         summary.update(error="; ".join(([error] if error else []) + problems) or None,
                        warnings=warnings, log_notes=list(reader.meta.notes),
+                       fixes=None if fixes is None else {
+                           "from": fixes_from, "source": fixes.source, "count": len(fixes)},
                        resumed_from=str(resume) if resume else None,
                        localized_on=str(localize) if localize else None,
                        continued_map=str(map_state) if map_state else None,

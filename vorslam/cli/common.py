@@ -50,6 +50,9 @@ def add_log_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--odom-topic", metavar="TOPIC",
                        help="ROS bags: the nav_msgs/Odometry topic (default: the only one, if "
                             "the bag has exactly one; 'none': no odometry)")
+    group.add_argument("--fix-topic", metavar="TOPIC",
+                       help="ROS bags: the sensor_msgs/NavSatFix topic of GPS fixes (default: "
+                            "the only one, if the bag has exactly one; 'none': no fixes)")
     defaults = LogOptions()
     group.add_argument("--wheel-radius", type=_positive, metavar="M",
                        help=f"URG-04LX mines logs: wheel radius (default {defaults.wheel_radius})")
@@ -79,6 +82,7 @@ def log_options(args: argparse.Namespace) -> LogOptions:
         max_range=getattr(args, "max_range", None),
         scan_topic=getattr(args, "scan_topic", None),
         odom_topic=getattr(args, "odom_topic", None),
+        fix_topic=getattr(args, "fix_topic", None),
     )
 
 

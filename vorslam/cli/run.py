@@ -43,9 +43,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             help="localization only on the map of STATE: no new features, "
                                  "no local-map growth (the log must start where the mapping "
                                  "run started)")
-    parser.add_argument("--fixes", metavar="FILE",
+    parser.add_argument("--fixes", metavar="FILE|none",
                         help="absolute position fixes (t x y [sigma] lines, or TUM) in a "
-                             "metric frame of their own: position factors of the graph")
+                             "metric frame of their own: position factors of the graph "
+                             "(default: the log's own GPS fixes, CARMEN GGA lines or a ROS "
+                             "bag's NavSatFix topic, if it has any; 'none': no fixes)")
     continuing.add_argument("--map", metavar="STATE", dest="map_state",
                             help="continue the map of STATE with this log (a new session: "
                                  "relocalised against the map near the log's odometry start, "
@@ -153,8 +155,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_log(args.log, args.output, config, log_options(args),
                          stop_after=args.stop_after, progress=progress, save=args.save,
-                         resume=args.resume, localize=args.localize, fixes=args.fixes,
-                         map_state=args.map_state)
+                         resume=args.resume, localize=args.localize,
+                         fixes=None if args.fixes == "none" else args.fixes,
+                         log_fixes=args.fixes != "none", map_state=args.map_state)
     finally:
         progress.close()
     summary = result.summary

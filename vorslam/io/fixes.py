@@ -1,5 +1,6 @@
 """Fix files: absolute positions ``t x y [sigma]`` (``vorslam run --fixes FILE``, and the
-``fixes.txt`` that ``vorslam simulate --fixes`` writes).
+``fixes.txt`` that ``vorslam simulate --fixes`` writes), and the fixes a log carries itself
+(:func:`read_log_fixes`).
 
 One fix per line, whitespace-separated: ``t x y`` or ``t x y sigma`` (s, m, m, m: sigma
 is the standard deviation of each coordinate), or a TUM trajectory line ``t x y z qx qy
@@ -18,7 +19,8 @@ import numpy as np
 
 from vorslam.errors import LogFormatError
 from vorslam.fixes import Fixes
-from vorslam.io.logs import iter_lines, parse_floats
+from vorslam.io.logs import detect_format, iter_lines, parse_floats
+from vorslam.io.options import LogOptions
 
 DEFAULT_SIGMA = 1.0
 """m: standard deviation given to fixes whose line states none (a code-phase GPS fix)."""
@@ -64,6 +66,30 @@ def read_fixes(path: str | Path, default_sigma: float = DEFAULT_SIGMA) -> Fixes:
     table = np.array(rows, dtype=float).reshape(-1, 4)
     return Fixes(timestamps=table[:, 0], xy=table[:, 1:3], sigma=table[:, 3], source=str(path),
                  stamps=tuple(stamps))
+
+
+def read_log_fixes(path: str | Path, options: LogOptions | None = None) -> Fixes:
+    """The GPS fixes a log carries, in metres east and north of its first fix: a CARMEN
+    log's ``NMEAGGA`` / ``GPSNMEA`` lines (:func:`vorslam.io.carmen.read_carmen_fixes`), a
+    ROS bag's ``sensor_msgs/NavSatFix`` topic (:func:`vorslam.io.rosbag.read_rosbag_fixes`);
+    empty for a log without (and for the "mines" format, which has none).
+
+    Raises:
+        LogFormatError: ``path:line: reason`` for a malformed fix (lenient options skip it).
+    """
+    kind = detect_format(path)
+    if kind in ("rosbag1", "rosbag2"):
+        from vorslam.io.rosbag import RosbagReader
+
+        reader = RosbagReader(path, options)
+        if reader.fix_topic is None:
+            return reader.fixes
+        return reader.read_fixes()
+    if kind == "carmen":
+        from vorslam.io.carmen import read_carmen_fixes
+
+        return read_carmen_fixes(path, options)
+    return Fixes(np.zeros(0), np.zeros((0, 2)), np.zeros(0), source=str(path))
 
 
 def write_fixes(path: str | Path, fixes: Fixes, header: str | None = None) -> None:

@@ -23,6 +23,8 @@ class LogOptions:
         scan_topic: ROS bags: the ``sensor_msgs/LaserScan`` topic (default: the only one).
         odom_topic: ROS bags: the ``nav_msgs/Odometry`` topic (default: the bag's only
             one; ``"none"``: no odometry).
+        fix_topic: ROS bags: the ``sensor_msgs/NavSatFix`` topic of GPS fixes (default:
+            the bag's only one; ``"none"``: no fixes).
         wheel_radius: URG-04LX "mines" logs: wheel radius, m.
         half_axle: URG-04LX "mines" logs: half the distance between the wheels, m.
         ticks_per_degree: URG-04LX "mines" logs: encoder ticks per wheel degree. The data's
@@ -38,6 +40,7 @@ class LogOptions:
     max_range: float | None = None
     scan_topic: str | None = None
     odom_topic: str | None = None
+    fix_topic: str | None = None
     wheel_radius: float = 0.077
     half_axle: float = 0.165
     ticks_per_degree: float = 2000.0 / 360.0

@@ -1,4 +1,5 @@
-"""Reading ROS 1 and ROS 2 bags of ``sensor_msgs/LaserScan`` (and ``nav_msgs/Odometry``).
+"""Reading ROS 1 and ROS 2 bags of ``sensor_msgs/LaserScan`` (and ``nav_msgs/Odometry``,
+``sensor_msgs/NavSatFix``).
 
 What reads, and how:
 
@@ -47,6 +48,16 @@ by default the bag's only ``Odometry`` topic (said in ``meta.notes``), none when
 several or none or for ``"none"``, and then ``Scan.odometry`` is None. Names match with or
 without the leading ``/`` (ROS 1.2 bags record ``scan`` for ``/scan``).
 
+GPS fixes: ``LogOptions.fix_topic`` names a ``sensor_msgs/NavSatFix`` topic, by default the
+bag's only one (``"none"``: none). Its messages are fixes, not scans: collected while reading
+(:attr:`RosbagReader.fixes`, complete after the last scan) or read alone by
+:func:`read_rosbag_fixes`, as metres east and north of the first fix
+(:func:`vorslam.fixes.local_east_north`), timed by the header stamp. A fix's sigma is the
+square root of the larger of the east and north variances of ``position_covariance`` when
+``position_covariance_type`` says it is known (1-3), else :data:`NAVSAT_SIGMA_BY_STATUS` of
+its status. Messages with no fix (status below 0, ``STATUS_NO_FIX``) are skipped and
+counted; the ROS 1 connection's md5 is checked as for the other two types.
+
 Statistics (:class:`~vorslam.io.logs.LogStats`) count messages where text logs count lines:
 ``lines`` is the number of messages read (all topics), ``skipped`` the messages of other
 topics per topic, ``used`` the odometry messages used, ``bad_lines`` the malformed messages
@@ -78,13 +89,25 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from vorslam.errors import LogFormatError, MissingDependencyError
-from vorslam.io.carmen import MAX_PENDING_SCANS, interpolate_odometry, sensor_from_layout
+from vorslam.fixes import Fixes
+from vorslam.io.carmen import (
+    MAX_PENDING_SCANS,
+    fixes_from_gga,
+    interpolate_odometry,
+    sensor_from_layout,
+)
 from vorslam.io.logs import ROSBAG1_MAGIC, ROSRECORD_MAGIC, LogReader, frozen
 from vorslam.io.options import LogOptions
 from vorslam.scan import Scan
 
 SCAN_TYPE = "sensor_msgs/msg/LaserScan"
 ODOM_TYPE = "nav_msgs/msg/Odometry"
+FIX_TYPE = "sensor_msgs/msg/NavSatFix"
+NAVSAT_SIGMA_BY_STATUS = {0: 3.0, 1: 1.0, 2: 1.0}
+"""m: standard deviation of a ``NavSatFix`` whose covariance is unknown, by its status (0 a
+plain fix, 1 satellite-based augmentation, 2 ground-based augmentation: DGPS-grade, since
+RTK drivers also report 2 only when told so): the CARMEN reader's values for GGA qualities
+1 and 2 at HDOP 1 (:data:`vorslam.io.carmen.UERE_BY_QUALITY`)."""
 BAG_V20_MAGIC = b"#ROSBAG V2.0\n"
 RECORD_V12_MAGIC = b"#ROSRECORD V1.2\n"
 ROS2_SUFFIXES = (".db3", ".mcap")
@@ -752,6 +775,7 @@ class RosbagReader(LogReader):
         topics: the bag's topics, name -> :class:`BagTopic`.
         scan_topic: the ``LaserScan`` topic read.
         odom_topic: the ``Odometry`` topic read, or None.
+        fix_topic: the ``NavSatFix`` topic read, or None.
         backend: ``"rosbags"`` or ``"records"``: who reads the bag.
         rosbags_problem: why rosbags' reader was not used (None when it is).
     """
@@ -771,13 +795,17 @@ class RosbagReader(LogReader):
         self.rosbags_problem: str | None = getattr(source, "rosbags_problem", None)
         self.topics: dict[str, BagTopic] = dict(source.topics)
         self.scan_topic = self._choose_topic(self.options.scan_topic, SCAN_TYPE, "--scan-topic")
-        self.odom_topic = self._default_odometry(self.options.odom_topic)
+        self.odom_topic = self._default_topic(self.options.odom_topic, ODOM_TYPE,
+                                              "--odom-topic", "odometry")
+        self.fix_topic = self._default_topic(self.options.fix_topic, FIX_TYPE, "--fix-topic",
+                                             "fixes")
+        self._fixes: list[tuple[float, float, float, float]] = []
         self.meta.scan_message = self.scan_topic
         typesys = _rosbags().typesys
         if source.encoding == "ros1":
             self._typestore = typesys.get_typestore(typesys.Stores.ROS1_NOETIC)
             self._deserialize = self._typestore.deserialize_ros1
-            for name in (self.scan_topic, self.odom_topic):
+            for name in (self.scan_topic, self.odom_topic, self.fix_topic):
                 if name is not None:
                     self._check_digest(self.topics[name])
         else:
@@ -790,22 +818,23 @@ class RosbagReader(LogReader):
 
     # ------------------------------------------------------------------ topics
 
-    def _default_odometry(self, wanted: str | None) -> str | None:
-        """The odometry topic: the one asked for (``"none"``: no odometry), else the bag's
-        only ``nav_msgs/Odometry`` topic; the choice is told in :attr:`LogMeta.notes`."""
+    def _default_topic(self, wanted: str | None, msgtype: str, option: str,
+                       what: str) -> str | None:
+        """An optional topic (odometry, fixes): the one asked for (``"none"``: without),
+        else the bag's only one of ``msgtype``; the choice is told in :attr:`LogMeta.notes`."""
         if wanted is not None and wanted.lower() == "none":
             return None
         if wanted is not None:
-            return self._choose_topic(wanted, ODOM_TYPE, "--odom-topic")
-        of_type = sorted(name for name, t in self.topics.items() if t.msgtype == ODOM_TYPE)
+            return self._choose_topic(wanted, msgtype, option)
+        short = msgtype.replace("/msg/", "/")
+        of_type = sorted(name for name, t in self.topics.items() if t.msgtype == msgtype)
         if len(of_type) == 1:
-            self.meta.notes.append(f"odometry from {of_type[0]}, the bag's only "
-                                   "nav_msgs/Odometry topic (--odom-topic none: without)")
+            self.meta.notes.append(f"{what} from {of_type[0]}, the bag's only {short} topic "
+                                   f"({option} none: without)")
             return of_type[0]
         if of_type:
-            self.meta.notes.append(f"no odometry: the bag has several nav_msgs/Odometry "
-                                   f"topics ({', '.join(of_type)}); choose one with "
-                                   "--odom-topic")
+            self.meta.notes.append(f"no {what}: the bag has several {short} topics "
+                                   f"({', '.join(of_type)}); choose one with {option}")
         return None
 
     def _topic_list(self) -> str:
@@ -867,13 +896,8 @@ class RosbagReader(LogReader):
             stats.lines += 1
             try:
                 if isinstance(item, _Damage):
-                    if item.message:
-                        number += 1
-                        where = f"message {number} of the bag"
-                    else:
-                        where = f"before message {number + 1} of the bag"
-                    raise LogFormatError(str(self.path), number + (not item.message),
-                                         f"{where}: {item.reason}")
+                    number += bool(item.message)
+                    raise self._damaged(number, item)
                 number += 1
                 if item.topic == self.scan_topic:
                     pending = self._parse_scan(number, item)
@@ -882,6 +906,8 @@ class RosbagReader(LogReader):
                     timestamp, pose = self._parse_odometry(number, item)
                     stats.use(item.topic)
                     yield from self._odometry_arrived(timestamp, pose)
+                elif item.topic == self.fix_topic:
+                    self._fix_arrived(number, item)
                 else:
                     stats.skip(item.topic)
             except LogFormatError as error:
@@ -891,6 +917,74 @@ class RosbagReader(LogReader):
         while self._pending:
             yield self._emit_pending(self._pending.popleft())
 
+    @property
+    def fixes(self) -> Fixes:
+        """The GPS fixes read so far (complete after the last scan), in metres east and
+        north of the first fix (:func:`vorslam.io.carmen.fixes_from_gga`)."""
+        return fixes_from_gga(self._fixes, str(self.path))
+
+    def read_fixes(self) -> Fixes:
+        """Read the bag for its fixes alone (no scan is parsed; strict or lenient as the
+        options say) and return them as :attr:`fixes` does."""
+        self._fixes = []
+        number = 0
+        for item in self._source.messages():
+            try:
+                if isinstance(item, _Damage):
+                    number += bool(item.message)
+                    raise self._damaged(number, item)
+                number += 1
+                if item.topic == self.fix_topic:
+                    self._fix_arrived(number, item)
+            except LogFormatError:
+                if not self.options.lenient:
+                    raise
+        return self.fixes
+
+    def _fix_arrived(self, number: int, item: _Message) -> None:
+        fix = self._parse_fix(number, item)
+        if fix is None:
+            self.stats.skip(item.topic)
+            return
+        if self._fixes and not fix[0] > self._fixes[-1][0]:
+            raise self._bad(number, item, f"the fix's stamp {fix[0]!r} is not after the "
+                                          f"previous fix's {self._fixes[-1][0]!r} (fixes "
+                                          "must be in time order)")
+        self._fixes.append(fix)
+        self.stats.use(item.topic)
+
+    def _parse_fix(self, number: int, item: _Message) -> tuple[float, float, float, float] | None:
+        """``(timestamp, latitude, longitude, sigma)`` (s, degrees, degrees, m) of a
+        ``NavSatFix``, or None when it has no fix (see the module docstring)."""
+        msg = self._message(number, item, FIX_TYPE)
+        status = int(msg.status.status)
+        if status < 0:
+            return None
+        if status not in NAVSAT_SIGMA_BY_STATUS:
+            raise self._bad(number, item, f"status {status} is not a NavSatStatus (-1 no fix, "
+                                          "0 fix, 1 SBAS, 2 GBAS)")
+        latitude, longitude = float(msg.latitude), float(msg.longitude)
+        if not (math.isfinite(latitude) and math.isfinite(longitude)
+                and abs(latitude) <= 90.0 and abs(longitude) <= 180.0):
+            raise self._bad(number, item, f"latitude {latitude!r} and longitude {longitude!r} "
+                                          "must be finite degrees within +-90 and +-180")
+        kind = int(msg.position_covariance_type)
+        if kind == 0:
+            sigma = NAVSAT_SIGMA_BY_STATUS[status]
+        elif kind in (1, 2, 3):
+            covariance = np.asarray(msg.position_covariance, dtype=float)
+            variance = max(float(covariance[0]), float(covariance[4]))
+            if not (math.isfinite(variance) and variance > 0.0):
+                raise self._bad(number, item, f"position_covariance_type {kind} says the "
+                                              "covariance is known, but its east and north "
+                                              f"variances ({covariance[0]!r}, "
+                                              f"{covariance[4]!r}) are not > 0")
+            sigma = math.sqrt(variance)
+        else:
+            raise self._bad(number, item, f"position_covariance_type {kind} is not 0-3")
+        timestamp, _ = self._time(number, item, msg.header)
+        return timestamp, latitude, longitude, sigma
+
     def _message(self, number: int, item: _Message, msgtype: str) -> Any:
         try:
             return self._deserialize(item.data, msgtype)
@@ -898,6 +992,15 @@ class RosbagReader(LogReader):
             raise self._bad(number, item, f"cannot deserialise the "
                                           f"{msgtype.replace('/msg/', '/')}: "
                                           f"{_describe(error)}") from None
+
+    def _damaged(self, number: int, item: _Damage) -> LogFormatError:
+        """The error of damage found after ``number`` messages (counting the damaged one
+        when it is a message)."""
+        if item.message:
+            return LogFormatError(str(self.path), number,
+                                  f"message {number} of the bag: {item.reason}")
+        return LogFormatError(str(self.path), number + 1,
+                              f"before message {number + 1} of the bag: {item.reason}")
 
     def _bad(self, number: int, item: _Message, reason: str) -> LogFormatError:
         return LogFormatError(str(self.path), number,
@@ -1001,3 +1104,14 @@ class RosbagReader(LogReader):
             laser_pose=np.zeros(3) if laser_pose is None else laser_pose,
             max_range=pending.max_range, min_range=pending.min_range, sensor=pending.sensor,
         )
+
+
+def read_rosbag_fixes(path: str | Path, options: LogOptions | None = None) -> Fixes:
+    """The GPS fixes of a ROS bag's ``NavSatFix`` topic (one pass that parses nothing else),
+    in metres east and north of the first fix; empty when the bag has no such topic.
+
+    Raises:
+        LogFormatError: as :class:`RosbagReader` (a malformed fix message is ``path:k:
+            reason``; lenient options skip it).
+    """
+    return RosbagReader(path, options).read_fixes()
