@@ -122,3 +122,17 @@ def test_fixes_the_run_cannot_use_are_a_note_not_an_error(logs, tmp_path, capsys
                  "--fixes", "none", "--stop-after", "3"])
     assert code == 0
     assert "GPS fixes" not in capsys.readouterr().err
+
+
+def test_a_session_on_a_saved_map_leaves_the_logs_fixes_out(logs, tmp_path):
+    # The saved map's fixes were metres about another first fix: pairing this log's would
+    # put them in a frame the map's F does not describe.
+    config = _config()
+    first = run_log(logs["gps"], tmp_path / "first", config, stop_after=20,
+                    save=tmp_path / "state.npz", handle_sigterm=False)
+    assert first.summary["fixes"]["count"] == 8
+    second = run_log(logs["gps"], tmp_path / "second", config,
+                     map_state=tmp_path / "state.npz", handle_sigterm=False)
+    assert second.summary["fixes"] is None
+    assert any("8 GPS fixes in the log not used: with --map" in note
+               for note in second.summary["log_notes"])

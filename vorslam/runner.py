@@ -207,15 +207,22 @@ def run_log(
 
 
 def _log_fixes(log_path: str | Path, options: LogOptions, config: Config,
-               notes: list[str]) -> Fixes | None:
+               notes: list[str], other_map: str | None = None) -> Fixes | None:
     """The log's own GPS fixes when it has any and the run can use them, else None; either
-    way a line in ``notes`` says what became of them."""
+    way a line in ``notes`` says what became of them. ``other_map`` names the option of a
+    run on a saved map (``--map``, ``--localize``)."""
     from vorslam.io.fixes import read_log_fixes
 
     found = read_log_fixes(log_path, options)
     if not len(found):
         return None
     what = f"{len(found)} GPS fixes in the log"
+    if other_map is not None:
+        # Each log's fixes are metres about its own first fix, and a saved map does not
+        # keep the geodetic origin of its fixes: this log's would be in another frame.
+        notes.append(f"{what} not used: with {other_map} they would be in another frame "
+                     "than the saved map's (give them with --fixes FILE in the map's frame)")
+        return None
     if options.time_from_index is not None:
         notes.append(f"{what} not used: --time-from-index restamps the scans, so the fixes' "
                      "times do not pair with them")
@@ -242,7 +249,9 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
         config = config_from_toml(saved.config_toml, str(resume or localize or map_state))
     fixes_from = "file" if fixes is not None else None
     if fixes is None and log_fixes:
-        fixes = _log_fixes(log_path, options, config, reader.meta.notes)
+        fixes = _log_fixes(log_path, options, config, reader.meta.notes,
+                           other_map="--map" if map_state else "--localize" if localize
+                           else None)
         fixes_from = "log" if fixes is not None else None
     slam = make_slam(config, simulated=reader.meta.simulated, oracle=oracle, fixes=fixes)
     resume_after = -1
