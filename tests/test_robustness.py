@@ -381,6 +381,55 @@ def test_sigterm_inside_a_step_no_feature_without_its_row(tmp_path: Path, room: 
     assert features == created_ids(tmp_path / "out")
 
 
+def _fail_in_step(monkeypatch, from_step: int) -> None:
+    """Make ``SLAM.step`` raise an internal error from step ``from_step`` on (a bug, not bad
+    input), in the middle of the step."""
+    from vorslam.pipeline import SLAM
+
+    original = SLAM._add_features
+
+    def add_features(self, *args, **kwargs):
+        if self.steps_done >= from_step:
+            raise RuntimeError("injected failure")
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(SLAM, "_add_features", add_features)
+
+
+@pytest.mark.parametrize("from_step", [0, 5])
+def test_a_failed_step_is_the_error_reported(tmp_path: Path, room: Simulation, monkeypatch,
+                                             from_step: int) -> None:
+    """The step's own error reaches the caller and summary.json, also when the run failed
+    before its first pose (the end-of-run work once raised a TypeError of its own there)."""
+    _fail_in_step(monkeypatch, from_step)
+    log = write_log(tmp_path / "log.clf", room, room.scans)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        run_log(log, tmp_path / "out", Config(), save=tmp_path / "state.npz",
+                handle_sigterm=False)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["error"].startswith("injected failure")
+    assert summary["scans"] == from_step
+
+
+def test_an_end_of_run_failure_does_not_hide_the_steps(tmp_path: Path, room: Simulation,
+                                                       monkeypatch) -> None:
+    """When the end-of-run work fails too after a failed step, the step's error is raised
+    and both are in summary.json."""
+    import vorslam.runner
+
+    def broken_finish(*args, **kwargs):
+        raise TypeError("teardown failure")
+
+    _fail_in_step(monkeypatch, 5)
+    monkeypatch.setattr(vorslam.runner, "_finish", broken_finish)
+    log = write_log(tmp_path / "log.clf", room, room.scans)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        run_log(log, tmp_path / "out", Config(), handle_sigterm=False)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert "injected failure" in summary["error"] and "teardown failure" in summary["error"]
+    assert summary["scans"] == 5
+
+
 # --------------------------------------------------------------------------- garbage lines
 
 

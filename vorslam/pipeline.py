@@ -424,6 +424,8 @@ class SLAM:
         graph's estimates; the covariance stays the filter's. Local maps, anchored to their
         features, follow."""
         back_end, ekf = self.back_end, self.ekf
+        if back_end.num_nodes == 0:  # a run that ended before its first pose: nothing to set
+            return
         ekf.set_robot(back_end.pose(back_end.num_nodes - 1))
         if feature_ids is None:
             feature_ids = ekf.ids

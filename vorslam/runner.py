@@ -358,12 +358,21 @@ def _run_log(log_path: str | Path, out: Path, config: Config, options: LogOption
             except OSError as exc:
                 later.append(OutputError(f"--save {save}: the state was not saved: "
                                          f"{describe_os_error(exc, Path(save).parent)}"))
+            except Exception as exc:
+                if failure is None:
+                    raise
+                # After a failed step the state may be half-done: the step's error is the
+                # one to report, not what it caused here.
+                later.append(OutputError(f"--save {save}: not saved after the error: {exc}"))
         try:
             summary = _finish(out, slam, reader, (started, started_cpu), interrupted,
                               first_stamp, last_stamp, config, drawn_poses,
                               reopen=lambda: open_log(log_path, options))
-        except OSError as exc:
-            later.append(output_error(exc, out))
+        except Exception as exc:
+            if not isinstance(exc, OSError) and failure is None:
+                raise
+            later.append(output_error(exc, out) if isinstance(exc, OSError) else OutputError(
+                f"the final outputs were not written after the error: {exc}"))
             summary = {"log": str(log_path), "method": config.pipeline.method,
                        "interrupted": interrupted, "scans": slam.steps_done,
                        "last_step": slam.last_index}
