@@ -60,6 +60,11 @@ class BackendConfig:
             "4x cheaper (replayed: 0.62 against 2.30 ms median, estimates within 3.5 mm) "
             "but MIT CSAIL then misses its end-of-run closure (relations 0.367 against "
             "0.038 m): every update checks")
+    partial_relinearization_check: bool = param(
+        False, unit="",
+        doc="iSAM2 looks for variables to relinearize only below the cliques whose "
+            "variables moved (GTSAM's enablePartialRelinearizationCheck) instead of in the "
+            "whole tree at every update")
     loop_iterations: int = param(
         3, unit="updates", min=0,
         doc="extra iSAM2 iterations after a loop factor (a metre-sized correction is not "

@@ -215,7 +215,8 @@ class GraphBackend:
 
     def _new_isam(self) -> None:
         self._isam: gtsam.ISAM2 | None = _isam(self.config.relinearize_threshold,
-                                               self.config.relinearize_skip)
+                                               self.config.relinearize_skip,
+                                               self.config.partial_relinearization_check)
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._pending: list[_Factor] = []
@@ -836,14 +837,17 @@ class GraphBackend:
         return backend
 
 
-def _isam(relinearize_threshold: float, relinearize_skip: int = 1) -> gtsam.ISAM2:
+def _isam(relinearize_threshold: float, relinearize_skip: int = 1,
+          partial_check: bool = False) -> gtsam.ISAM2:
     """An iSAM2 that factorizes by QR: with Cholesky, a simulated corner's information
     (σ ≈ 0.3 mm: 1e7) beside the odometry's (1e4) was declared an indeterminate system on
     two of the first simulated runs tried (office loop seed 1, loop world seed 3); QR solved
-    both, at 0.21 ms per update median on the loop world."""
+    both, at 0.21 ms per update median on the loop world. ``partial_check``: GTSAM's
+    partial relinearization check (BackendConfig.partial_relinearization_check)."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
     params.relinearizeSkip = relinearize_skip
+    params.enablePartialRelinearizationCheck = bool(partial_check)
     params.setFactorization("QR")
     return gtsam.ISAM2(params)
 
