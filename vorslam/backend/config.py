@@ -64,7 +64,11 @@ class BackendConfig:
         False, unit="",
         doc="iSAM2 looks for variables to relinearize only below the cliques whose "
             "variables moved (GTSAM's enablePartialRelinearizationCheck) instead of in the "
-            "whole tree at every update")
+            "whole tree at every update. Off: replaying the whole Intel log's graph it costs "
+            "42.5 s of CPU against 79.4 s, but in the runs MIT CSAIL ends at 0.0722 m "
+            "against 0.0347 m and its first perturbed copy at 0.186 against 0.032 m "
+            "(variables left unrelinearized deep in the tree; Intel 910 0.0172 against "
+            "0.0174 m)")
     loop_iterations: int = param(
         3, unit="updates", min=0,
         doc="extra iSAM2 iterations after a loop factor (a metre-sized correction is not "
