@@ -187,6 +187,7 @@ class SLAM:
                             else FixPairing(fixes, config.alignment.max_fix_gap))
         self.segments = SegmentTracker()
         self._loss_pending = None  # a tracking loss the graph has not split at yet
+        self._steps_since_update = 0  # steps whose iSAM2 update waits (backend.update_every)
         self._inflate_pending = False
         self._loss_start = -1  # the scan the pending loss's segment starts at
         self._loss_wheel = False
@@ -358,6 +359,11 @@ class SLAM:
                                        ekf.robot)
         self._loss_pending = None
         segment = self.segments.current
+        self._steps_since_update += 1
+        # Between updates the EKF predicts and updates alone; only a plain step may wait
+        # (fixes, several segments and their fusion read the graph after every step).
+        defer = (self._steps_since_update < self.config.backend.update_every and not first
+                 and self.fix_pairing is None and len(self.segments.segments) == 1)
         seen = []
         for row in rows:
             if row.decision == MATCHED and row.chosen in self._landmark_node:
@@ -376,7 +382,10 @@ class SLAM:
                 continue
             seen.append(row.chosen)
         try:
-            back_end.update()
+            back_end.update(defer=defer)
+            if defer:
+                return
+            self._steps_since_update = 0
             moved = self._link_fixes(node, index)
         except RuntimeError as exc:
             self._drop_back_end(exc)
@@ -1762,7 +1771,8 @@ class SLAM:
             "inflate_pending": self._inflate_pending,
             "index_offset": self.index_offset,
             "steps_before_session": self.steps_before_session,
-            "session_pending": self._session_pending}))
+            "session_pending": self._session_pending,
+            "steps_since_update": self._steps_since_update}))
         kept = self._context[1]
         state["pipeline/relocalise_context"] = (
             np.concatenate([np.column_stack([np.full(len(p), n, dtype=float), p])
@@ -1873,6 +1883,7 @@ class SLAM:
             self.index_offset = int(recovery.get("index_offset", 0))
             self.steps_before_session = int(recovery.get("steps_before_session", 0))
             self._session_pending = bool(recovery.get("session_pending", False))
+            self._steps_since_update = int(recovery.get("steps_since_update", 0))
             found = recovery.get("relocalised")
             self._relocalised = (None if found is None
                                  else (int(found[0]), np.array(found[1:], dtype=float)))

@@ -60,6 +60,11 @@ class BackendConfig:
             "4x cheaper (replayed: 0.62 against 2.30 ms median, estimates within 3.5 mm) "
             "but MIT CSAIL then misses its end-of-run closure (relations 0.367 against "
             "0.038 m): every update checks")
+    update_every: int = param(
+        1, unit="scans", min=1,
+        doc="one iSAM2 update per this many plain steps (their factors wait and go in "
+            "together; the EKF is re-anchored from the graph at each update; a loop, a "
+            "fix, a second map segment or any read of the graph updates at once)")
     partial_relinearization_check: bool = param(
         False, unit="",
         doc="iSAM2 looks for variables to relinearize only below the cliques whose "

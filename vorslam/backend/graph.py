@@ -221,13 +221,24 @@ class GraphBackend:
         self._values = gtsam.Values()
         self._pending: list[_Factor] = []
         self._remove: list[int] = []
+        self._deferred = False  # an update asked for with defer=True, not yet run
 
     @property
     def isam(self) -> gtsam.ISAM2:
-        """The online iSAM2 (rebuilt from the operation log if :meth:`finish` released it)."""
+        """The online iSAM2 (rebuilt from the operation log if :meth:`finish` released it),
+        with any deferred update run first: every estimate is read through here."""
         if self._isam is None:
             self._rebuild_isam()
+        if self._deferred:
+            self._flush()
         return self._isam
+
+    def _flush(self) -> None:
+        """Run the update :meth:`update` deferred (logged now, when it runs)."""
+        if self._deferred:
+            self._deferred = False
+            self._log.append(_OP_UPDATE, 0, 0, 0)
+            self._run_update(0)
 
     def _rebuild_isam(self) -> None:
         """A fresh iSAM2 from the log, the back end's bookkeeping left as it is (the replay
@@ -349,10 +360,17 @@ class GraphBackend:
             return gtsam.PriorFactorPose2(factor.key1, pose, noise)
         return gtsam.BetweenFactorPose2(factor.key1, factor.key2, pose, noise)
 
-    def update(self, iterations: int = 0, relinearize: bool = False) -> None:
+    def update(self, iterations: int = 0, relinearize: bool = False,
+               defer: bool = False) -> None:
         """Hand the pending factors and values to iSAM2 (one Gauss-Newton step), then
         ``iterations`` more steps without new factors; ``relinearize``: every step
-        relinearizes what moved beyond the threshold, whatever ``relinearize_skip`` says."""
+        relinearizes what moved beyond the threshold, whatever ``relinearize_skip`` says.
+        ``defer`` (a plain update only): keep the factors pending until the next update or
+        the next read of an estimate, which then runs them in one iSAM2 update."""
+        if defer and not iterations and not relinearize:
+            self._deferred = True
+            return
+        self._deferred = False
         self._log.append(_OP_UPDATE, 0, int(iterations), int(relinearize))
         self._run_update(iterations, relinearize)
 
@@ -435,6 +453,7 @@ class GraphBackend:
         """Start a new segment at pose node ``node`` (already in iSAM2): its motion factor
         from the previous node is removed and the weak segment prior holds it at its
         current estimate instead. False (nothing done) when it has no motion factor."""
+        self._flush()
         key = X(int(node))
         for index, factor in self._factors.items():
             if factor.kind == MOTION and factor.key2 == key:
@@ -467,6 +486,7 @@ class GraphBackend:
         ``loop_iterations`` relinearized steps); a factor then left with a squared
         Mahalanobis residual above ``reject_chi2`` (the two would strain the map apart) is
         removed again. Returns, per pair, whether it was kept."""
+        self._flush()
         if not pairs:
             return []
         iterations = self.config.loop_iterations
@@ -487,6 +507,7 @@ class GraphBackend:
     def fusion_chi2(self) -> list[tuple[int, int, float]]:
         """``(duplicate, survivor, squared Mahalanobis residual)`` of every fusion factor at
         the current estimate (after the final solve: at its answer)."""
+        self._flush()
         out = []
         estimate = self._as_values(self.final) if self.final is not None else None
         for index, factor in self._factors.items():
@@ -498,6 +519,7 @@ class GraphBackend:
 
     def loop_scans(self) -> list[tuple[int, int]]:
         """``(scan a, scan b)`` of every active loop factor."""
+        self._flush()
         out = []
         for factor in self._factors.values():
             if factor.kind in (LOOP, LOOP_GAUSSIAN):
@@ -512,6 +534,7 @@ class GraphBackend:
         """Add loop closures ``(scan a, scan b, pose of b in a's frame (3,), covariance
         (3, 3))`` between processed scans; returns, per loop, whether it was kept (see the
         module docstring for the two stages and the rejection)."""
+        self._flush()
         if not loops:
             return []
         iterations = self.config.loop_iterations
@@ -547,12 +570,14 @@ class GraphBackend:
     def _next_factor_index(self) -> int:
         """The iSAM2 index the next new factor gets (indices are handed out in order and
         removed slots are not reused)."""
+        self._flush()
         used = max(self._factors.keys() | self._removed.keys(), default=-1) + 1
         return used + len(self._pending)
 
     def factor_chi2(self, index: int, estimate: gtsam.Values | None = None) -> float:
         """The squared Mahalanobis residual of an active factor at the current estimate
         (or at ``estimate``)."""
+        self._flush()
         factor = self._factors[index]
         values = estimate if estimate is not None else self._estimate_of(
             (factor.key1, factor.key2))
@@ -655,6 +680,7 @@ class GraphBackend:
 
         Kept while the graph and the answer stay the same (the end of a run asks for the
         poses' and then the landmarks' marginals of the final answer: one tree, not two)."""
+        self._flush()
         version = (len(self._log), len(self._factors), len(self._removed),
                    id(self.final))
         cached = self._marginals_cache
@@ -774,6 +800,7 @@ class GraphBackend:
 
     def stats(self) -> dict:
         """For ``summary.json``: factors by type, updates, ms per update, loops."""
+        self._flush()
         factors: dict[str, int] = {}
         for factor in self._factors.values():
             name = FACTOR_NAMES[factor.kind]
@@ -805,8 +832,10 @@ class GraphBackend:
     # ------------------------------------------------------------------ state
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """The back end as plain arrays: the log of every operation (replayed on load)."""
-        if self._pending or self._remove:
+        """The back end as plain arrays: the log of every operation (replayed on load; a
+        deferred update's factors are in the log already and stay deferred, so a resumed run
+        updates where the uninterrupted one does)."""
+        if self._remove or (self._pending and not self._deferred):
             raise RuntimeError("save the back end between updates, not with factors pending")
         log_int, log_float = self._log.arrays()
         return {"log_int": log_int, "log_float": log_float,
@@ -814,7 +843,8 @@ class GraphBackend:
                 "landmarks": np.asarray(sorted(self.landmarks), dtype=np.int64),
                 "update_ms": np.asarray(self.update_ms, dtype=float),
                 "counts_names": np.asarray(list(self.counts)),
-                "counts_values": np.asarray(list(self.counts.values()), dtype=np.int64)}
+                "counts_values": np.asarray(list(self.counts.values()), dtype=np.int64),
+                "deferred": np.asarray(self._deferred)}
 
     @classmethod
     def from_state_dict(cls, state: dict[str, np.ndarray], config: BackendConfig | None = None,
@@ -834,6 +864,7 @@ class GraphBackend:
         backend.update_ms = [float(v) for v in state["update_ms"]]
         backend.counts = {str(k): int(v) for k, v in zip(state["counts_names"],
                                                          state["counts_values"], strict=True)}
+        backend._deferred = bool(state.get("deferred", False))
         return backend
 
 
