@@ -167,6 +167,52 @@ def test_a_replayed_state_gives_the_same_estimates():
     np.testing.assert_array_equal(copy.poses(), backend.poses())
 
 
+def _grow(backend: GraphBackend, rng: np.random.Generator, start: int, count: int,
+          defer_every: int) -> None:
+    """``count`` more odometry steps with a landmark re-observed each, one update per
+    ``defer_every`` steps (the others deferred)."""
+    pose = backend.pose(start - 1)
+    for k in range(start, start + count):
+        z = relative(pose, LANDMARKS[4]) + rng.normal(0.0, 0.01, 3)
+        backend.add_observation(k - 1, 4, z, np.eye(3) * 1e-4)
+        u = np.array([0.2, 0.0, 0.05]) + rng.normal(0.0, 0.01, 3)
+        pose = compose(pose, u)
+        backend.add_motion(k, u, np.eye(3) * 1e-4, pose)
+        backend.update(defer=(k - start + 1) % defer_every != 0)
+
+
+def test_deferred_updates_give_the_estimate_of_one_update_per_step():
+    """Factors of deferred steps go in together: the same graph, so the same estimate to
+    what one Gauss-Newton step less or more on a nearly linear problem changes."""
+    each, every_fifth = (build(np.random.default_rng(3), noise=1.0)[0] for _ in range(2))
+    _grow(each, np.random.default_rng(4), 32, 20, defer_every=1)
+    _grow(every_fifth, np.random.default_rng(4), 32, 20, defer_every=5)
+    assert every_fifth.counts["updates"] < each.counts["updates"]
+    np.testing.assert_allclose(every_fifth.poses(), each.poses(), atol=1e-4)
+    each.finish()
+    every_fifth.finish()
+    np.testing.assert_allclose(every_fifth.poses(), each.poses(), atol=1e-6)
+
+
+def test_a_deferred_update_runs_before_any_read_and_survives_a_saved_state():
+    backend, _, _ = build(np.random.default_rng(5), noise=1.0)
+    updates = backend.counts["updates"]
+    backend.add_motion(32, np.array([0.1, 0.0, 0.0]), np.eye(3) * 1e-4, np.zeros(3))
+    backend.update(defer=True)
+    assert backend.counts["updates"] == updates
+    saved = backend.state_dict()  # with the step still pending
+    copy = GraphBackend.from_state_dict(saved, BackendConfig())
+    pose = backend.pose(32)  # a read runs the deferred update first
+    assert backend.counts["updates"] == updates + 1
+    np.testing.assert_array_equal(copy.pose(32), pose)
+    for b in (backend, copy):
+        b.add_motion(33, np.array([0.1, 0.0, 0.0]), np.eye(3) * 1e-4, np.zeros(3))
+        b.update(defer=True)
+        b.add_motion(34, np.array([0.1, 0.0, 0.0]), np.eye(3) * 1e-4, np.zeros(3))
+        b.update()
+    np.testing.assert_array_equal(copy.poses(), backend.poses())
+
+
 def test_the_tree_finish_released_is_rebuilt_identical_on_use():
     """finish() frees the online iSAM2 (memory for the batch solves); a later use rebuilds
     it from the log: the same estimates bit for bit, then the same after a further update,

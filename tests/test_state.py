@@ -53,6 +53,20 @@ def test_resume_equals_a_single_run(room, tmp_path, method) -> None:
 
 
 @pytest.mark.slow
+def test_resume_in_the_middle_of_deferred_updates_equals_a_single_run(room, tmp_path) -> None:
+    """Saved with two steps' factors waiting for their iSAM2 update (backend.update_every =
+    5, 32 scans), the resumed run updates where the uninterrupted one does."""
+    every = ("--set", "backend.update_every=5")
+    run(str(room), "-o", str(tmp_path / "whole"), *every)
+    state = tmp_path / "state.npz"
+    run(str(room), "-o", str(tmp_path / "first"), *every, "--stop-after", "32",
+        "--save", str(state))
+    assert bool(load_state(state).slam["backend/deferred"])
+    run(str(room), "-o", str(tmp_path / "resumed"), "--resume", str(state))
+    assert_same_run(tmp_path / "whole", tmp_path / "resumed")
+
+
+@pytest.mark.slow
 def test_resume_of_a_real_log_with_laser_odometry(shared_data, tmp_path) -> None:
     log = str(shared_data / "intel" / "intel-910scans-odom.clf")
     run(log, "-o", str(tmp_path / "whole"), "--method", "nn", "--stop-after", "80")

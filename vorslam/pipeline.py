@@ -44,6 +44,7 @@ from vorslam.frontend import (  # noqa: F401 - re-exported: the pipeline's publi
     take_pending_motion,
 )
 from vorslam.geometry import (
+    compose,
     compose_jacobians,
     compose_with_covariance,
     inverse,
@@ -1062,7 +1063,12 @@ class SLAM:
             # the drift is metres (MIT CSAIL, scan 1891: σ 0.07 m against 2.3 m of error),
             # and windows that small miss the loop that would correct it.
             previous = self._graph_pose
-            self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
+            if previous is not None and self.back_end.deferred:
+                # The graph's update waits (backend.update_every): its last estimate chained
+                # with this step's motion, as the graph's new node starts.
+                self._graph_pose = compose(previous, self._last_increment)
+            else:
+                self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
             if previous is None:
                 self._graph_cov = ekf.robot_covariance.copy()
             else:

@@ -233,6 +233,11 @@ class GraphBackend:
             self._flush()
         return self._isam
 
+    @property
+    def deferred(self) -> bool:
+        """Whether an update waits (:meth:`update` with ``defer``) for the next read."""
+        return self._deferred
+
     def _flush(self) -> None:
         """Run the update :meth:`update` deferred (logged now, when it runs)."""
         if self._deferred:
