@@ -64,7 +64,12 @@ class BackendConfig:
         1, unit="scans", min=1,
         doc="one iSAM2 update per this many plain steps (their factors wait and go in "
             "together; the EKF is re-anchored from the graph at each update; a loop, a "
-            "fix, a second map segment or any read of the graph updates at once)")
+            "fix, a second map segment or any read of the graph updates at once). 1: with 5 "
+            "the back end's CPU halves (MIT CSAIL 5.7 -> 2.4 s; replaying the whole Intel "
+            "log's graph 79 -> 35 s), but the EKF re-anchored only every fifth step "
+            "associates worse: Intel 910 0.0190 against 0.0174 m, MIT CSAIL 0.0383 against "
+            "0.0347 m, its perturbed copies 1 and 2 0.070 and 0.073 against 0.032 and "
+            "0.036 m")
     partial_relinearization_check: bool = param(
         False, unit="",
         doc="iSAM2 looks for variables to relinearize only below the cliques whose "
