@@ -27,6 +27,7 @@ from vorslam.fixes import local_east_north
 from vorslam.geometry import wrap_angle
 from vorslam.io import LogOptions, detect_format, open_log
 from vorslam.io.fixes import read_log_fixes
+from vorslam.io.logs import log_info
 from vorslam.io.rosbag import NAVSAT_SIGMA_BY_STATUS, RosbagReader, read_rosbag_fixes
 
 rosbags = pytest.importorskip("rosbags", reason="ROS bags need the optional package rosbags")
@@ -459,6 +460,7 @@ def test_navsatfix_topics_become_fixes(tmp_path: Path, kind: str) -> None:
     # read alone (also as any log's fixes are), the same fixes
     alone = read_rosbag_fixes(path)
     np.testing.assert_array_equal(read_log_fixes(path).xy, reader.fixes.xy)
+    assert log_info(path)["gps_fixes"] == 5
     np.testing.assert_array_equal(alone.xy, reader.fixes.xy)
     np.testing.assert_array_equal(alone.sigma, reader.fixes.sigma)
     # 'none': no fixes, and the messages are counted as skipped

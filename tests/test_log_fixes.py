@@ -15,6 +15,7 @@ import pytest
 from vorslam.cli.main import main
 from vorslam.config import Config, with_overrides
 from vorslam.io.fixes import read_fixes, read_log_fixes, write_fixes
+from vorslam.io.logs import log_info
 from vorslam.runner import run_log
 
 ORIGIN = (48.0, 7.85)  # degrees: where the simulated world's origin is put on the Earth
@@ -84,6 +85,12 @@ def test_the_logs_fixes_are_the_simulated_ones(logs):
     np.testing.assert_allclose(fixes.xy, truth.xy - truth.xy[0], atol=2e-3)
     np.testing.assert_allclose(fixes.sigma, truth.sigma)
     assert len(read_log_fixes(logs["plain"])) == 0
+    assert log_info(logs["gps"])["gps_fixes"] == 8 and log_info(logs["plain"])["gps_fixes"] == 0
+
+
+def test_vorslam_info_counts_the_fixes(logs, capsys):
+    assert main(["info", str(logs["gps"])]) == 0
+    assert "GPS fixes:     8 (position factors in 'vorslam run'" in capsys.readouterr().out
 
 
 def test_a_log_with_gps_fixes_uses_them(logs, tmp_path):

@@ -62,6 +62,8 @@ def format_info(info: dict[str, Any]) -> str:
         ("odometry", ("yes" if info["odometry"] else "no")
          + (f" (interpolated from ODOM for {info['odometry_interpolated']} scans)"
             if info["odometry_interpolated"] else "")),
+        ("GPS fixes", f"{info['gps_fixes']} (position factors in 'vorslam run'; --fixes "
+                      "none: without)" if info["gps_fixes"] else "none"),
         ("bad lines", str(info["bad_lines"])),
         ("skipped lines", skipped),
     ]

@@ -472,7 +472,8 @@ def log_info(path: str | Path, options: LogOptions | None = None) -> dict[str, A
     ``laser_pose`` (of the first scan, m, m, rad), ``nonincreasing_timestamps``,
     ``constant_timestamps``, ``first_stamp``, ``last_stamp``, ``skipped`` (lines per
     message type), ``used``, ``lines``, ``bad_line_reasons``, ``params``,
-    ``odometry_interpolated``.
+    ``odometry_interpolated``, ``gps_fixes`` (the GPS fixes read: CARMEN GGA lines, a ROS
+    bag's NavSatFix topic).
     """
     reader = open_log(path, options)
     beams: Counter[int] = Counter()
@@ -521,5 +522,7 @@ def log_info(path: str | Path, options: LogOptions | None = None) -> dict[str, A
         "odometry_interpolated": stats.odometry_interpolated,
         "params": dict(reader.meta.params),
         "bad_line_reasons": list(stats.bad_line_reasons),
+        # CARMEN GGA lines and ROS NavSatFix messages, read with the scans
+        "gps_fixes": len(reader.fixes) if hasattr(reader, "fixes") else 0,
     }
     return info
