@@ -139,7 +139,16 @@ class LaserOdometryConfig:
             "loop world's plain corridors slid good fits 0.3-0.74 m, the arched corridor's "
             "bays repeat every ~2.2 m). Off by default: on Freiburg 079 one marginal fit "
             "(cost 0.496, slid 0.97 m while turning in place) was accepted 3 degrees off "
-            "and the run ended 0.45 m off instead of 0.038 m")
+            "and the run ended 0.45 m off instead of 0.038 m; with max_slide_cost it is "
+            "unchanged there (0.0383 m) and the loop world with the paper's odometry noise "
+            "(seeds 0-5, nn) ends at 0.63 m mean against 1.67 m, but the whole Intel log "
+            "ends at 0.158 m against 0.0201 m, MIT CSAIL's third perturbed copy at 0.0383 "
+            "against 0.0329 m and Intel 910 at 0.0181 against 0.0174 m")
+    max_slide_cost: float = param(
+        0.25, unit="", min=0.0, max=1.0,
+        doc="a slide (max_guess_slide_xy) is used only from a registration whose alignment "
+            "cost (about the fraction of unmatched points) is at most this: Freiburg 079's "
+            "wrong slide left half its points unmatched (0.496)")
     multistart_cost: float = param(
         0.5, unit="", min=0.0, max=1.0,
         doc="run the multi-start heading search when the single start's alignment cost "
@@ -367,7 +376,7 @@ class LaserOdometry:
                 # it is constrained still fails.
                 offset = relative(guess, best.pose)
                 slid = (math.hypot(offset[0], offset[1]) <= cfg.max_guess_slide_xy
-                        and not self._poor(best)
+                        and not self._poor(best) and best.cost <= cfg.max_slide_cost
                         and self._consistent_slide(best.pose,
                                                    cfg.covariance_scale * registered_cov,
                                                    increment_guess)
