@@ -285,3 +285,38 @@ def test_a_corridor_slide_keeps_the_heading_and_leaves_the_axis_to_the_guess(mon
     # along the axis the guess decides (its own error there is 0)
     assert abs(world_error[0]) < 0.05
     assert_spd(result.covariance)
+
+
+@pytest.mark.parametrize(("cost", "max_slide_cost", "fails"),
+                         [(0.4, 0.25, True), (0.4, 0.5, False), (0.1, 0.25, False)])
+def test_a_corridor_slide_from_a_poor_fit_fails(monkeypatch, cost, max_slide_cost,
+                                                fails) -> None:
+    """The 0.5 m corridor slide above, its fit made to leave ``cost`` of its points unmatched:
+    above ``max_slide_cost`` the step fails and takes the guess (Freiburg 079's wrong slide
+    left half its points unmatched)."""
+    from dataclasses import replace
+
+    from scanmatch.synthetic import scan as synthetic_scan
+
+    walls = np.array([[[-30.0, 0.0], [30.0, 0.0]], [[-30.0, 2.0], [30.0, 2.0]]])
+    rng = np.random.default_rng(3)
+    start = np.array([0.0, 1.0, 0.05])
+    truth = np.array([0.25, 0.03, 0.02])
+    guess = truth + np.array([0.0, 0.04, math.radians(3.0)])
+    odometry = LaserOdometry(LaserOdometryConfig(max_guess_slide_xy=1.0,
+                                                 max_slide_cost=max_slide_cost))
+    odometry.step(synthetic_scan(walls, start, rng, max_range=8.0))
+    register = odometry._register
+
+    def sliding(points, guess_pose, origin):
+        result = register(points, guess_pose, origin)
+        slid = result.pose.copy()
+        slid[:2] += 0.5 * np.array([math.cos(start[2]), -math.sin(start[2])])
+        return replace(result, pose=slid, cost=cost)
+
+    monkeypatch.setattr(odometry, "_register", sliding)
+    result = odometry.step(synthetic_scan(walls, compose(start, truth), rng, max_range=8.0),
+                           guess)
+    assert result.registration.degenerate and result.failed == fails
+    if fails:
+        np.testing.assert_allclose(result.increment, guess, atol=1e-12)
