@@ -11,7 +11,7 @@ import pytest
 from scipy import stats
 
 from vorslam.backend import BackendConfig, GraphBackend, tangent_covariance
-from vorslam.backend.graph import _world_covariance
+from vorslam.backend.graph import LANDMARK, PRIOR, _world_covariance
 from vorslam.config import preset, with_overrides
 from vorslam.evaluate.trajectory import absolute_trajectory_error
 from vorslam.geometry import compose, relative, wrap_angle
@@ -73,14 +73,15 @@ LANDMARKS = np.array([[-1.0, -1.0, np.pi / 4], [5.0, -1.0, 3 * np.pi / 4],
                       [5.0, 5.0, -3 * np.pi / 4], [-1.0, 5.0, -np.pi / 4], [2.0, 2.0, 0.0]])
 
 
-def build(rng: np.random.Generator, noise: float, n: int = 32):
+def build(rng: np.random.Generator, noise: float, n: int = 32,
+          config: BackendConfig | None = None):
     """A graph over the square path: noisy odometry, every landmark within 4.5 m observed
     (noise ``noise`` × the stated sigmas). Returns the back end, the true poses and the
     odometry poses."""
     truth = square_path(n)
     odo_cov = np.diag([0.02, 0.02, 0.01]) ** 2
     obs_cov = np.diag([0.03, 0.03, 0.02]) ** 2
-    backend = GraphBackend(BackendConfig())
+    backend = GraphBackend(config if config is not None else BackendConfig())
     backend.add_first_pose(0, truth[0])
     odometry = [truth[0]]
     for k in range(1, n):
@@ -305,3 +306,96 @@ def test_joint_marginal_matches_the_batch_marginals_and_their_diagonal_blocks():
                                        rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(joint[3:6, 3:6], backend.landmark_marginals(features[:1])[0],
                                rtol=1e-6, atol=1e-12)
+
+
+def test_the_final_corner_floor_weighs_the_final_solve_only():
+    """The floor leaves the online estimate bit for bit, and the final answer is the
+    batch least-squares solution with every corner factor's covariance grown by it (an
+    independent GTSAM graph built here), its corner χ² taken with that covariance."""
+    floored = BackendConfig(final_corner_floor_xy=0.05, final_corner_floor_phi=0.04,
+                            retract_chi2=0.0)
+    assert BackendConfig(retract_chi2=0.0).final_corner_floor_xy != 0.05
+    plain, _, _ = build(np.random.default_rng(11), noise=1.0,
+                        config=BackendConfig(retract_chi2=0.0))
+    backend, truth, _ = build(np.random.default_rng(11), noise=1.0, config=floored)
+    np.testing.assert_array_equal(backend.poses(), plain.poses())
+    graph = gtsam.NonlinearFactorGraph()
+    floor = np.diag([0.05**2, 0.05**2, 0.04**2])
+    for factor in backend._factors.values():
+        cov = factor.covariance + (floor if factor.kind == LANDMARK else 0.0)
+        pose = gtsam.Pose2(*factor.measured)
+        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+        graph.add(gtsam.PriorFactorPose2(factor.key1, pose, noise) if factor.kind == PRIOR
+                  else gtsam.BetweenFactorPose2(factor.key1, factor.key2, pose, noise))
+    estimate = backend.isam.calculateEstimate()
+    solved = gtsam.LevenbergMarquardtOptimizer(graph, estimate).optimize()
+    plain.finish()
+    backend.finish()
+    expected = np.array([[solved.atPose2(gtsam.symbol("x", k)).x(),
+                          solved.atPose2(gtsam.symbol("x", k)).y(),
+                          solved.atPose2(gtsam.symbol("x", k)).theta()]
+                         for k in range(len(truth))])
+    np.testing.assert_allclose(backend.poses(), expected, atol=1e-6)
+    assert np.abs(backend.poses() - plain.poses()).max() > 1e-4
+    index, factor = next((i, f) for i, f in backend._factors.items() if f.kind == LANDMARK)
+    values = gtsam.Values()
+    for key in (factor.key1, factor.key2):
+        values.insert(key, solved.atPose2(key))
+    residual = np.asarray(gtsam.BetweenFactorPose2(
+        factor.key1, factor.key2, gtsam.Pose2(*factor.measured),
+        gtsam.noiseModel.Gaussian.Covariance(factor.covariance)).unwhitenedError(values))
+    assert backend.factor_chi2(index, values) == pytest.approx(
+        residual @ np.linalg.solve(factor.covariance + floor, residual), rel=1e-5)
+
+
+def biased_corner_run(seed: int, config: BackendConfig, n: int = 80) -> float:
+    """The square path with laser-odometry-like motion (2 mm, 1 mrad per 0.2 m step, as
+    stated) and corners whose error is white (3 mm, 5 mrad, as stated) plus a part that
+    repeats in every scan: ±1.5 cm along the beam and ±0.02 rad of the bisector, fixed per
+    corner (a range bias, a wall that is not flat). Returns the final answer's mean
+    translational error of the relative poses 5 steps apart (m)."""
+    rng = np.random.default_rng(seed)
+    truth = square_path(n)
+    odo_cov = np.diag([0.002, 0.002, 0.001]) ** 2
+    obs_cov = np.diag([0.003, 0.003, 0.005]) ** 2
+    backend = GraphBackend(config)
+    backend.add_first_pose(0, truth[0])
+    odometry = [truth[0]]
+    for k in range(1, n):
+        u = relative(truth[k - 1], truth[k]) + rng.multivariate_normal(np.zeros(3), odo_cov)
+        odometry.append(compose(odometry[-1], u))
+        backend.add_motion(k, u, odo_cov, odometry[-1])
+    range_bias = rng.choice([-1.0, 1.0], len(LANDMARKS)) * 0.015
+    phi_bias = rng.choice([-1.0, 1.0], len(LANDMARKS)) * 0.02
+    seen: set[int] = set()
+    for k in range(n):
+        for f, landmark in enumerate(LANDMARKS):
+            z_true = relative(truth[k], landmark)
+            distance = np.hypot(z_true[0], z_true[1])
+            if distance > 4.5:
+                continue
+            z = z_true + rng.multivariate_normal(np.zeros(3), obs_cov)
+            z[:2] += range_bias[f] * z_true[:2] / distance
+            z[2] = wrap_angle(z[2] + phi_bias[f])
+            if f not in seen:
+                backend.add_landmark(f, compose(odometry[k], z))
+                seen.add(f)
+            backend.add_observation(k, f, z, obs_cov)
+    backend.update()
+    backend.finish()
+    poses = backend.poses()
+    errors = [relative(relative(truth[k], truth[k + 5]), relative(poses[k], poses[k + 5]))
+              for k in range(n - 5)]
+    return float(np.mean([np.hypot(e[0], e[1]) for e in errors]))
+
+
+def test_the_final_corner_floor_keeps_repeated_corner_errors_from_bending_the_path():
+    """Counted as independent, a corner error that repeats in every scan outweighs the
+    odometry; with the floor (the range std, and the direction error it gives a 1 m wall)
+    the final answer's relative poses are closer to the truth, over 10 seeds."""
+    floored = BackendConfig(final_corner_floor_xy=0.01, final_corner_floor_phi=0.014)
+    plain = [biased_corner_run(seed, BackendConfig(final_corner_floor_xy=0.0,
+                                                   final_corner_floor_phi=0.0))
+             for seed in range(10)]
+    with_floor = [biased_corner_run(seed, floored) for seed in range(10)]
+    assert np.mean(with_floor) < 0.95 * np.mean(plain), (with_floor, plain)

@@ -50,6 +50,14 @@ class BackendConfig:
     corner_floor_phi: float = param(
         0.0, unit="rad", min=0.0,
         doc="standard deviation added in quadrature to a corner factor's bisector direction")
+    final_corner_floor_xy: float = param(
+        0.0, unit="m", min=0.0,
+        doc="standard deviation added in quadrature to every corner factor's x and y in "
+            "the final solve only (the online graph, its loop and association decisions "
+            "unchanged): MEASUREMENTS")
+    final_corner_floor_phi: float = param(
+        0.0, unit="rad", min=0.0,
+        doc="... and to its bisector direction")
     relinearize_threshold: float = param(
         0.01, unit="m or rad", min=1e-6,
         doc="iSAM2 relinearizes a variable whose update exceeds this")

@@ -212,6 +212,9 @@ class GraphBackend:
         # Per landmark, the pose nodes that observed it (every corner factor ever added:
         # two landmarks seen from one node are two corners, never one).
         self._observed_from: dict[int, set[int]] = {}
+        # From the final solve on, corner factors carry final_corner_floor_* (the online
+        # tree and its replay never do).
+        self._final_weights = False
 
     def _new_isam(self) -> None:
         self._isam: gtsam.ISAM2 | None = _isam(self.config.relinearize_threshold,
@@ -328,8 +331,19 @@ class GraphBackend:
         self._log.append(_OP_REMOVE, 0, int(index), 0)
         self._remove.append(int(index))
 
-    def _gtsam_factor(self, factor: _Factor):
-        noise = gtsam.noiseModel.Gaussian.Covariance(factor.covariance)
+    def _covariance(self, factor: _Factor, final: bool) -> np.ndarray:
+        """A factor's covariance ``(3, 3)`` (tangent space); in the ``final`` solve a corner
+        factor's grown by ``final_corner_floor_*`` (an isotropic x-y floor is the same in
+        the tangent space as in the robot frame: the two differ by a rotation about z)."""
+        if final and factor.kind == LANDMARK:
+            cfg = self.config
+            return factor.covariance + np.diag([cfg.final_corner_floor_xy**2,
+                                                cfg.final_corner_floor_xy**2,
+                                                cfg.final_corner_floor_phi**2])
+        return factor.covariance
+
+    def _gtsam_factor(self, factor: _Factor, final: bool = False):
+        noise = gtsam.noiseModel.Gaussian.Covariance(self._covariance(factor, final))
         if factor.kind == LANDMARK and self.config.landmark_kernel != "none":
             kernel = robust_kernel(self.config.landmark_kernel,
                                    self.config.landmark_kernel_scale)
@@ -556,7 +570,8 @@ class GraphBackend:
         values = estimate if estimate is not None else self._estimate_of(
             (factor.key1, factor.key2))
         residual = self._residual(factor, values)
-        covariance = factor.covariance[:2, :2] if factor.kind == FIX else factor.covariance
+        covariance = self._covariance(factor, self._final_weights)
+        covariance = covariance[:2, :2] if factor.kind == FIX else covariance
         return float(residual @ np.linalg.solve(covariance, residual))
 
     def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
@@ -674,7 +689,7 @@ class GraphBackend:
             factor = self._factors[index]
             if factor.kind == LOOP and not robust_loops:
                 factor = factor.as_kind(LOOP_GAUSSIAN)
-            graph.add(self._gtsam_factor(factor))
+            graph.add(self._gtsam_factor(factor, self._final_weights))
         return graph
 
     @staticmethod
@@ -702,6 +717,7 @@ class GraphBackend:
         self._isam = None
         release_free_heap()
         best = incremental
+        self._final_weights = True
         if self.config.final_solve:
             candidate = self._batch_solve(self._batch_solve(incremental, robust_loops=False))
             loops = [index for index, factor in self._factors.items() if factor.kind == LOOP]
