@@ -74,14 +74,15 @@ LANDMARKS = np.array([[-1.0, -1.0, np.pi / 4], [5.0, -1.0, 3 * np.pi / 4],
 
 
 def build(rng: np.random.Generator, noise: float, n: int = 32,
-          config: BackendConfig | None = None):
+          config: BackendConfig | None = None, simulated: bool = False):
     """A graph over the square path: noisy odometry, every landmark within 4.5 m observed
     (noise ``noise`` × the stated sigmas). Returns the back end, the true poses and the
     odometry poses."""
     truth = square_path(n)
     odo_cov = np.diag([0.02, 0.02, 0.01]) ** 2
     obs_cov = np.diag([0.03, 0.03, 0.02]) ** 2
-    backend = GraphBackend(config if config is not None else BackendConfig())
+    backend = GraphBackend(config if config is not None else BackendConfig(),
+                           simulated=simulated)
     backend.add_first_pose(0, truth[0])
     odometry = [truth[0]]
     for k in range(1, n):
@@ -399,3 +400,20 @@ def test_the_final_corner_floor_keeps_repeated_corner_errors_from_bending_the_pa
              for seed in range(10)]
     with_floor = [biased_corner_run(seed, floored) for seed in range(10)]
     assert np.mean(with_floor) < 0.95 * np.mean(plain), (with_floor, plain)
+
+
+@pytest.mark.parametrize(("setting", "simulated", "floored"), [
+    ("auto", True, False), ("auto", False, True), ("on", True, True), ("off", False, False)])
+def test_the_final_corner_floor_is_off_on_simulated_logs_unless_asked(setting, simulated,
+                                                                      floored):
+    """Simulated readings carry independent noise only: 'auto' keeps their corners as
+    stated, on real logs it floors them."""
+    config = BackendConfig(final_corner_floor=setting, final_corner_floor_xy=0.05)
+    without = BackendConfig(final_corner_floor="off")
+    backend, _, _ = build(np.random.default_rng(5), noise=1.0, config=config,
+                          simulated=simulated)
+    plain, _, _ = build(np.random.default_rng(5), noise=1.0, config=without)
+    backend.finish()
+    plain.finish()
+    moved = np.abs(backend.poses() - plain.poses()).max()
+    assert (moved > 1e-4) if floored else (moved == 0.0), moved

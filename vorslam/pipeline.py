@@ -174,7 +174,8 @@ class SLAM:
         self.backend_error = ""
         if config.backend.kind == "graph":
             self.back_end = GraphBackend(config.backend, config.loops.robust_kernel,
-                                         config.loops.kernel_scale, config.loops.outlier_chi2)
+                                         config.loops.kernel_scale, config.loops.outlier_chi2,
+                                         simulated=simulated)
             if self.loops is not None:
                 self.loops.back_end = self.back_end
                 self.loops.component_of = self._component_of_scan
@@ -1805,7 +1806,8 @@ class SLAM:
             cfg = self.config.loops
             self.back_end = GraphBackend.from_state_dict(backend, self.config.backend,
                                                          cfg.robust_kernel, cfg.kernel_scale,
-                                                         cfg.outlier_chi2)
+                                                         cfg.outlier_chi2,
+                                                         simulated=self.simulated)
         else:  # saved without a graph (the EKF alone, or the graph given up): none now
             self.back_end = None
         if self.loops is not None:

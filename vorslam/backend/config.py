@@ -46,18 +46,40 @@ class BackendConfig:
         doc="the kernel's threshold on a corner factor's Mahalanobis residual")
     corner_floor_xy: float = param(
         0.0, unit="m", min=0.0,
-        doc="standard deviation added in quadrature to a corner factor's x and y")
+        doc="standard deviation added in quadrature to a corner factor's x and y, online "
+            "and in the final solve; off: online it changes the loop decisions (whole Intel "
+            "log, 0.015 m with corner_floor_phi 0.02: 66 more loops accepted, one late "
+            "revisit bent, relations 0.117 ± 0.420 m against 0.0201 m; Intel 910 0.0159 m) "
+            "— final_corner_floor_* weighs the final solve alone")
     corner_floor_phi: float = param(
         0.0, unit="rad", min=0.0,
-        doc="standard deviation added in quadrature to a corner factor's bisector direction")
+        doc="standard deviation added in quadrature to a corner factor's bisector "
+            "direction, online and in the final solve")
+    final_corner_floor: str = param(
+        "auto", unit="", choices=("auto", "on", "off"),
+        doc="whether final_corner_floor_* apply; 'auto': on real logs, off on simulated "
+            "ones, whose readings carry independent noise only (no error a wall's points "
+            "share, so the floor would only discard information: square room, nn, paper "
+            "noise, seed 2, final ATE 4.9 mm without it, 7.3 mm with it)")
     final_corner_floor_xy: float = param(
-        0.0, unit="m", min=0.0,
+        0.01, unit="m", min=0.0,
         doc="standard deviation added in quadrature to every corner factor's x and y in "
-            "the final solve only (the online graph, its loop and association decisions "
-            "unchanged): MEASUREMENTS")
+            "the final solve only (the online graph and its loop and association decisions "
+            "unchanged). A corner's covariance comes from its two line fits with independent "
+            "range noise, so it shrinks with the walls' points; the part of the error they "
+            "share (a range bias, a wall that is not flat) does not, and it repeats in every "
+            "scan that sees the corner from about the same place, yet each scan's factor "
+            "counts it again. The floor is the range noise of one reading (1 cm, the SICK "
+            "and near URG-04LX σ of the segmentation's noise models). Relations, final, "
+            "0 → this floor (with final_corner_floor_phi): Intel 910 0.0174 → 0.0164 m, "
+            "MIT CSAIL 0.0347 → 0.0343 m, Freiburg 079 0.0383 → 0.0359 m, whole Intel "
+            "0.0201 → 0.0187 m (0.34 → 0.30°). Twice it (0.02 m, 0.05 rad; re-solving the "
+            "saved final graphs: 0.0164, 0.0341, 0.0352, 0.0176 m) was better still on "
+            "all four, but has no such derivation; 0 = off")
     final_corner_floor_phi: float = param(
-        0.0, unit="rad", min=0.0,
-        doc="... and to its bisector direction")
+        0.014, unit="rad", min=0.0,
+        doc="... and to its bisector direction: that 1 cm at the two ends of a 1 m wall, "
+            "independently (√2 · 0.01 m / 1 m)")
     relinearize_threshold: float = param(
         0.01, unit="m or rad", min=1e-6,
         doc="iSAM2 relinearizes a variable whose update exceeds this")

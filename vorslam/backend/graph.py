@@ -183,11 +183,21 @@ class GraphBackend:
             ``"none"``) and ``loop_kernel_scale`` its scale (Φ of dcs, c² of the others).
         outlier_chi2: a new loop whose squared Mahalanobis residual after the robust
             solve exceeds this is removed.
+        simulated: the log comes from our simulator (``final_corner_floor = "auto"`` is
+            then off).
     """
 
     def __init__(self, config: BackendConfig | None = None, loop_kernel: str = "dcs",
-                 loop_kernel_scale: float = 5.0, outlier_chi2: float = 16.27) -> None:
+                 loop_kernel_scale: float = 5.0, outlier_chi2: float = 16.27, *,
+                 simulated: bool = False) -> None:
         self.config = config if config is not None else BackendConfig()
+        floor = self.config.final_corner_floor
+        # (3, 3) added to a corner factor's tangent covariance in the final solve.
+        self._final_floor = np.diag([self.config.final_corner_floor_xy**2,
+                                     self.config.final_corner_floor_xy**2,
+                                     self.config.final_corner_floor_phi**2])
+        if floor == "off" or (floor == "auto" and simulated):
+            self._final_floor = np.zeros((3, 3))
         self.loop_kernel = loop_kernel
         self.loop_kernel_scale = float(loop_kernel_scale)
         self.outlier_chi2 = float(outlier_chi2)
@@ -336,10 +346,7 @@ class GraphBackend:
         factor's grown by ``final_corner_floor_*`` (an isotropic x-y floor is the same in
         the tangent space as in the robot frame: the two differ by a rotation about z)."""
         if final and factor.kind == LANDMARK:
-            cfg = self.config
-            return factor.covariance + np.diag([cfg.final_corner_floor_xy**2,
-                                                cfg.final_corner_floor_xy**2,
-                                                cfg.final_corner_floor_phi**2])
+            return factor.covariance + self._final_floor
         return factor.covariance
 
     def _gtsam_factor(self, factor: _Factor, final: bool = False):
@@ -834,11 +841,13 @@ class GraphBackend:
     @classmethod
     def from_state_dict(cls, state: dict[str, np.ndarray], config: BackendConfig | None = None,
                         loop_kernel: str = "dcs", loop_kernel_scale: float = 5.0,
-                        outlier_chi2: float = 16.27) -> GraphBackend:
+                        outlier_chi2: float = 16.27, *, simulated: bool = False
+                        ) -> GraphBackend:
         """The back end a saved :meth:`state_dict` describes, rebuilt by replaying its log
         through a fresh iSAM2 (the same operations in the same order give the same
         estimates)."""
-        backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2)
+        backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2,
+                      simulated=simulated)
         backend._log = _OpLog.from_arrays(
             np.asarray(state["log_int"], dtype=np.int64).reshape(-1, 4),
             np.asarray(state["log_float"], dtype=float).reshape(-1, 12))
