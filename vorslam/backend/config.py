@@ -73,9 +73,8 @@ class BackendConfig:
             "and near URG-04LX σ of the segmentation's noise models). Relations, final, "
             "0 → this floor (with final_corner_floor_phi): Intel 910 0.0174 → 0.0164 m, "
             "MIT CSAIL 0.0347 → 0.0343 m, Freiburg 079 0.0383 → 0.0359 m, whole Intel "
-            "0.0201 → 0.0187 m (0.34 → 0.30°). Twice it (0.02 m, 0.05 rad; re-solving the "
-            "saved final graphs: 0.0164, 0.0341, 0.0352, 0.0176 m) was better still on "
-            "all four, but has no such derivation; 0 = off")
+            "0.0201 → 0.0187 m (0.34 → 0.30°). 0.02 m and 0.05 rad were better still on all four "
+            "(0.0164, 0.0341, 0.0352, 0.0176 m) but have no such derivation; 0 = off")
     final_corner_floor_phi: float = param(
         0.014, unit="rad", min=0.0,
         doc="... and to its bisector direction: that 1 cm at the two ends of a 1 m wall, "
