@@ -44,6 +44,7 @@ from vorslam.frontend import (  # noqa: F401 - re-exported: the pipeline's publi
     take_pending_motion,
 )
 from vorslam.geometry import (
+    compose,
     compose_jacobians,
     compose_with_covariance,
     inverse,
@@ -188,6 +189,7 @@ class SLAM:
                             else FixPairing(fixes, config.alignment.max_fix_gap))
         self.segments = SegmentTracker()
         self._loss_pending = None  # a tracking loss the graph has not split at yet
+        self._steps_since_update = 0  # steps whose iSAM2 update waits (backend.update_every)
         self._inflate_pending = False
         self._loss_start = -1  # the scan the pending loss's segment starts at
         self._loss_wheel = False
@@ -359,6 +361,11 @@ class SLAM:
                                        ekf.robot)
         self._loss_pending = None
         segment = self.segments.current
+        self._steps_since_update += 1
+        # Between updates the EKF predicts and updates alone; only a plain step may wait
+        # (fixes, several segments and their fusion read the graph after every step).
+        defer = (self._steps_since_update < self.config.backend.update_every and not first
+                 and self.fix_pairing is None and len(self.segments.segments) == 1)
         seen = []
         for row in rows:
             if row.decision == MATCHED and row.chosen in self._landmark_node:
@@ -377,7 +384,10 @@ class SLAM:
                 continue
             seen.append(row.chosen)
         try:
-            back_end.update()
+            back_end.update(defer=defer)
+            if defer:
+                return
+            self._steps_since_update = 0
             moved = self._link_fixes(node, index)
         except RuntimeError as exc:
             self._drop_back_end(exc)
@@ -425,6 +435,8 @@ class SLAM:
         graph's estimates; the covariance stays the filter's. Local maps, anchored to their
         features, follow."""
         back_end, ekf = self.back_end, self.ekf
+        if back_end.num_nodes == 0:  # a run that ended before its first pose: nothing to set
+            return
         ekf.set_robot(back_end.pose(back_end.num_nodes - 1))
         if feature_ids is None:
             feature_ids = ekf.ids
@@ -1052,7 +1064,12 @@ class SLAM:
             # the drift is metres (MIT CSAIL, scan 1891: σ 0.07 m against 2.3 m of error),
             # and windows that small miss the loop that would correct it.
             previous = self._graph_pose
-            self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
+            if previous is not None and self.back_end.deferred:
+                # The graph's update waits (backend.update_every): its last estimate chained
+                # with this step's motion, as the graph's new node starts.
+                self._graph_pose = compose(previous, self._last_increment)
+            else:
+                self._graph_pose = self.back_end.pose(self.back_end.num_nodes - 1)
             if previous is None:
                 self._graph_cov = ekf.robot_covariance.copy()
             else:
@@ -1761,7 +1778,8 @@ class SLAM:
             "inflate_pending": self._inflate_pending,
             "index_offset": self.index_offset,
             "steps_before_session": self.steps_before_session,
-            "session_pending": self._session_pending}))
+            "session_pending": self._session_pending,
+            "steps_since_update": self._steps_since_update}))
         kept = self._context[1]
         state["pipeline/relocalise_context"] = (
             np.concatenate([np.column_stack([np.full(len(p), n, dtype=float), p])
@@ -1873,6 +1891,7 @@ class SLAM:
             self.index_offset = int(recovery.get("index_offset", 0))
             self.steps_before_session = int(recovery.get("steps_before_session", 0))
             self._session_pending = bool(recovery.get("session_pending", False))
+            self._steps_since_update = int(recovery.get("steps_since_update", 0))
             found = recovery.get("relocalised")
             self._relocalised = (None if found is None
                                  else (int(found[0]), np.array(found[1:], dtype=float)))

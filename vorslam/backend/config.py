@@ -89,6 +89,25 @@ class BackendConfig:
             "4x cheaper (replayed: 0.62 against 2.30 ms median, estimates within 3.5 mm) "
             "but MIT CSAIL then misses its end-of-run closure (relations 0.367 against "
             "0.038 m): every update checks")
+    update_every: int = param(
+        1, unit="scans", min=1,
+        doc="one iSAM2 update per this many plain steps (their factors wait and go in "
+            "together; the EKF is re-anchored from the graph at each update; a loop, a "
+            "fix, a second map segment or any read of the graph updates at once). 1: with 5 "
+            "the back end's CPU halves (MIT CSAIL 5.7 -> 2.4 s; replaying the whole Intel "
+            "log's graph 79 -> 35 s), but the EKF re-anchored only every fifth step "
+            "associates worse: Intel 910 0.0190 against 0.0174 m, MIT CSAIL 0.0383 against "
+            "0.0347 m, its perturbed copies 1 and 2 0.070 and 0.073 against 0.032 and "
+            "0.036 m")
+    partial_relinearization_check: bool = param(
+        False, unit="",
+        doc="iSAM2 looks for variables to relinearize only below the cliques whose "
+            "variables moved (GTSAM's enablePartialRelinearizationCheck) instead of in the "
+            "whole tree at every update. Off: replaying the whole Intel log's graph it costs "
+            "42.5 s of CPU against 79.4 s, but in the runs MIT CSAIL ends at 0.0722 m "
+            "against 0.0347 m and its first perturbed copy at 0.186 against 0.032 m "
+            "(variables left unrelinearized deep in the tree; Intel 910 0.0172 against "
+            "0.0174 m)")
     loop_iterations: int = param(
         3, unit="updates", min=0,
         doc="extra iSAM2 iterations after a loop factor (a metre-sized correction is not "
