@@ -183,11 +183,21 @@ class GraphBackend:
             ``"none"``) and ``loop_kernel_scale`` its scale (Φ of dcs, c² of the others).
         outlier_chi2: a new loop whose squared Mahalanobis residual after the robust
             solve exceeds this is removed.
+        simulated: the log comes from our simulator (``final_corner_floor = "auto"`` is
+            then off).
     """
 
     def __init__(self, config: BackendConfig | None = None, loop_kernel: str = "dcs",
-                 loop_kernel_scale: float = 5.0, outlier_chi2: float = 16.27) -> None:
+                 loop_kernel_scale: float = 5.0, outlier_chi2: float = 16.27, *,
+                 simulated: bool = False) -> None:
         self.config = config if config is not None else BackendConfig()
+        floor = self.config.final_corner_floor
+        # (3, 3) added to a corner factor's tangent covariance in the final solve.
+        self._final_floor = np.diag([self.config.final_corner_floor_xy**2,
+                                     self.config.final_corner_floor_xy**2,
+                                     self.config.final_corner_floor_phi**2])
+        if floor == "off" or (floor == "auto" and simulated):
+            self._final_floor = np.zeros((3, 3))
         self.loop_kernel = loop_kernel
         self.loop_kernel_scale = float(loop_kernel_scale)
         self.outlier_chi2 = float(outlier_chi2)
@@ -212,6 +222,9 @@ class GraphBackend:
         # Per landmark, the pose nodes that observed it (every corner factor ever added:
         # two landmarks seen from one node are two corners, never one).
         self._observed_from: dict[int, set[int]] = {}
+        # From the final solve on, corner factors carry final_corner_floor_* (the online
+        # tree and its replay never do).
+        self._final_weights = False
 
     def _new_isam(self) -> None:
         self._isam: gtsam.ISAM2 | None = _isam(self.config.relinearize_threshold,
@@ -345,8 +358,16 @@ class GraphBackend:
         self._log.append(_OP_REMOVE, 0, int(index), 0)
         self._remove.append(int(index))
 
-    def _gtsam_factor(self, factor: _Factor):
-        noise = gtsam.noiseModel.Gaussian.Covariance(factor.covariance)
+    def _covariance(self, factor: _Factor, final: bool) -> np.ndarray:
+        """A factor's covariance ``(3, 3)`` (tangent space); in the ``final`` solve a corner
+        factor's grown by ``final_corner_floor_*`` (an isotropic x-y floor is the same in
+        the tangent space as in the robot frame: the two differ by a rotation about z)."""
+        if final and factor.kind == LANDMARK:
+            return factor.covariance + self._final_floor
+        return factor.covariance
+
+    def _gtsam_factor(self, factor: _Factor, final: bool = False):
+        noise = gtsam.noiseModel.Gaussian.Covariance(self._covariance(factor, final))
         if factor.kind == LANDMARK and self.config.landmark_kernel != "none":
             kernel = robust_kernel(self.config.landmark_kernel,
                                    self.config.landmark_kernel_scale)
@@ -587,7 +608,8 @@ class GraphBackend:
         values = estimate if estimate is not None else self._estimate_of(
             (factor.key1, factor.key2))
         residual = self._residual(factor, values)
-        covariance = factor.covariance[:2, :2] if factor.kind == FIX else factor.covariance
+        covariance = self._covariance(factor, self._final_weights)
+        covariance = covariance[:2, :2] if factor.kind == FIX else covariance
         return float(residual @ np.linalg.solve(covariance, residual))
 
     def _residual(self, factor: _Factor, values: gtsam.Values) -> np.ndarray:
@@ -706,7 +728,7 @@ class GraphBackend:
             factor = self._factors[index]
             if factor.kind == LOOP and not robust_loops:
                 factor = factor.as_kind(LOOP_GAUSSIAN)
-            graph.add(self._gtsam_factor(factor))
+            graph.add(self._gtsam_factor(factor, self._final_weights))
         return graph
 
     @staticmethod
@@ -734,6 +756,7 @@ class GraphBackend:
         self._isam = None
         release_free_heap()
         best = incremental
+        self._final_weights = True
         if self.config.final_solve:
             candidate = self._batch_solve(self._batch_solve(incremental, robust_loops=False))
             loops = [index for index, factor in self._factors.items() if factor.kind == LOOP]
@@ -854,11 +877,13 @@ class GraphBackend:
     @classmethod
     def from_state_dict(cls, state: dict[str, np.ndarray], config: BackendConfig | None = None,
                         loop_kernel: str = "dcs", loop_kernel_scale: float = 5.0,
-                        outlier_chi2: float = 16.27) -> GraphBackend:
+                        outlier_chi2: float = 16.27, *, simulated: bool = False
+                        ) -> GraphBackend:
         """The back end a saved :meth:`state_dict` describes, rebuilt by replaying its log
         through a fresh iSAM2 (the same operations in the same order give the same
         estimates)."""
-        backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2)
+        backend = cls(config, loop_kernel, loop_kernel_scale, outlier_chi2,
+                      simulated=simulated)
         backend._log = _OpLog.from_arrays(
             np.asarray(state["log_int"], dtype=np.int64).reshape(-1, 4),
             np.asarray(state["log_float"], dtype=float).reshape(-1, 12))
