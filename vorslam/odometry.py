@@ -129,7 +129,11 @@ class LaserOdometryConfig:
             "12-19 degrees on steps the wheels call a 27-33 degree turn), and a right "
             "registration refused there leaves the step the wheels' wrong heading (0 = the "
             "fixed bound only; 0.7 halves CSAIL's rotational error but flips the loop "
-            "world's seed-7 run of tests/test_loops_slam.py, so it is off by default)")
+            "world's seed-7 run of tests/test_loops_slam.py, so it is off by default; over "
+            "that world's seeds 0-5 and 7 (paper noise, laser odometry, nn) the final ATE "
+            "goes from 1.45 to 1.10 m mean, better on seeds 2 and 4, worse on seed 7 only "
+            "(0.122 -> 0.328 m); with max_guess_slide_xy = 0.5 as well 0.56 m, seed 7 at "
+            "0.152 m, but that slide ends the whole Intel log at 0.157 m)")
     max_guess_slide_xy: float = param(
         0.0, unit="m", min=0.0,
         doc="0 (default): a degenerate registration (a corridor) beyond max_guess_error_xy "
