@@ -186,5 +186,6 @@ def test_demo_command_runs_the_whole_system(tmp_path, capsys):
                  "run/local_maps.npz", "run/cells.geojson", "run/map.pgm"):
         assert (tmp_path / "demo" / name).is_file(), name
     out = capsys.readouterr().out
-    assert str(png) in out and "trajectory error (ATE)" in out and "precision" in out
+    assert str(png) in out and "precision" in out
+    assert "trajectory error (ATE, trajectory.tum)" in out and "last pose" in out
     assert "deferred" in out and "caught by the checks" in out

@@ -80,7 +80,8 @@ def evaluate_stage(run: DemoRun) -> list[str]:
     atomic_write_json(run.results["run_dir"] / "eval.json", {"truth": report})
     t, a = report["trajectory"], report["association"]
     nees = report.get("consistency", {}).get("nees_mean")
-    return [f"trajectory error (ATE) {t['ate_rmse_m']:.3f} m, final {t['final_error_m']:.3f} m"
+    return [f"trajectory error (ATE, trajectory.tum) {t['ate_rmse_m']:.3f} m, last pose "
+            f"{t['final_error_m']:.3f} m off"
             + (f", robot NEES {nees:.2f} (3 expected)" if nees is not None else ""),
             f"associations: {a['accepted']} accepted, {a['wrong_accepted']} wrong, "
             f"{a['deferred']} deferred, precision {a['precision']:.4f}, "
