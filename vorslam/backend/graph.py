@@ -242,8 +242,7 @@ class GraphBackend:
         with any deferred update run first: every estimate is read through here."""
         if self._isam is None:
             self._rebuild_isam()
-        if self._deferred:
-            self._flush()
+        self._flush()
         return self._isam
 
     @property

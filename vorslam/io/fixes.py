@@ -79,12 +79,9 @@ def read_log_fixes(path: str | Path, options: LogOptions | None = None) -> Fixes
     """
     kind = detect_format(path)
     if kind in ("rosbag1", "rosbag2"):
-        from vorslam.io.rosbag import RosbagReader
+        from vorslam.io.rosbag import read_rosbag_fixes
 
-        reader = RosbagReader(path, options)
-        if reader.fix_topic is None:
-            return reader.fixes
-        return reader.read_fixes()
+        return read_rosbag_fixes(path, options)
     if kind == "carmen":
         from vorslam.io.carmen import read_carmen_fixes
 

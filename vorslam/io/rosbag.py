@@ -925,8 +925,11 @@ class RosbagReader(LogReader):
 
     def read_fixes(self) -> Fixes:
         """Read the bag for its fixes alone (no scan is parsed; strict or lenient as the
-        options say) and return them as :attr:`fixes` does."""
+        options say; no pass at all without a fix topic) and return them as :attr:`fixes`
+        does."""
         self._fixes = []
+        if self.fix_topic is None:
+            return self.fixes
         number = 0
         for item in self._source.messages():
             try:
